@@ -1,0 +1,699 @@
+"""Scenarios as data: what to simulate, read from TOML files in ``toolbox/scenarios/``.
+
+A :class:`Scenario` gathers the reference path, the robot's initial state, the
+horizon and step, the physical parameters, the controller gains and the
+disturbances/events of one simulation case of the paper (section 3).  It holds
+no behaviour beyond small helpers (step counts, event lookup, the friction and
+payload schedules), and is built only through validation:
+
+``load_scenario(name_or_path)``
+    ``"line"``, ``"circle"``, ``"ellipse"`` (see :func:`list_scenarios`) or a path to
+    any TOML file with the same layout.
+``scenario_from_dict(data)``
+    the same from an already-parsed table.
+``Scenario.with_overrides({"dt": 0.01, "gains.k1": 2.0, "params.d": 0.1})``
+    a validated copy; dotted keys address nested tables, ``None`` removes an
+    optional table (``{"friction": None}``).
+
+Validation collects every problem (unknown keys at any level, missing keys,
+wrong types, impossible values, inconsistent lengths, events outside the run)
+and raises one :class:`ScenarioError` listing them all.
+
+Time grid.  The run has ``N = round(T / dt)`` steps on the grid ``t_k = k dt``
+and ends at ``t_final = N dt`` (equal to ``T`` up to rounding when ``T`` is a
+multiple of ``dt``; otherwise the difference, below ``dt / 2``, is recorded in
+``notes``).  Event times (friction step, payload drop) must fall on step
+boundaries so that a fixed-step integrator sees the jump exactly at a step
+start; a time that does not is *rounded to the nearest boundary*, the scenario
+stores the rounded time (``payload.time`` etc. and :meth:`Scenario.to_dict`) and
+``notes`` records the change.  Overrides are applied to the values as given
+(before rounding), so changing ``dt`` re-rounds from the requested time.
+
+TOML layout (all tables required unless marked optional)::
+
+    name = "line"                # optional: defaults to the file name
+    description = "..."          # optional
+    T = 20.0                     # final time [s]
+    dt = 1e-3                    # step [s]
+    torque_limit = 20.0          # optional: max |wheel torque| [N m]
+    [reference]                  # see toolbox.references.reference_from_spec
+    [initial]   x, y, theta, v = 0, omega = 0
+    [params]    m, I, R, r, d = 0
+    [gains]     k1, k2, k3, K4 = [.,.], kd = [.,.], Gamma = [...], W0 = [...]   (len Gamma == len W0)
+    [friction]  f1, f2, step = {time, value}      # optional; step optional
+    [payload]   time, m, I                        # optional: new m, I from `time` on
+    [noise]     std_pose = 0, std_velocity = 0, seed = 0   # optional
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .references import Reference, ReferenceSpecError, Waypoints, reference_from_spec
+
+__all__ = [
+    "SCENARIO_DIR",
+    "Friction",
+    "FrictionStep",
+    "Gains",
+    "InitialState",
+    "Noise",
+    "Payload",
+    "RobotParams",
+    "Scenario",
+    "ScenarioError",
+    "list_scenarios",
+    "load_scenario",
+    "scenario_from_dict",
+    "scenario_toml_text",
+]
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario; ``problems`` lists every problem found."""
+
+    def __init__(self, problems: list[str] | str, *, source: str | None = None):
+        if isinstance(problems, str):
+            problems = [problems]
+        self.problems = list(problems)
+        self.source = source
+        where = f" {source}" if source else ""
+        n = len(self.problems)
+        head = f"invalid scenario{where} ({n} problem{'s' if n != 1 else ''}):"
+        super().__init__("\n  - ".join([head, *self.problems]))
+
+
+# --------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Initial robot state: pose ``(x, y, theta)`` and velocities ``(v, omega)``."""
+
+    x: float
+    y: float
+    theta: float
+    v: float = 0.0
+    omega: float = 0.0
+
+    def as_array(self) -> np.ndarray:
+        """``[x, y, theta, v, omega]``."""
+        return np.array([self.x, self.y, self.theta, self.v, self.omega], dtype=float)
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """Physical parameters: mass ``m`` [kg], yaw inertia ``I`` [kg m^2], half axle
+    length ``R`` [m], wheel radius ``r`` [m], mass-centre offset ``d`` [m]."""
+
+    m: float
+    I: float  # noqa: E741 - the paper's symbol
+    R: float
+    r: float
+    d: float = 0.0
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Controller design parameters of (21), (25), (29), (38).
+
+    ``K4`` and ``kd`` are the diagonals of 2 x 2 matrices; ``Gamma`` the diagonal
+    of the learning-rate matrix, one entry per weight; ``W0`` the initial weights.
+    """
+
+    k1: float
+    k2: float
+    k3: float
+    K4: tuple[float, float]
+    kd: tuple[float, float]
+    Gamma: tuple[float, ...]
+    W0: tuple[float, ...]
+
+    @property
+    def n_weights(self) -> int:
+        return len(self.W0)
+
+
+@dataclass(frozen=True)
+class FrictionStep:
+    """``f(t) = value`` for ``t >= time``, else 0."""
+
+    time: float
+    value: float
+
+
+@dataclass(frozen=True)
+class Friction:
+    """Coulomb friction (39): ``F = [(f1 + f(t)) sign(v), (f2 + f(t)) sign(omega)]``."""
+
+    f1: float
+    f2: float
+    step: FrictionStep | None = None
+
+    def offset(self, t: Any) -> np.ndarray:
+        """``f(t)`` (vectorised)."""
+        t = np.asarray(t, dtype=float)
+        if self.step is None:
+            return np.zeros_like(t)
+        return np.where(t >= self.step.time, self.step.value, 0.0)
+
+    def levels(self, t: Any) -> np.ndarray:
+        """``[f1 + f(t), f2 + f(t)]`` with shape ``t.shape + (2,)``."""
+        f = self.offset(t)
+        return np.stack([self.f1 + f, self.f2 + f], axis=-1)
+
+
+@dataclass(frozen=True)
+class Payload:
+    """From ``time`` on, the robot's mass is ``m`` and its inertia ``I``."""
+
+    time: float
+    m: float
+    I: float  # noqa: E741
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Gaussian measurement noise: std of the pose (x, y [m], theta [rad]) and the
+    velocities (v [m/s], omega [rad/s]); ``seed`` for reproducibility."""
+
+    std_pose: float = 0.0
+    std_velocity: float = 0.0
+    seed: int = 0
+
+
+# --------------------------------------------------------------------------- validation helpers
+
+_TOP_REQUIRED = ("T", "dt", "reference", "initial", "params", "gains")
+_TOP_OPTIONAL = ("name", "description", "torque_limit", "friction", "payload", "noise")
+_TABLES = {
+    "initial": (("x", "y", "theta"), ("v", "omega")),
+    "params": (("m", "I", "R", "r"), ("d",)),
+    "gains": (("k1", "k2", "k3", "K4", "kd", "Gamma", "W0"), ()),
+    "friction": (("f1", "f2"), ("step",)),
+    "payload": (("time", "m", "I"), ()),
+    "noise": ((), ("std_pose", "std_velocity", "seed")),
+}
+_STEP_KEYS = ("time", "value")
+_OPTIONAL_TABLES = ("friction", "payload", "noise")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+class _Checker:
+    """Collects problems while reading a raw table."""
+
+    def __init__(self) -> None:
+        self.problems: list[str] = []
+
+    def add(self, msg: str) -> None:
+        self.problems.append(msg)
+
+    def keys(self, table: Mapping, where: str, required: tuple, optional: tuple) -> bool:
+        unknown = sorted(set(table) - set(required) - set(optional))
+        prefix = f"{where}." if where else ""
+        for k in unknown:
+            self.add(f"unknown key {prefix}{k} (valid: {', '.join(sorted((*required, *optional)))})")
+        for k in required:
+            if table.get(k) is None:
+                self.add(f"missing key {prefix}{k}")
+        return all(table.get(k) is not None for k in required)
+
+    def number(self, table: Mapping, key: str, where: str, *, default: float | None = None,
+               rule: str | None = None) -> float | None:
+        name = f"{where}.{key}" if where else key
+        if table.get(key) is None:  # absent (a missing required key is reported by keys())
+            return default
+        val = table[key]
+        if not _is_number(val) or not math.isfinite(val):
+            self.add(f"{name} must be a finite number, got {val!r}")
+            return None
+        val = float(val)
+        self._rule(name, val, rule)
+        return val
+
+    def _rule(self, name: str, val: float, rule: str | None) -> None:
+        if rule == ">0" and not val > 0:
+            self.add(f"{name} must be > 0, got {val!r}")
+        elif rule == ">=0" and not val >= 0:
+            self.add(f"{name} must be >= 0, got {val!r}")
+
+    def vector(self, table: Mapping, key: str, where: str, *, length: int | None = None,
+               rule: str | None = None) -> tuple[float, ...] | None:
+        name = f"{where}.{key}"
+        if key not in table:
+            return None
+        val = table[key]
+        if not isinstance(val, (list, tuple)) or not all(_is_number(x) and math.isfinite(x) for x in val):
+            self.add(f"{name} must be a list of finite numbers, got {val!r}")
+            return None
+        if length is not None and len(val) != length:
+            self.add(f"{name} must have {length} entries, got {len(val)}")
+            return None
+        for i, x in enumerate(val):
+            self._rule(f"{name}[{i}]", float(x), rule)
+        return tuple(float(x) for x in val)
+
+    def table(self, data: Mapping, key: str) -> Mapping | None:
+        if key not in data or data[key] is None:
+            return None
+        val = data[key]
+        if not isinstance(val, Mapping):
+            self.add(f"{key} must be a table, got {type(val).__name__}")
+            return None
+        return val
+
+
+def _on_grid(time: float, dt: float) -> tuple[int, float, bool]:
+    """Nearest step index, its time, and whether ``time`` was already on the grid."""
+    k = int(round(time / dt))
+    exact = abs(time - k * dt) <= 1e-9 * dt
+    return k, (time if exact else k * dt), exact
+
+
+def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]]:
+    """Validate a raw scenario table; return the constructor fields or the problems."""
+    c = _Checker()
+    if not isinstance(data, Mapping):
+        return None, [f"a scenario must be a table, got {type(data).__name__}"]
+    c.keys(data, "", _TOP_REQUIRED, _TOP_OPTIONAL)
+
+    name = data.get("name", Path(source).stem if source else None)
+    if not isinstance(name, str) or not name:
+        c.add(f"name must be a non-empty string, got {name!r}")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        c.add(f"description must be a string, got {description!r}")
+
+    T = c.number(data, "T", "", rule=">0")
+    dt = c.number(data, "dt", "", rule=">0")
+    if T is not None and dt is not None and T > 0 and dt > 0 and dt > T:
+        c.add(f"dt = {dt!r} must not exceed T = {T!r}")
+    grid_ok = T is not None and dt is not None and 0 < dt <= T
+    n_steps = int(round(T / dt)) if grid_ok else None
+    notes: list[str] = []
+    if grid_ok and abs(n_steps * dt - T) > 1e-9 * dt:
+        notes.append(f"T = {T!r} is not a multiple of dt = {dt!r}: the run has N = {n_steps} steps "
+                     f"and ends at t = N dt = {n_steps * dt!r}")
+
+    torque_limit = c.number(data, "torque_limit", "", rule=">0")
+
+    # reference
+    reference = None
+    ref_spec = c.table(data, "reference")
+    if "reference" in data and ref_spec is not None:
+        try:
+            reference = reference_from_spec(ref_spec)
+        except ReferenceSpecError as exc:
+            c.problems.extend(f"reference: {p}" for p in exc.problems)
+        if isinstance(reference, Waypoints) and not reference.closed and T is not None \
+                and T > reference.travel_time * (1 + 1e-12):
+            c.add(f"reference: the open waypoint path lasts {reference.travel_time:.6g} s < T = {T!r}")
+
+    def sub(key: str) -> Mapping | None:
+        tbl = c.table(data, key)
+        if tbl is None:
+            return None
+        req, opt = _TABLES[key]
+        c.keys(tbl, key, req, opt)
+        return tbl
+
+    # initial state
+    init = sub("initial")
+    initial = None
+    if init is not None:
+        vals = {k: c.number(init, k, "initial", default=0.0 if k in ("v", "omega") else None)
+                for k in ("x", "y", "theta", "v", "omega")}
+        if all(v is not None for v in vals.values()):
+            initial = InitialState(**vals)
+
+    # physical parameters
+    par = sub("params")
+    params = None
+    if par is not None:
+        vals = {k: c.number(par, k, "params", rule=">0") for k in ("m", "I", "R", "r")}
+        vals["d"] = c.number(par, "d", "params", default=0.0)
+        if all(v is not None for v in vals.values()):
+            params = RobotParams(**vals)
+
+    # gains
+    g = sub("gains")
+    gains = None
+    if g is not None:
+        k = {n: c.number(g, n, "gains", rule=">0") for n in ("k1", "k2", "k3")}
+        K4 = c.vector(g, "K4", "gains", length=2, rule=">0")
+        # kd = 0 switches the robust term off (an ablation); nothing divides by it.
+        kd = c.vector(g, "kd", "gains", length=2, rule=">=0")
+        Gamma = c.vector(g, "Gamma", "gains", rule=">=0")
+        W0 = c.vector(g, "W0", "gains")
+        if Gamma is not None and W0 is not None:
+            if len(W0) != len(Gamma):
+                c.add(f"gains.Gamma has {len(Gamma)} entries but gains.W0 has {len(W0)}: "
+                      "both must have one entry per weight")
+        if W0 is not None and len(W0) == 0:
+            c.add("gains.W0 must have at least one weight")
+        if all(v is not None for v in (*k.values(), K4, kd, Gamma, W0)):
+            gains = Gains(K4=K4, kd=kd, Gamma=Gamma, W0=W0, **k)
+
+    def event_time(tbl: Mapping, key: str, where: str) -> float | None:
+        t_ev = c.number(tbl, key, where)
+        if t_ev is None:
+            return None
+        name = f"{where}.{key}"
+        if t_ev < 0:
+            c.add(f"{name} = {t_ev!r} is before the start (t = 0)")
+            return None
+        if T is not None and t_ev > T:
+            c.add(f"{name} = {t_ev!r} is after the final time T = {T!r}")
+            return None
+        if grid_ok:
+            k_ev, t_round, exact = _on_grid(t_ev, dt)
+            if k_ev > n_steps:
+                c.add(f"{name} = {t_ev!r} rounds to step {k_ev}, after the last step N = {n_steps}")
+                return None
+            if not exact:
+                notes.append(f"{name} = {t_ev!r} is not on a step boundary: rounded to step {k_ev}, "
+                             f"t = {t_round!r}")
+            t_ev = t_round
+        return t_ev
+
+    # friction
+    fr = sub("friction")
+    friction = None
+    if fr is not None:
+        f1 = c.number(fr, "f1", "friction", rule=">=0")
+        f2 = c.number(fr, "f2", "friction", rule=">=0")
+        step = None
+        step_ok = True
+        if "step" in fr:
+            st = fr["step"]
+            if not isinstance(st, Mapping):
+                c.add(f"friction.step must be a table {{time, value}}, got {st!r}")
+                step_ok = False
+            else:
+                step_ok = c.keys(st, "friction.step", _STEP_KEYS, ())
+                t_st = event_time(st, "time", "friction.step")
+                val = c.number(st, "value", "friction.step")
+                if t_st is not None and val is not None:
+                    step = FrictionStep(t_st, val)
+                else:
+                    step_ok = False
+        if f1 is not None and f2 is not None and step_ok:
+            friction = Friction(f1, f2, step)
+
+    # payload
+    pl = sub("payload")
+    payload = None
+    if pl is not None:
+        t_pl = event_time(pl, "time", "payload")
+        pm = c.number(pl, "m", "payload", rule=">0")
+        pI = c.number(pl, "I", "payload", rule=">0")
+        if None not in (t_pl, pm, pI):
+            payload = Payload(t_pl, pm, pI)
+
+    # noise
+    nz = sub("noise")
+    noise = None
+    if nz is not None:
+        sp = c.number(nz, "std_pose", "noise", default=0.0, rule=">=0")
+        sv = c.number(nz, "std_velocity", "noise", default=0.0, rule=">=0")
+        seed = nz.get("seed", 0)
+        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+            c.add(f"noise.seed must be an integer >= 0, got {seed!r}")
+            seed = None
+        if None not in (sp, sv, seed):
+            noise = Noise(sp, sv, seed)
+
+    if c.problems:
+        return None, c.problems
+    fields = dict(
+        name=name, description=description, reference_spec=copy.deepcopy(dict(ref_spec)),
+        initial=initial, T=T, dt=dt, params=params, gains=gains, friction=friction,
+        payload=payload, noise=noise, torque_limit=torque_limit,
+    )
+    return {"fields": fields, "notes": tuple(notes), "reference": reference}, []
+
+
+# --------------------------------------------------------------------------- scenario
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One simulation case (validated on construction; see the module docstring).
+
+    ``reference_spec`` is the reference table as given; ``reference`` the built
+    :class:`~toolbox.references.Reference`.  ``notes`` records adjustments made
+    during validation (rounded event times, ``T`` not a multiple of ``dt``).
+    """
+
+    name: str
+    description: str
+    reference_spec: Mapping[str, Any]
+    initial: InitialState
+    T: float
+    dt: float
+    params: RobotParams
+    gains: Gains
+    friction: Friction | None = None
+    payload: Payload | None = None
+    noise: Noise | None = None
+    torque_limit: float | None = None
+    notes: tuple[str, ...] = field(default=(), compare=False)
+    source: str | None = field(default=None, compare=False)
+    reference: Reference = field(init=False, repr=False, compare=False)
+    _input: dict = field(default=None, repr=False, compare=False)  # the values as given (before rounding)
+
+    def __post_init__(self) -> None:
+        raw = self._input if self._input is not None else self._plain()
+        parsed, problems = _parse(self._plain(), self.source)
+        if problems:
+            raise ScenarioError(problems, source=self.source or self.name)
+        for key, val in parsed["fields"].items():
+            object.__setattr__(self, key, val)  # normalised values (floats, tuples, rounded times)
+        object.__setattr__(self, "notes", tuple(dict.fromkeys((*self.notes, *parsed["notes"]))))
+        object.__setattr__(self, "reference", parsed["reference"])
+        object.__setattr__(self, "_input", copy.deepcopy(raw))
+
+    # -- time grid
+    @property
+    def n_steps(self) -> int:
+        """``N = round(T / dt)``."""
+        return int(round(self.T / self.dt))
+
+    def steps(self) -> int:
+        """The number of steps ``N = round(T / dt)`` (same as :attr:`n_steps`)."""
+        return self.n_steps
+
+    @property
+    def t_final(self) -> float:
+        """End of the simulated horizon, ``N dt``."""
+        return self.n_steps * self.dt
+
+    def time_grid(self) -> np.ndarray:
+        """``t_k = k dt`` for ``k = 0..N`` (N + 1 points)."""
+        return np.arange(self.n_steps + 1) * self.dt
+
+    def step_index(self, time: float) -> int:
+        """Index of the step boundary nearest to ``time``."""
+        return int(round(time / self.dt))
+
+    # -- events
+    @property
+    def events(self) -> tuple[tuple[float, str], ...]:
+        """``(time, label)`` of every event, sorted by time."""
+        ev = []
+        if self.friction is not None and self.friction.step is not None:
+            ev.append((self.friction.step.time, f"friction step f(t) = {self.friction.step.value:g}"))
+        if self.payload is not None:
+            ev.append((self.payload.time, f"payload change m = {self.payload.m:g}, I = {self.payload.I:g}"))
+        return tuple(sorted(ev))
+
+    @property
+    def event_time(self) -> float | None:
+        """Time of the friction step or payload change (the earliest if both), else None."""
+        ev = self.events
+        return ev[0][0] if ev else None
+
+    def params_at(self, t: float) -> RobotParams:
+        """The true physical parameters in force at time ``t`` (after a payload change)."""
+        if self.payload is not None and t >= self.payload.time:
+            return RobotParams(self.payload.m, self.payload.I, self.params.R, self.params.r, self.params.d)
+        return self.params
+
+    # -- export
+    def _plain(self) -> dict:
+        def vec(v):
+            return None if v is None else [float(x) for x in v]
+
+        d: dict[str, Any] = {
+            "name": self.name,
+            "description": self.description,
+            "T": self.T,
+            "dt": self.dt,
+            "torque_limit": self.torque_limit,
+            "reference": copy.deepcopy(dict(self.reference_spec)) if isinstance(self.reference_spec, Mapping)
+            else self.reference_spec,
+            "initial": vars_of(self.initial),
+            "params": vars_of(self.params),
+            "gains": None if self.gains is None else {
+                "k1": self.gains.k1, "k2": self.gains.k2, "k3": self.gains.k3,
+                "K4": vec(self.gains.K4), "kd": vec(self.gains.kd),
+                "Gamma": vec(self.gains.Gamma), "W0": vec(self.gains.W0),
+            },
+            "friction": None if self.friction is None else {
+                "f1": self.friction.f1, "f2": self.friction.f2,
+                **({} if self.friction.step is None else
+                   {"step": {"time": self.friction.step.time, "value": self.friction.step.value}}),
+            },
+            "payload": vars_of(self.payload),
+            "noise": vars_of(self.noise),
+        }
+        return d
+
+    def to_dict(self, *, derived: bool = False) -> dict:
+        """Plain JSON-able dict in the TOML layout (absent optional parts are ``None``);
+        :func:`scenario_from_dict` rebuilds an equal scenario from it.  With
+        ``derived=True`` a ``"derived"`` entry adds N, t_final, events and notes
+        (for reports; not accepted back)."""
+        d = _jsonable(self._plain())
+        if derived:
+            d["derived"] = {
+                "n_steps": self.n_steps,
+                "t_final": self.t_final,
+                "event_time": self.event_time,
+                "events": [[t, label] for t, label in self.events],
+                "notes": list(self.notes),
+                "source": self.source,
+                "reference": _jsonable(self.reference.to_spec()),
+            }
+        return d
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "Scenario":
+        """A validated copy with ``overrides`` applied (dotted keys, e.g. ``"gains.k1"``).
+
+        Overrides act on the values as given (before any rounding of event
+        times).  A value of ``None`` for an optional key removes it
+        (``"friction"``, ``"payload"``, ``"noise"``, ``"torque_limit"``).  Unknown
+        keys, and every problem of the result, are reported in one
+        :class:`ScenarioError`.
+        """
+        data = copy.deepcopy(self._input)
+        problems: list[str] = []
+        for key, value in overrides.items():
+            if not isinstance(key, str) or not key:
+                problems.append(f"override keys must be non-empty strings, got {key!r}")
+                continue
+            parts = key.split(".")
+            node = data
+            ok = True
+            for i, part in enumerate(parts[:-1]):
+                nxt = node.get(part)
+                if nxt is None:
+                    head = ".".join(parts[: i + 1])
+                    if i == 0 and part not in (*_TABLES, "reference"):
+                        problems.append(f"unknown override key {key!r}: {head!r} is not a table "
+                                        f"(tables: {', '.join(sorted((*_TABLES, 'reference')))})")
+                        ok = False
+                        break
+                    nxt = node[part] = {}
+                elif not isinstance(nxt, dict):
+                    problems.append(f"override key {key!r}: {'.'.join(parts[: i + 1])!r} is not a table")
+                    ok = False
+                    break
+                node = nxt
+            if not ok:
+                continue
+            leaf = parts[-1]
+            if value is None:
+                node.pop(leaf, None)
+            else:
+                node[leaf] = copy.deepcopy(value)
+        source = f"{self.source or self.name} with overrides"
+        if problems:
+            parsed, more = _parse(data, None)
+            raise ScenarioError(problems + more, source=source)
+        return _build(data, source=self.source, label=source)
+
+
+def vars_of(obj: Any) -> dict | None:
+    """Fields of a flat settings dataclass as a dict (None for None)."""
+    if obj is None:
+        return None
+    return {k: getattr(obj, k) for k in obj.__dataclass_fields__}
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return obj
+
+
+def _build(data: Mapping, *, source: str | None, label: str | None = None) -> Scenario:
+    parsed, problems = _parse(data, source)
+    if problems:
+        raise ScenarioError(problems, source=label or source)
+    raw = copy.deepcopy(dict(data))
+    return Scenario(**parsed["fields"], notes=parsed["notes"], source=source, _input=raw)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def scenario_from_dict(data: Mapping[str, Any], *, source: str | None = None) -> Scenario:
+    """Validate a parsed scenario table (e.g. from ``tomllib`` or :meth:`Scenario.to_dict`)."""
+    return _build(data, source=source)
+
+
+def list_scenarios() -> list[str]:
+    """Names of the scenarios shipped in ``toolbox/scenarios/``."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    if isinstance(name_or_path, Path) or str(name_or_path).endswith(".toml") or "/" in str(name_or_path) \
+            or "\\" in str(name_or_path):
+        path = Path(name_or_path)
+        if not path.is_file():
+            raise ScenarioError(f"no scenario file {str(path)!r}")
+        return path
+    names = list_scenarios()
+    if name_or_path not in names:
+        raise ScenarioError(f"unknown scenario {name_or_path!r}; valid names: {', '.join(names)} "
+                            "(or give the path of a .toml file)")
+    return SCENARIO_DIR / f"{name_or_path}.toml"
+
+
+def scenario_toml_text(name_or_path: str | Path) -> str:
+    """The text of a scenario's TOML file (by name or path)."""
+    return _resolve(name_or_path).read_text(encoding="utf-8")
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load and validate a scenario by name (:func:`list_scenarios`) or from a TOML path."""
+    path = _resolve(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"TOML syntax error: {exc}", source=str(path)) from exc
+    return _build(data, source=str(path))
+
+
+def _dumps(scenario: Scenario) -> str:  # pragma: no cover - debugging aid
+    return json.dumps(scenario.to_dict(derived=True), indent=2)
