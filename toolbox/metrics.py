@@ -1,0 +1,170 @@
+"""Performance metrics: small pure functions of a :class:`~toolbox.result.SimulationResult`.
+
+Each function returns a plain Python value (float, bool, list or None) so that
+:func:`compute_metrics` is JSON-able as is.
+
+``final_position_error``            ``||(x_r - x, y_r - y)||`` at the last sample
+``iae_position``                    integral of that error over the run (trapezoid rule on ``t``)
+``max_position_error_after_event``  its maximum over ``t >= event_time`` (None without an event)
+``rms_wheel_torque``                ``sqrt(mean_k (tau_r,k^2 + tau_l,k^2) / 2)`` over the steps
+``torque_variation_rate``           ``sum (|d tau_r| + |d tau_l|)`` between consecutive steps of the
+                                    second half of the run, divided by the time those steps cover
+``diverged`` / ``diverged_at``      whether / when the run blew up
+``weights_final``                   the network weights at the end (``[]`` without weights)
+
+Diverged or failed runs.  A run is *complete* when ``success`` is true and it did
+not diverge (``diverged_at`` unset and every sample of ``q, nu, W, vc, tau``
+finite).  For a run that is not complete, every performance metric (the five
+numbers and ``weights_final``) is ``None``: a value computed on the part before
+the blow-up would not be comparable with complete runs (an early blow-up would
+even score a small integral error).  ``diverged`` and ``diverged_at`` are always
+defined.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .result import SimulationResult
+
+__all__ = [
+    "METRIC_NAMES",
+    "compute_metrics",
+    "diverged",
+    "diverged_at",
+    "final_position_error",
+    "iae_position",
+    "is_complete",
+    "max_position_error_after_event",
+    "rms_wheel_torque",
+    "torque_variation_rate",
+    "weights_final",
+]
+
+METRIC_NAMES = (
+    "final_position_error",
+    "iae_position",
+    "max_position_error_after_event",
+    "rms_wheel_torque",
+    "torque_variation_rate",
+    "diverged",
+    "diverged_at",
+    "weights_final",
+)
+
+
+def _time_tol(result: SimulationResult) -> float:
+    """Tolerance for comparing times with grid points: a billionth of the mean step."""
+    span = result.t[-1] - result.t[0]
+    return 1e-9 * (span / result.n_steps if result.n_steps else 1.0)
+
+
+def _first_nonfinite_time(result: SimulationResult) -> float | None:
+    n1 = result.t.size
+    bad = np.zeros(n1, dtype=bool)
+    for arr in (result.q, result.nu, result.W, result.vc):
+        if arr.size:
+            bad |= ~np.all(np.isfinite(arr.reshape(n1, -1)), axis=1)
+    if result.tau.size:
+        bad[:-1] |= ~np.all(np.isfinite(result.tau), axis=1)
+    idx = np.flatnonzero(bad)
+    return float(result.t[idx[0]]) if idx.size else None
+
+
+def diverged_at(result: SimulationResult) -> float | None:
+    """The time the run diverged: ``result.diverged_at`` if the simulator set it,
+    else the first sample with a non-finite state, weight, command or torque
+    (the earlier of the two), else None."""
+    times = [x for x in (result.diverged_at, _first_nonfinite_time(result)) if x is not None]
+    return float(min(times)) if times else None
+
+
+def diverged(result: SimulationResult) -> bool:
+    """True when the run diverged (see :func:`diverged_at`)."""
+    return diverged_at(result) is not None
+
+
+def is_complete(result: SimulationResult) -> bool:
+    """True when ``success`` is set and the run did not diverge: the metrics are defined."""
+    return bool(result.success) and not diverged(result)
+
+
+def final_position_error(result: SimulationResult) -> float | None:
+    """``||(x_r - x, y_r - y)||`` at the final time (None for an incomplete run)."""
+    if not is_complete(result):
+        return None
+    return float(result.position_error[-1])
+
+
+def iae_position(result: SimulationResult) -> float | None:
+    """Integral of the position error over the run, trapezoid rule on the sample times."""
+    if not is_complete(result):
+        return None
+    e, t = result.position_error, result.t
+    return float(np.sum(0.5 * (e[1:] + e[:-1]) * np.diff(t)))
+
+
+def max_position_error_after_event(result: SimulationResult) -> float | None:
+    """Maximum position error over the samples with ``t >= event_time``; None when the
+    run has no event (or is incomplete)."""
+    if not is_complete(result):
+        return None
+    t_ev = result.event_time
+    if t_ev is None:
+        return None
+    mask = result.t >= t_ev - _time_tol(result)
+    if not mask.any():
+        return None
+    return float(result.position_error[mask].max())
+
+
+def rms_wheel_torque(result: SimulationResult) -> float | None:
+    """``sqrt(mean over steps of (tau_r^2 + tau_l^2) / 2)``, the RMS of one wheel torque,
+    using the torque acting over each step (None for a run without steps)."""
+    if not is_complete(result) or result.n_steps == 0:
+        return None
+    tau = result.tau
+    return float(math.sqrt(np.mean((tau[:, 0] ** 2 + tau[:, 1] ** 2) / 2.0)))
+
+
+def torque_variation_rate(result: SimulationResult) -> float | None:
+    """Total variation of the wheel torques per second over the second half of the run.
+
+    The steps counted are those starting at ``t_k >= t_0 + (t_N - t_0) / 2``; the
+    variation is ``sum |tau_r,k+1 - tau_r,k| + |tau_l,k+1 - tau_l,k|`` over
+    consecutive counted steps (the jump into the first counted step is not
+    included), divided by the time those steps cover, ``t_N - t_first``.
+    A measure of chattering: 0 for constant torques.
+    """
+    if not is_complete(result) or result.n_steps == 0:
+        return None
+    t = result.t
+    half = t[0] + (t[-1] - t[0]) / 2
+    steps = np.flatnonzero(t[:-1] >= half - _time_tol(result))
+    if steps.size == 0:
+        return None
+    tau = result.tau[steps]
+    variation = float(np.abs(np.diff(tau, axis=0)).sum())
+    return variation / float(t[-1] - t[steps[0]])
+
+
+def weights_final(result: SimulationResult) -> list[float] | None:
+    """The weights at the last sample (``[]`` for a controller without weights)."""
+    if not is_complete(result):
+        return None
+    return [float(w) for w in result.W[-1]]
+
+
+def compute_metrics(result: SimulationResult) -> dict:
+    """All metrics, keyed by :data:`METRIC_NAMES` (JSON-able: floats or None, bool, list)."""
+    return {
+        "final_position_error": final_position_error(result),
+        "iae_position": iae_position(result),
+        "max_position_error_after_event": max_position_error_after_event(result),
+        "rms_wheel_torque": rms_wheel_torque(result),
+        "torque_variation_rate": torque_variation_rate(result),
+        "diverged": diverged(result),
+        "diverged_at": diverged_at(result),
+        "weights_final": weights_final(result),
+    }

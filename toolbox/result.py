@@ -1,0 +1,263 @@
+"""The result of one closed-loop simulation, and its file format.
+
+:class:`SimulationResult` holds the sampled run on the step grid ``t_0 .. t_N``
+(``N`` steps, ``N + 1`` samples).  Array layouts:
+
+=============  ===========  ==============================================================
+``t``          (N+1,)       sample times, strictly increasing
+``q``          (N+1, 3)     pose ``[x, y, theta]`` (theta continuous, not wrapped)
+``nu``         (N+1, 2)     velocities ``[v, omega]``
+``W``          (N+1, p)     network weights (``p`` may be 0 for a controller without any)
+``tau``        (N, 2)       wheel torques ``[tau_r, tau_l]``; row ``k`` acts over ``[t_k, t_k+1)``
+``reference``  (N+1, 7)     ``[x_r, y_r, theta_r, v_r, omega_r, vdot_r, omegadot_r]``
+``vc``         (N+1, 2)     commanded velocities ``v_c = [v_c, omega_c]`` of (21)
+``extras``     name -> arr  further signals, e.g. ``"L"``, ``"L_dot"`` (first axis N+1 or N)
+=============  ===========  ==============================================================
+
+A run that diverged keeps these shapes; samples after the divergence may be
+NaN, and ``diverged_at`` gives the time at which the simulator declared it.
+The arrays are stored read-only.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .references import COLUMNS as REFERENCE_COLUMNS
+
+__all__ = ["REFERENCE_COLUMNS", "ResultError", "SimulationResult", "wrap_angle"]
+
+_FORMAT = "nhbot-simulation-result/1"
+_ARRAYS = ("t", "q", "nu", "W", "tau", "reference", "vc")
+
+
+class ResultError(ValueError):
+    """Inconsistent result arrays; ``problems`` lists every problem found."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = list(problems)
+        super().__init__("\n  - ".join([f"invalid simulation result ({len(problems)} problem(s)):", *problems]))
+
+
+def wrap_angle(angle: Any) -> np.ndarray:
+    """Map angles to ``(-pi, pi]``."""
+    return np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2 * np.pi)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, (set, frozenset, tuple)):
+        return list(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"settings value of type {type(obj).__name__} is not JSON-able")
+
+
+@dataclass(frozen=True, eq=False)
+class SimulationResult:
+    """One simulated run; see the module docstring for the array layouts."""
+
+    scenario: str
+    controller: str
+    t: np.ndarray
+    q: np.ndarray
+    nu: np.ndarray
+    W: np.ndarray
+    tau: np.ndarray
+    reference: np.ndarray
+    vc: np.ndarray
+    extras: Mapping[str, np.ndarray] = field(default_factory=dict)
+    events: tuple[tuple[float, str], ...] = ()
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    success: bool = True
+    message: str = ""
+    diverged_at: float | None = None
+
+    def __post_init__(self) -> None:
+        problems: list[str] = []
+        for name in ("scenario", "controller", "message"):
+            if not isinstance(getattr(self, name), str):
+                problems.append(f"{name} must be a string, got {getattr(self, name)!r}")
+        if not isinstance(self.success, (bool, np.bool_)):
+            problems.append(f"success must be a bool, got {self.success!r}")
+        arrays = {}
+        for name in _ARRAYS:
+            raw = getattr(self, name)
+            if name == "W" and raw is None:
+                raw = np.zeros((np.shape(self.t)[0] if np.ndim(self.t) == 1 else 0, 0))
+            try:
+                arrays[name] = np.asarray(raw, dtype=float)
+            except (TypeError, ValueError):
+                problems.append(f"{name} must be a numeric array")
+        if "t" in arrays:
+            t = arrays["t"]
+            if t.ndim != 1 or t.size < 1:
+                problems.append(f"t must be a non-empty 1-D array, got shape {t.shape}")
+            else:
+                n1 = t.size
+                if not np.all(np.isfinite(t)):
+                    problems.append("t must be finite")
+                elif n1 > 1 and not np.all(np.diff(t) > 0):
+                    problems.append("t must be strictly increasing")
+                want = {"q": (n1, 3), "nu": (n1, 2), "tau": (n1 - 1, 2), "reference": (n1, 7), "vc": (n1, 2)}
+                for name, shape in want.items():
+                    if name in arrays and arrays[name].shape != shape:
+                        problems.append(f"{name} must have shape {shape}, got {arrays[name].shape}")
+                if "W" in arrays:
+                    W = arrays["W"]
+                    if W.ndim == 1 and W.size == 0:
+                        W = arrays["W"] = np.zeros((n1, 0))
+                    if W.ndim != 2 or W.shape[0] != n1:
+                        problems.append(f"W must have shape ({n1}, p), got {W.shape}")
+        extras = {}
+        if not isinstance(self.extras, Mapping):
+            problems.append("extras must be a mapping of name -> array")
+        else:
+            for key, val in self.extras.items():
+                if not isinstance(key, str) or not key.isidentifier():
+                    problems.append(f"extras names must be identifiers, got {key!r}")
+                    continue
+                try:
+                    extras[key] = _frozen(val)
+                except (TypeError, ValueError):
+                    problems.append(f"extras[{key!r}] must be a numeric array")
+        events = []
+        try:
+            for time, label in self.events:
+                events.append((float(time), str(label)))
+        except (TypeError, ValueError):
+            problems.append(f"events must be a sequence of (time, label), got {self.events!r}")
+        if self.diverged_at is not None and (not isinstance(self.diverged_at, (int, float, np.floating))
+                                              or not math.isfinite(self.diverged_at)):
+            problems.append(f"diverged_at must be a finite time or None, got {self.diverged_at!r}")
+        if not isinstance(self.settings, Mapping):
+            problems.append("settings must be a mapping")
+        if problems:
+            raise ResultError(problems)
+        for name, arr in arrays.items():
+            object.__setattr__(self, name, _frozen(arr))
+        object.__setattr__(self, "extras", extras)
+        object.__setattr__(self, "events", tuple(sorted(events)))
+        object.__setattr__(self, "settings", dict(self.settings))
+        object.__setattr__(self, "success", bool(self.success))
+        if self.diverged_at is not None:
+            object.__setattr__(self, "diverged_at", float(self.diverged_at))
+
+    # -- sizes
+    @property
+    def n_steps(self) -> int:
+        """``N``: the number of steps (``len(t) - 1``)."""
+        return self.t.size - 1
+
+    @property
+    def n_weights(self) -> int:
+        return self.W.shape[1]
+
+    @property
+    def final_time(self) -> float:
+        return float(self.t[-1])
+
+    # -- derived signals
+    @property
+    def position_error(self) -> np.ndarray:
+        """``||(x_r - x, y_r - y)||`` at every sample, shape (N+1,)."""
+        return np.hypot(self.reference[:, 0] - self.q[:, 0], self.reference[:, 1] - self.q[:, 1])
+
+    @property
+    def tracking_error_frame(self) -> np.ndarray:
+        """``e_M = [e1, e2, e3]`` of (19): ``rot(theta) (q_r - q)`` in the robot frame,
+        with ``e3 = theta_r - theta`` wrapped to ``(-pi, pi]``; shape (N+1, 3)."""
+        dx = self.reference[:, 0] - self.q[:, 0]
+        dy = self.reference[:, 1] - self.q[:, 1]
+        c, s = np.cos(self.q[:, 2]), np.sin(self.q[:, 2])
+        return np.column_stack([c * dx + s * dy, -s * dx + c * dy,
+                                wrap_angle(self.reference[:, 2] - self.q[:, 2])])
+
+    @property
+    def velocity_error(self) -> np.ndarray:
+        """``e_c = v_c - v = [e4, e5]`` of (22), shape (N+1, 2)."""
+        return self.vc - self.nu
+
+    @property
+    def event_time(self) -> float | None:
+        """Time of the first event, or None."""
+        return self.events[0][0] if self.events else None
+
+    # -- export
+    def table(self) -> dict[str, np.ndarray]:
+        """Column name -> 1-D array of length N+1, for CSV or dataframe export.
+
+        Step quantities (``tau`` and length-N extras) are aligned with the start of
+        their step and padded with NaN at the last sample.  Two-dimensional
+        extras are split into ``name_1, name_2, ...``; other shapes are left out.
+        """
+        n1 = self.t.size
+
+        def pad(a: np.ndarray) -> np.ndarray:
+            return a if a.shape[0] == n1 else np.concatenate([a, np.full((n1 - a.shape[0],) + a.shape[1:], np.nan)])
+
+        e = self.tracking_error_frame
+        tau = pad(self.tau)
+        cols: dict[str, np.ndarray] = {
+            "t": self.t, "x": self.q[:, 0], "y": self.q[:, 1], "theta": self.q[:, 2],
+            "v": self.nu[:, 0], "omega": self.nu[:, 1],
+        }
+        cols.update({name: self.reference[:, i] for i, name in enumerate(REFERENCE_COLUMNS)})
+        cols.update({"vc_v": self.vc[:, 0], "vc_omega": self.vc[:, 1],
+                     "tau_r": tau[:, 0], "tau_l": tau[:, 1],
+                     "e1": e[:, 0], "e2": e[:, 1], "e3": e[:, 2],
+                     "position_error": self.position_error})
+        cols.update({f"W{i + 1}": self.W[:, i] for i in range(self.n_weights)})
+        for key, val in self.extras.items():
+            if val.ndim == 0 or val.shape[0] not in (n1, n1 - 1) or val.ndim > 2:
+                continue
+            val = pad(val)
+            if val.ndim == 1:
+                cols[key] = val
+            else:
+                cols.update({f"{key}_{j + 1}": val[:, j] for j in range(val.shape[1])})
+        return cols
+
+    def to_npz(self, path: str | Path) -> Path:
+        """Write to a compressed ``.npz`` (arrays, plus the metadata as JSON);
+        :meth:`from_npz` reads it back without pickling.  Settings must be
+        JSON-able (numpy values and tuples are stored as lists)."""
+        path = Path(path)
+        meta = {
+            "format": _FORMAT, "scenario": self.scenario, "controller": self.controller,
+            "events": [[t, label] for t, label in self.events], "settings": self.settings,
+            "success": self.success, "message": self.message, "diverged_at": self.diverged_at,
+            "extras": sorted(self.extras),
+        }
+        payload = {name: getattr(self, name) for name in _ARRAYS}
+        payload.update({f"extra__{k}": v for k, v in self.extras.items()})
+        payload["meta"] = np.array(json.dumps(meta, default=_json_default))
+        with path.open("wb") as fh:
+            np.savez_compressed(fh, **payload)
+        return path
+
+    @classmethod
+    def from_npz(cls, path: str | Path) -> "SimulationResult":
+        with np.load(Path(path), allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            if meta.get("format") != _FORMAT:
+                raise ResultError([f"{path}: not a simulation result file (format {meta.get('format')!r})"])
+            arrays = {name: data[name] for name in _ARRAYS}
+            extras = {k: data[f"extra__{k}"] for k in meta["extras"]}
+        return cls(scenario=meta["scenario"], controller=meta["controller"], **arrays, extras=extras,
+                   events=tuple((t, label) for t, label in meta["events"]), settings=meta["settings"],
+                   success=meta["success"], message=meta["message"], diverged_at=meta["diverged_at"])
