@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
 from toolbox.references import (
@@ -231,3 +233,29 @@ def test_spec_validation():
         reference_from_spec({"type": "ellipse", "a": 1.5, "b": 1.0, "rate": 0.5, "start": [0, -1.5]})
     with pytest.raises(ReferenceSpecError, match="missing key 'speed'"):
         reference_from_spec({"type": "line", "start": [0, 0], "heading": 0})
+
+_pos = st.floats(0.3, 3.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(a=_pos, b=_pos, rate=st.floats(0.1, 2.0), start=st.floats(-4.0, 4.0), ccw=st.booleans(),
+       eight=st.booleans())
+def test_random_ellipses_and_eights_match_finite_differences(a, b, rate, start, ccw, eight):
+    ref = (FigureEight(a, b, rate, phase=start, reverse=not ccw) if eight
+           else Ellipse(a, b, rate, start_angle=start, ccw=ccw))
+    t = np.linspace(0.0, 2 * ref.lap_time, 401)
+    S, D = ref.sample(t), _fd(ref, t)
+    _, _, th, v, w, vd, wd = S.T
+    assert np.all(v > 0)
+    assert -math.pi < th[0] <= math.pi
+    # random shapes reach larger derivatives: the tolerance scales with each column
+    assert_allclose(D[:, 0], v * np.cos(th), rtol=0, atol=_tol(v))
+    assert_allclose(D[:, 1], v * np.sin(th), rtol=0, atol=_tol(v))
+    assert_allclose(D[:, 2], w, rtol=0, atol=_tol(w))
+    assert_allclose(D[:, 3], vd, rtol=0, atol=_tol(vd))
+    assert_allclose(D[:, 4], wd, rtol=0, atol=5 * _tol(wd))
+    # one lap later: same point, heading advanced by 2 pi (ellipse) or 0 (figure eight)
+    lap = ref.sample([0.0, ref.lap_time])
+    assert_allclose(lap[1, :2], lap[0, :2], atol=1e-9)
+    turn = 0.0 if eight else (2 * math.pi if ccw else -2 * math.pi)
+    assert_allclose(lap[1, 2] - lap[0, 2], turn, atol=1e-9)

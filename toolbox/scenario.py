@@ -47,7 +47,6 @@ TOML layout (all tables required unless marked optional)::
 from __future__ import annotations
 
 import copy
-import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -544,8 +543,8 @@ class Scenario:
             "torque_limit": self.torque_limit,
             "reference": copy.deepcopy(dict(self.reference_spec)) if isinstance(self.reference_spec, Mapping)
             else self.reference_spec,
-            "initial": vars_of(self.initial),
-            "params": vars_of(self.params),
+            "initial": _fields_of(self.initial),
+            "params": _fields_of(self.params),
             "gains": None if self.gains is None else {
                 "k1": self.gains.k1, "k2": self.gains.k2, "k3": self.gains.k3,
                 "K4": vec(self.gains.K4), "kd": vec(self.gains.kd),
@@ -556,8 +555,8 @@ class Scenario:
                 **({} if self.friction.step is None else
                    {"step": {"time": self.friction.step.time, "value": self.friction.step.value}}),
             },
-            "payload": vars_of(self.payload),
-            "noise": vars_of(self.noise),
+            "payload": _fields_of(self.payload),
+            "noise": _fields_of(self.noise),
         }
         return d
 
@@ -626,7 +625,7 @@ class Scenario:
         return _build(data, source=self.source, label=source)
 
 
-def vars_of(obj: Any) -> dict | None:
+def _fields_of(obj: Any) -> dict | None:
     """Fields of a flat settings dataclass as a dict (None for None)."""
     if obj is None:
         return None
@@ -694,6 +693,3 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         raise ScenarioError(f"TOML syntax error: {exc}", source=str(path)) from exc
     return _build(data, source=str(path))
 
-
-def _dumps(scenario: Scenario) -> str:  # pragma: no cover - debugging aid
-    return json.dumps(scenario.to_dict(derived=True), indent=2)
