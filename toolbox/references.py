@@ -608,17 +608,32 @@ class Waypoints(Reference):
         ``omegadot_r`` jumps at these times."""
         return self._s_grid[::_SUBDIV] / self._speed
 
-    def _u_of_s(self, s: np.ndarray) -> np.ndarray:
+    def _u_of_s(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Invert the arc length: ``u`` with ``s(u) = s`` (Newton from the table's linear guess)."""
         j = np.clip(np.searchsorted(self._s_grid, s, side="right") - 1, 0, len(self._s_grid) - 2)
         lo, hi = self._u_grid[j], self._u_grid[j + 1]
         s_lo, s_hi = self._s_grid[j], self._s_grid[j + 1]
         seg = self._segment((lo + hi) / 2)
-        u = lo + (hi - lo) * (s - s_lo) / (s_hi - s_lo)
-        for _ in range(8):
-            F = s_lo + self._arc(lo, u, seg) - s
-            d = self._eval(u, 1, seg)
-            u = np.clip(u - F / np.hypot(d[:, 0], d[:, 1]), lo, hi)
-        return u, seg
+        # derivative coefficients per query, x and y separately: p'(x) = c1 + 2 c2 x + 3 c3 x^2
+        cx1, cx2, cx3 = (self._coef[seg, k, 0][:, None] for k in (1, 2, 3))
+        cy1, cy2, cy3 = (self._coef[seg, k, 1][:, None] for k in (1, 2, 3))
+        base = self._knots[seg]
+        a = lo - base  # local parameter of the sub-interval start
+        b = (lo + (hi - lo) * (s - s_lo) / (s_hi - s_lo)) - base
+        b_max = hi - base
+        tol = 1e-14 * (1.0 + float(self._s_grid[-1]))
+        for _ in range(10):
+            mid, half = (a + b) / 2, (b - a) / 2
+            x = mid[:, None] + half[:, None] * _GL_X[None, :]  # (n, 8) Gauss-Legendre nodes on [a, b]
+            dx = cx1 + x * (2 * cx2 + 3 * x * cx3)
+            dy = cy1 + x * (2 * cy2 + 3 * x * cy3)
+            F = s_lo + half * (np.sqrt(dx * dx + dy * dy) @ _GL_W) - s
+            bb = b[:, None]
+            sp = np.hypot(cx1 + bb * (2 * cx2 + 3 * bb * cx3), cy1 + bb * (2 * cy2 + 3 * bb * cy3))[:, 0]
+            b = np.clip(b - F / sp, a, b_max)
+            if np.abs(F).max(initial=0.0) < tol:
+                break
+        return base + b, seg
 
     def sample(self, t: Any) -> np.ndarray:
         t = _as_time(t)
