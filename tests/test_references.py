@@ -238,9 +238,12 @@ _pos = st.floats(0.3, 3.0)
 
 
 @settings(max_examples=40, deadline=None)
-@given(a=_pos, b=_pos, rate=st.floats(0.1, 2.0), start=st.floats(-4.0, 4.0), ccw=st.booleans(),
-       eight=st.booleans())
-def test_random_ellipses_and_eights_match_finite_differences(a, b, rate, start, ccw, eight):
+@given(a=_pos, aspect=st.floats(0.25, 4.0), rate=st.floats(0.1, 2.0), start=st.floats(-4.0, 4.0),
+       ccw=st.booleans(), eight=st.booleans())
+def test_random_ellipses_and_eights_match_finite_differences(a, aspect, rate, start, ccw, eight):
+    # beyond an aspect ratio of about 4 the truncation error of the central differences,
+    # H^2 |f'''| / 6, outgrows the tolerance at the sharp ends of an ellipse
+    b = a * aspect
     ref = (FigureEight(a, b, rate, phase=start, reverse=not ccw) if eight
            else Ellipse(a, b, rate, start_angle=start, ccw=ccw))
     t = np.linspace(0.0, 2 * ref.lap_time, 401)
