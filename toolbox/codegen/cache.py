@@ -16,9 +16,10 @@ Lookup order:
    ``build()`` (which must return a ``casadi.Function`` named ``name``); C code
    is generated into a private temporary directory inside ``directory``,
    compiled with gcc, moved into place with ``os.replace`` and loaded.
-3. with no C compiler (``gcc`` not on PATH, or ``NHBOT_NO_COMPILE=1``) the
-   Function runs in the CasADi virtual machine, taken from ``<stem>.casadi`` or
-   ``build()``; a one-line notice is printed to stderr once per process.
+3. with no C compiler (``gcc`` not on PATH, or ``NHBOT_NO_COMPILE=1``) and no
+   library on disk, the Function runs in the CasADi virtual machine, taken
+   from ``<stem>.casadi`` or ``build()``; a one-line notice is printed to
+   stderr once per process.  (A library already on disk is still used.)
 
 ``key`` must identify the *content* (use ``content_hash`` over everything the
 function depends on: the expression source, options, casadi version...).  A
@@ -127,7 +128,9 @@ class FunctionCache:
 
     def __init__(self, directory: str | os.PathLike | None = None, *,
                  compiler: str = "gcc", cflags: tuple[str, ...] = CFLAGS):
-        self.directory = Path(directory) if directory is not None else default_cache_dir()
+        # Absolute: casadi.external (dlopen) searches library paths for bare names.
+        self.directory = Path(os.path.abspath(directory if directory is not None
+                                              else default_cache_dir()))
         self.compiler = compiler
         self.cflags = tuple(cflags)
         self.stats = {"built": 0, "deserialized": 0, "compiled": 0, "loaded": 0, "vm": 0}

@@ -117,8 +117,9 @@ def _binary(fn: Callable) -> Callable:
     return lambda node, args: fn(args[0], args[1])
 
 
-# Node type -> rule(node, converted_children) for every node whose children
-# are simply ``node.args``.  Pow, Mul and atoms are handled separately.
+# Exact node type -> rule(node, converted children), children as given by
+# ``_children`` (``node.args``, except Piecewise: e1, c1, e2, c2, ...).
+# Pow, Mul and atoms are handled separately.
 _RULES: dict[type, Callable] = {
     sp.Add: _fold(lambda a, b: a + b),
     sp.sin: _unary(ca.sin),
