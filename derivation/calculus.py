@@ -9,30 +9,53 @@ from __future__ import annotations
 import sympy as sp
 
 
+TRIGSIMP_MAX_OPS = 40  # above this, trigsimp costs seconds per entry: use a canonical expansion instead
+
+
+def _pythagoras(expr, eliminate=sp.sin):
+    """Rewrite even powers of sin(a) (or cos(a)) with sin^2 + cos^2 = 1."""
+    other = sp.cos if eliminate is sp.sin else sp.sin
+    return expr.replace(
+        lambda e: e.is_Pow and isinstance(e.base, eliminate) and e.exp.is_Integer and e.exp >= 2,
+        lambda e: (1 - other(e.base.args[0]) ** 2) ** (e.exp // 2) * e.base ** (e.exp % 2),
+    )
+
+
+def canonical(expr, eliminate=sp.sin):
+    """A canonical polynomial form in sin/cos: expand, expand_trig, then remove
+    even powers of ``eliminate`` (sin or cos) with Pythagoras, expand."""
+    e = sp.expand(sp.expand_trig(sp.expand(sp.sympify(expr))))
+    if e.has(eliminate):
+        e = sp.expand(_pythagoras(e, eliminate))
+    return e
+
+
 def tidy(expr):
-    """Targeted simplification, element-wise on matrices."""
+    """Targeted simplification, element-wise on matrices: trigsimp for small
+    entries, a canonical expansion with common factors pulled out for large ones."""
     if isinstance(expr, sp.MatrixBase):
         return expr.applyfunc(tidy)
     expr = sp.sympify(expr)
+    if not expr.free_symbols:
+        return expr
     if not expr.has(sp.sin, sp.cos, sp.tan):
-        return sp.cancel(sp.expand(expr)) if expr.free_symbols else expr
-    out = sp.trigsimp(sp.expand(expr))
-    if out.is_Add or out.is_Mul:
-        out = sp.trigsimp(sp.cancel(out)) if any(a.is_Pow and a.exp.is_negative for a in sp.preorder_traversal(out) if isinstance(a, sp.Pow)) else out
-    return out
+        return sp.cancel(sp.expand(expr))
+    if sp.count_ops(expr) <= TRIGSIMP_MAX_OPS:
+        return sp.trigsimp(sp.cancel(sp.expand(expr)))
+    return sp.factor_terms(canonical(expr))
 
 
 def is_zero(expr) -> bool:
-    """True when ``expr`` (scalar or matrix) simplifies to zero."""
+    """True when ``expr`` (scalar or matrix) is identically zero (rational
+    functions of sin/cos of any arguments: canonical expansion over a common
+    denominator)."""
     if isinstance(expr, sp.MatrixBase):
         return all(is_zero(e) for e in expr)
     e = sp.expand(sp.sympify(expr))
     if e == 0:
         return True
-    e = sp.expand(sp.expand_trig(e))
-    if e == 0:
-        return True
-    return sp.trigsimp(sp.cancel(e)) == 0
+    num, _ = sp.fraction(sp.together(e))
+    return canonical(num) == 0
 
 
 def time_derivative(expr, rates: dict):

@@ -112,15 +112,43 @@ def _matrix(x) -> sp.Matrix:
     return sp.Matrix([[sp.sympify(x)]])
 
 
+def _s(x):
+    """The scalar of a 1 x 1 matrix."""
+    return x[0, 0] if getattr(x, "shape", None) == (1, 1) else x
+
+
 def _has_division(e) -> bool:
     return any(isinstance(a, sp.Pow) and a.exp.is_negative and a.base.free_symbols for a in sp.preorder_traversal(e))
 
 
+_TRIG = (sp.sin, sp.cos)
+
+
+def _pythagoras(e) -> sp.Expr:
+    """sin(x)^k -> sin(x)^(k-2) (1 - cos(x)^2), expanded: a canonical form of polynomials in sin and
+    cos of plain arguments, so that coefficients with respect to sin, cos are meaningful."""
+    if not e.has(sp.sin):
+        return e
+    for _ in range(8):
+        new = sp.expand(e.replace(
+            lambda x: x.is_Pow and isinstance(x.base, sp.sin) and x.exp.is_Integer and x.exp >= 2,
+            lambda x: sp.sin(x.base.args[0]) ** (x.exp - 2) * (1 - sp.cos(x.base.args[0]) ** 2)))
+        if new == e:
+            break
+        e = new
+    return e
+
+
 def _cheap(e) -> sp.Expr:
-    """expand (and cancel when there is a denominator): cheap, and zero for most identities."""
-    e = sp.expand(sp.sympify(e))
+    """expand, sin^2 -> 1 - cos^2, and cancel when there is a denominator: cheap, and zero for most
+    identities."""
+    e = _pythagoras(sp.expand(sp.sympify(e)))
     if e != 0 and _has_division(e):
-        e = sp.expand(sp.cancel(sp.together(e)))
+        num, den = sp.fraction(sp.cancel(sp.together(e)))
+        num = _pythagoras(sp.expand(num))
+        e = sp.expand(num / _pythagoras(sp.expand(den))) if num != 0 else sp.Integer(0)
+        if _has_division(e):
+            e = sp.cancel(sp.together(e))
     return e
 
 
@@ -138,12 +166,12 @@ def _symbolically_zero(e) -> bool:
     return sp.factor(e) == 0
 
 
-def _tidy(e, limit: int = 80) -> sp.Expr:
+def _tidy(e, limit: int = 40) -> sp.Expr:
     """A readable form of a non-zero difference (trigsimp/factor only on small expressions)."""
     e = _cheap(e)
     if e == 0 or sp.count_ops(e) > limit:
         return e
-    if e.has(sp.sin, sp.cos, sp.tan):
+    if e.has(sp.sin, sp.cos, sp.tan) and sp.count_ops(e) <= limit // 2 and not _has_division(e):
         e = sp.trigsimp(e)
     if _has_division(e) or e.is_Add:
         f = sp.factor_terms(e)
@@ -317,7 +345,7 @@ class Context:
         tau_bar = Yc * (self.phi - self.phitilde) + sy.K4 * e_c - gamma
         ec_dyn = self.ec_open_loop(tau_bar, v_c, vc_dot)
         phitilde_dot = -self.Gamma * Yc.T * e_c
-        Ldot = self.L_dot(e_dot=e_dot, ec_dyn=ec_dyn, phitilde_dot=phitilde_dot)
+        Ldot = _cheap(self.L_dot(e_dot=e_dot, ec_dyn=ec_dyn, phitilde_dot=phitilde_dot))
         law = dict(v_c=v_c, nu=nu, e_dot=e_dot, vc_dot=vc_dot, Yc=Yc, gamma=gamma, tau_bar=tau_bar, L_dot=Ldot)
         self._cache["printed_law"] = law
         return law
@@ -496,8 +524,8 @@ def _judge(ctx: Context, printed_val, derived_val, *, extra=(), to_nu=True) -> _
 
 # ------------------------------------------------------------------ inequalities: seeded search
 def _sampler(ctx: Context, syms, rng: np.random.Generator, n: int) -> dict:
-    """Seeded samples of syms in a box that respects the paper's assumptions: |tau_bar_d| <= b_d, (30)
-    min diag(k_d) > b_d, v_r > 0, positive gains, and a physical robot (Mbar positive definite)."""
+    """Seeded samples of syms in a box that respects the paper's standing assumptions: |tau_bar_d| <= b_d,
+    v_r > 0, positive gains, and a physical robot (Mbar positive definite)."""
     syms = list(dict.fromkeys(list(syms) + sorted(ctx.Mbar.free_symbols, key=str)))
     vals: dict = {}
 
@@ -510,8 +538,6 @@ def _sampler(ctx: Context, syms, rng: np.random.Generator, n: int) -> dict:
     rad, ang = bd * np.sqrt(rng.uniform(0, 1, n)), rng.uniform(0, 2 * np.pi, n)
     put(sy.taud_1, rad * np.cos(ang))
     put(sy.taud_2, rad * np.sin(ang))
-    put(sy.kd_1, bd + rng.uniform(0.01, 3.0, n))  # (30)
-    put(sy.kd_2, bd + rng.uniform(0.01, 3.0, n))
     put(sy.e3, rng.uniform(-np.pi, np.pi, n))
     put(sy.v_r, rng.uniform(0.05, 2.0, n))  # v_r > 0 (18)
     put(sy.m, rng.uniform(0.5, 20.0, n))
@@ -545,13 +571,35 @@ def _sampler(ctx: Context, syms, rng: np.random.Generator, n: int) -> dict:
     return vals
 
 
-def _search_bound(ctx: Context, lhs, rhs, *, fixed=None, n=NUMERIC_SAMPLES, seed=SEED):
-    """Largest violation of lhs <= rhs on seeded samples: (violation, point) or (None, None)."""
+_OPS = {">": sp.StrictGreaterThan, ">=": sp.GreaterThan, "<": sp.StrictLessThan, "<=": sp.LessThan}
+
+
+def _requirement(entry: pr.PrintedEquation, ctx: Context):
+    """A printed condition (lhs op rhs) as a SymPy relational in the derived symbols."""
+    lhs, rhs = (_s(_evaluate(x, ctx.env())) for x in entry.printed)
+    return _OPS[entry.op](lhs, rhs)
+
+
+def _search_bound(ctx: Context, lhs, rhs, *, fixed=None, require=(), n=NUMERIC_SAMPLES, seed=SEED):
+    """Largest violation of lhs <= rhs on seeded samples that satisfy the relationals ``require``:
+    (violation, point) or (None, None)."""
     fixed = fixed or {}
     lhs, rhs = sp.sympify(lhs).subs(fixed), sp.sympify(rhs).subs(fixed)
-    syms = sorted((lhs - rhs).free_symbols | lhs.free_symbols | rhs.free_symbols, key=str)
+    require = [sp.sympify(q_).subs(fixed) for q_ in require]
+    syms = sorted(set().union((lhs - rhs).free_symbols, lhs.free_symbols, rhs.free_symbols,
+                              *(q_.free_symbols for q_ in require)), key=str)
     rng = np.random.default_rng(seed)
-    vals = _sampler(ctx, syms, rng, n)
+    pool = 4 * n if require else n
+    vals = _sampler(ctx, syms, rng, pool)
+    keep = np.ones(pool, dtype=bool)
+    for q_ in require:
+        f_ = sp.lambdify(syms, q_, "numpy")
+        keep &= np.broadcast_to(np.asarray(f_(*[vals[s_] for s_ in syms]), dtype=bool), (pool,))
+    idx = np.flatnonzero(keep)[:n]
+    n = len(idx)
+    if n == 0:
+        raise ValueError("no sample satisfies the required conditions")
+    vals = {s_: np.asarray(a_)[idx] for s_, a_ in vals.items()}
     args = [vals[s_] for s_ in syms]
     with np.errstate(all="ignore"):
         g = np.broadcast_to(np.asarray(sp.lambdify(syms, lhs - rhs, "numpy")(*args), dtype=float), (n,))
@@ -560,13 +608,18 @@ def _search_bound(ctx: Context, lhs, rhs, *, fixed=None, n=NUMERIC_SAMPLES, seed
     viol = np.where(np.isfinite(g), g / scale, -np.inf)
     i = int(np.argmax(viol))
     if viol[i] > 1e-9:
-        return float(g[i]), {s_: float(vals[s_][i]) for s_ in syms}
+        share = float(np.mean(viol > 1e-9))
+        return float(g[i]), {s_: float(vals[s_][i]) for s_ in syms} | {"share": share}
     return None, None
 
 
 def _fmt_point(point: dict) -> str:
-    return ", ".join(f"{sp.latex(s_, symbol_names=sy.latex_names(pr.LATEX_NAMES))}={v:.3g}"
-                     for s_, v in sorted(point.items(), key=lambda kv: str(kv[0])))
+    names = sy.latex_names(pr.LATEX_NAMES)
+    items = sorted(((s_, v) for s_, v in point.items() if s_ != "share"), key=lambda kv: str(kv[0]))
+    text = ", ".join(f"{sp.latex(s_, symbol_names=names)}={v:.3g}" for s_, v in items)
+    if "share" in point:
+        text += f" (violated at {100 * point['share']:.0f}% of the samples)"
+    return text
 
 
 # ------------------------------------------------------------------ the comparisons, one per entry
@@ -765,9 +818,9 @@ def _regressor_test(ctx, Y):
     resid = Y * sp.Matrix(unknowns) - target
     constants = (ctx.constants | set(unknowns))
     eqs = _coefficient_equations(list(resid), sp.Dummy(), constants) or []
-    if sp.solve(eqs, unknowns, dict=True) or not eqs:
-        return True, None, []
     bad = [e_ for e_ in eqs if not (e_.free_symbols & set(unknowns))]
+    if not eqs or (not bad and sp.solve(eqs, unknowns, dict=True)):
+        return True, None, []
     for cand in _candidates(ctx, sp.Matrix(eqs)):
         solve_for = sp.Dummy(str(cand), real=True) if cand.is_positive else cand
         sols = sp.solve([e_.xreplace({cand: solve_for}) for e_ in eqs], list(unknowns) + [solve_for], dict=True)
@@ -910,24 +963,26 @@ def _c29(entry, ctx):
     return _Pair(_evaluate(entry.printed, ctx.env()), ctx.Q["gamma"], "printed gamma against the derived gamma")
 
 
+def _robust_part(ctx):
+    """The derived robustifying term without the kinematic cross-term cancellation (kappa = 0)."""
+    return _subs(_matrix(ctx.derived.quantities["gamma"]), {**DERIVED_SWITCHES, sy.kappa: 0})
+
+
 def _judge_condition30(ctx, pair):
-    lhs, rhs = pair.printed
-    # (30) is sufficient if, for every tau_bar_d with |tau_bar_d| <= b_d, the derived robust term dominates it
-    gamma = _subs(_matrix(ctx.derived.quantities["gamma"]), {**DERIVED_SWITCHES, sy.kappa: 0})
-    claim = (sy.e_c.T * (sp.Matrix(sy.tau_d_bar) + gamma))[0, 0]
-    viol, point = _search_bound(ctx, claim, sp.Integer(0))
+    # the condition is sufficient if, for every |tau_bar_d| <= b_d, the derived robust term dominates it
+    claim = (sy.e_c.T * (sp.Matrix(sy.tau_d_bar) + _robust_part(ctx)))[0, 0]
+    viol, point = _search_bound(ctx, claim, sp.Integer(0), require=[pair.printed])
     if viol is None:
-        return _Outcome("matches", sp.zeros(1, 1), detail=f"with (30) and |tau_bar_d| <= b_d, e_c^T (tau_bar_d + "
+        return _Outcome("matches", sp.zeros(1, 1), detail=f"under it and |tau_bar_d| <= b_d, e_c^T (tau_bar_d + "
                         f"gamma) <= 0 at all {NUMERIC_SAMPLES} seeded samples (derived gamma, kappa = 0)")
-    return _Outcome("differs", f"counterexample: e_c^T (tau_bar_d + gamma) = {viol:.3g} > 0 at {_fmt_point(point)}",
-                    detail="(30) does not make the derived robust term dominate the disturbance")
+    return _Outcome("differs", f"counterexample e_c^T (tau_bar_d + gamma) = {viol:.3g} > 0 at {_fmt_point(point)}",
+                    detail="it does not make the derived robust term dominate the disturbance")
 
 
 @_register("(30)", "k_d > b_d")
 def _c30(entry, ctx):
-    lhs, rhs = _rel(entry, ctx.env())
-    return _Pair((lhs[0, 0], rhs[0, 0]), ctx.Q["gamma"], "is (30) sufficient for the derived robust term to dominate"
-                 " the disturbance?", judge=_judge_condition30)
+    return _Pair(_requirement(entry, ctx), _robust_part(ctx), "is (30) sufficient for the derived robust term to"
+                 " dominate the disturbance?", judge=_judge_condition30)
 
 
 @_register("(31)", "L")
@@ -985,16 +1040,18 @@ def _c35(entry, ctx):
 
 def _judge_bound(ctx, pair):
     lhs, rhs = pair.printed
-    viol, point = _search_bound(ctx, lhs, rhs)
+    require = [_requirement(pr.entry("(30)", "k_d > b_d"), ctx)]
+    viol, point = _search_bound(ctx, lhs, rhs, require=require)
     if viol is None:
         return _Outcome("matches", sp.zeros(1, 1), detail=f"no counterexample at {NUMERIC_SAMPLES} seeded samples")
-    found = f"counterexample: L-dot - bound = {viol:.3g} > 0 at {_fmt_point(point)}"
+    found = f"counterexample L-dot - bound = {viol:.3g} > 0 at {_fmt_point(point)}"
     for cand in [p_ for p_ in ctx.parameters if p_ == sy.d or p_ not in sy.PHYSICAL]:
         if cand in sp.sympify(lhs - rhs).free_symbols:
-            v2, _ = _search_bound(ctx, lhs, rhs, fixed={cand: 0})
+            v2, _ = _search_bound(ctx, lhs, rhs, fixed={cand: 0}, require=require)
             if v2 is None:
                 return _Outcome("holds-only-if", found, sp.Eq(cand, 0),
                                 f"no counterexample at {NUMERIC_SAMPLES} seeded samples once {cand} = 0")
+    found = f"counterexample L-dot - bound = {viol:.3g} > 0 at {_fmt_point(point)}"
     return _Outcome("differs", found)
 
 
@@ -1012,10 +1069,6 @@ def _bound_pair(entry, ctx):
                  judge=_judge_bound)
 
 
-def _s(x):
-    return x[0, 0] if getattr(x, "shape", None) == (1, 1) else x
-
-
 for _q in ("(35)", "(36)", "(37)"):
     COMPARATORS[(_q, "L_dot bound")] = _bound_pair
 
@@ -1028,25 +1081,51 @@ def _c38(entry, ctx):
 
 # ------------------------------------------------------------------ public API
 def _explain(entry, outcome: _Outcome, how: str) -> str:
+    """A short generated sentence citing the computed difference (the verdict is not decided here)."""
     v = outcome.verdict
     where = f" ({outcome.detail})" if outcome.detail else ""
-    if v == "matches":
-        text = f"Printed and derived agree{where}."
-    elif v == "inconsistent":
-        text = f"The printed formula cannot be evaluated: {outcome.detail}."
-    elif v == "holds-only-if":
-        text = (f"Printed and derived differ by {_short(outcome.difference)}{where}, which vanishes identically only"
-                f" if {_short(outcome.condition)}.")
+    diff = _describe(outcome.difference)
+    cond = _describe(outcome.condition)
+    if entry.kind == "inequality":
+        text = {
+            "matches": f"The printed bound holds{where}.",
+            "differs": f"The printed bound fails: {diff}.",
+            "holds-only-if": f"The printed bound fails in general ({diff}); {outcome.detail}.",
+            "inconsistent": f"The printed bound cannot be evaluated: {outcome.detail}.",
+        }[v]
+    elif entry.kind == "condition" and isinstance(outcome.difference, str):
+        text = {"matches": f"The condition is satisfied{where}.",
+                "differs": f"The condition fails: {diff}."}.get(v, diff)
     else:
-        text = f"Printed and derived differ by {_short(outcome.difference)}{where}; no parameter value removes it."
+        text = {
+            "matches": f"Printed and derived agree{where}.",
+            "differs": f"Printed minus derived is {diff}{where}; no admissible value of a parameter removes it.",
+            "holds-only-if": f"Printed minus derived is {diff}{where}; it vanishes identically only if {cond}.",
+            "inconsistent": f"The printed formula cannot be evaluated: {outcome.detail}.",
+        }[v]
     text += f" Compared: {how}."
     if entry.note:
         text += f" Reading: {entry.note}"
     return text
 
 
-def _short(x, limit=160) -> str:
-    s_ = x if isinstance(x, str) else (str(list(x)) if isinstance(x, sp.MatrixBase) else str(x))
+def _describe(x, limit=220) -> str:
+    """Plain-text form of a difference: the non-zero entries of a matrix with their positions."""
+    if x is None:
+        return ""
+    if isinstance(x, str):
+        s_ = x
+    elif isinstance(x, sp.Equality):
+        s_ = f"{sp.sstr(x.lhs)} = {sp.sstr(x.rhs)}"
+    elif isinstance(x, sp.MatrixBase):
+        if x.shape == (1, 1):
+            s_ = sp.sstr(x[0, 0])
+        else:
+            parts = [f"[{i + 1},{j + 1}]: {sp.sstr(x[i, j])}" for i in range(x.rows) for j in range(x.cols)
+                     if x[i, j] != 0]
+            s_ = "entries " + "; ".join(parts)
+    else:
+        s_ = sp.sstr(x)
     return s_ if len(s_) <= limit else s_[:limit] + " ..."
 
 
@@ -1081,6 +1160,8 @@ def compare(entry: pr.PrintedEquation, derived) -> ErrataEntry:
 
 
 def _show(x):
+    if isinstance(x, sp.core.relational.Relational):
+        return x
     if isinstance(x, tuple):
         return x[0]
     if isinstance(x, sp.MatrixBase) and x.shape == (1, 1):
