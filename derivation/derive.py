@@ -17,8 +17,11 @@ error_dynamics     d/dt e_M in error coordinates, for general d
 vc, vc_dot         Kanayama's velocity law and its closed-form rate
 ec_dynamics        rhs of ``Mbar d/dt e_c = ...`` (``taubar_i`` = Bbar tau)
 tau_bar, gamma     torque law and robust term (switches: sigma_W, rho_*, kappa)
-tau_wheels         wheel torques ``Bbar^{-1} tau_bar`` in the measured state
-learning_law       Wdot (derived, times sigma_W)
+tau_wheels         wheel torques ``Bbar^{-1} tau_bar`` with e_c eliminated: in the posture
+                   error e1..e3 (from the state by ``tracking.errors_from_state``), the
+                   measured nu, W, the reference, gains, switches and parameters
+learning_law       Wdot (derived, times sigma_W), in error coordinates (e, e_c)
+learning_law_state the same with e_c eliminated (e1..e3 kept, as for tau_wheels)
 L, L_dot           Lyapunov function (31) and its derivative along the closed loop
 L_dot_leftover     what the proof cannot absorb, switches symbolic
 =================  ==============================================================
