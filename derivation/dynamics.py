@@ -69,7 +69,7 @@ def kinetic_energy(model: RobotModel) -> sp.Expr:
         T += sp.Rational(1, 2) * body.inertia * heading_rate**2
         for inertia, angle in body.spins:
             T += sp.Rational(1, 2) * inertia * model.rate_of(angle) ** 2
-    return sp.expand(T)
+    return tidy(sp.expand(T))
 
 
 def inertia_matrix(model: RobotModel, T: sp.Expr) -> sp.Matrix:
