@@ -65,6 +65,9 @@ __all__ = [
     "linearize",
     "linearize_scenario",
     "nonlinear_rhs",
+    "evaluate",
+    "mbar",
+    "signal_names",
     "damping_table",
     "gains_vector",
     "params_vector",
@@ -419,20 +422,26 @@ def linearize(loop: str = "kinematic", *, v_r: float, omega_r: float = 0.0, vdot
     )
 
 
-def nonlinear_rhs(loop: str = "kinematic", *, x, u, v_r: float, omega_r: float = 0.0, vdot_r: float = 0.0,
-                  omegadot_r: float = 0.0, gains: Any = None, params: Any = None, model: str = "paper",
-                  robust: str = "none", epsilon: float = 0.05, kappa: float = 1.0,
-                  sigma_W: float = 1.0) -> np.ndarray:
-    """The nonlinear right-hand side ``f(x, u)`` of ``loop`` (same expression the Jacobians
-    are taken of): for finite-difference checks and for simulating the error system."""
+def evaluate(loop: str = "kinematic", *, x, u, v_r: float, omega_r: float = 0.0, vdot_r: float = 0.0,
+             omegadot_r: float = 0.0, gains: Any = None, params: Any = None, model: str = "paper",
+             robust: str = "none", epsilon: float = 0.05, kappa: float = 1.0,
+             sigma_W: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(f, A, B)`` of ``loop`` at any state ``x`` and input ``u`` (not only the reference):
+    the nonlinear right-hand side and its exact Jacobians.  For checks against finite
+    differences and for simulating the error system."""
     _check_choice("loop", loop, LOOPS)
     _check_choice("robust variant", robust, ROBUST_VARIANTS)
     p = params_vector(params, model)
     g = gains_vector(gains if gains is not None else {"k1": 1.0, "k2": 1.0, "k3": 1.0}, model)
     sw = np.array([sigma_W, 1.0 if robust == "tanh" else 0.0, kappa, epsilon], dtype=float)
     ref = np.array([v_r, omega_r, vdot_r, omegadot_r], dtype=float)
-    return np.asarray(_function(model, loop)[0](np.asarray(x, float), np.asarray(u, float), ref, p, g, sw)[0],
-                      dtype=float).reshape(-1)
+    f, A, B, _ = _function(model, loop)[0](np.asarray(x, float), np.asarray(u, float), ref, p, g, sw)
+    return np.asarray(f, dtype=float).reshape(-1), np.array(A, dtype=float), np.array(B, dtype=float)
+
+
+def nonlinear_rhs(loop: str = "kinematic", **kwargs) -> np.ndarray:
+    """The nonlinear right-hand side ``f(x, u)`` of ``loop`` (keywords of :func:`evaluate`)."""
+    return evaluate(loop, **kwargs)[0]
 
 
 def linearize_scenario(scenario: Any, loop: str = "closed", *, times: Sequence[float] | None = None,
