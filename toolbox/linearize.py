@@ -503,3 +503,67 @@ def mbar(params: Any, model: str = "paper") -> np.ndarray:
     lin = linearize("closed", v_r=1.0, gains={"k1": 1.0, "k2": 1.0, "k3": 1.0, "K4": [1.0, 1.0]},
                     params=params, model=model)
     return np.linalg.inv(lin.B[3:5, :])
+
+
+# --------------------------------------------------------------------------- summaries (for reports)
+
+
+def summarize(lin: Linearization) -> dict:
+    """JSON-able summary: poles with natural frequency and damping (``control.damp``)."""
+    rows = damping_table(lin)
+    return {
+        "loop": lin.loop, "t": lin.t, "point": dict(lin.point), "states": list(lin.states),
+        "poles": rows, "stable": lin.stable, "equilibrium": lin.is_equilibrium,
+        "max_real": max(r["re"] for r in rows), "min_zeta": min(r["zeta"] for r in rows),
+        "wn_range": [min(r["wn"] for r in rows), max(r["wn"] for r in rows)],
+    }
+
+
+def lap_extremes(scenario: Any, loop: str, *, n: int = 200, **kwargs) -> dict:
+    """Frozen-time pole statistics of ``loop`` over one lap of ``scenario``'s reference."""
+    times = np.linspace(0.0, lap_time(scenario), n, endpoint=False)
+    lins = linearize_scenario(scenario, loop, times=times, **kwargs)
+    max_re = np.array([lin.poles.real.max() for lin in lins])
+    rows = [damping_table(lin) for lin in lins]
+    zeta = np.array([min(r["zeta"] for r in rr) for rr in rows])
+    wn = np.array([[r["wn"] for r in rr] for rr in rows])
+    return {
+        "loop": loop, "samples": int(n), "lap_time": lap_time(scenario),
+        "max_real": float(max_re.max()), "t_at_max_real": float(times[int(np.argmax(max_re))]),
+        "min_real_of_slowest": float(max_re.min()),
+        "min_zeta": float(zeta.min()), "t_at_min_zeta": float(times[int(np.argmin(zeta))]),
+        "wn_min": float(wn.min()), "wn_max": float(wn.max()),
+        "all_stable": bool(np.all(max_re < 0)),
+    }
+
+
+def scenario_poles(scenario: Any, *, loops: Sequence[str] = ("kinematic", "closed"),
+                   robust: Sequence[str] = ("none", "tanh"), epsilon: float = 0.05, gains: Any = None,
+                   n_samples: int = 8, n_lap: int = 200, model: str = "paper") -> dict:
+    """Poles / damping of the linearised loops of one scenario (with its gains unless ``gains``):
+    one point for a constant reference, ``n_samples`` points and lap extremes otherwise."""
+    if isinstance(scenario, str):
+        from .scenario import load_scenario
+
+        scenario = load_scenario(scenario)
+    constant = reference_is_constant(scenario)
+    times = [0.0] if constant else list(np.linspace(0.0, lap_time(scenario), n_samples, endpoint=False))
+    g = gains if gains is not None else scenario.gains
+    out = {"scenario": scenario.name, "constant_reference": constant,
+           "gains": {"k1": _get(g, "k1"), "k2": _get(g, "k2"), "k3": _get(g, "k3"),
+                     "K4": list(_get(g, "K4") or []), "kd": list(_get(g, "kd") or [])},
+           "params": {k: getattr(scenario.params, k) for k in ("m", "I", "R", "r", "d")},
+           "epsilon": epsilon, "loops": {}}
+    for loop in loops:
+        variants = robust if loop.startswith("closed") else ("none",)
+        for rb in variants:
+            label = loop if not loop.startswith("closed") else f"{loop}/{rb}"
+            lins = linearize_scenario(scenario, loop, times=times, gains=g, model=model, robust=rb,
+                                      epsilon=epsilon)
+            entry = {"loop": loop, "robust": rb if loop.startswith("closed") else None,
+                     "samples": [summarize(lin) for lin in lins]}
+            if not constant:
+                entry["lap"] = lap_extremes(scenario, loop, n=n_lap, gains=g, model=model, robust=rb,
+                                            epsilon=epsilon)
+            out["loops"][label] = entry
+    return out

@@ -1,0 +1,186 @@
+"""``python -m toolbox linearize``: poles and damping of the exactly linearised loops, and the
+gain-design study.
+
+Without ``--out`` a short table is printed.  ``--out DIR`` writes ``DIR/linearization.md`` and
+``DIR/linearization.json``; ``--gains-study`` adds ``DIR/gains.md`` and ``DIR/gains.json`` (the
+paper's gains against designed ones, simulated with :func:`toolbox.simulate.simulate`).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+HELP = "poles/damping of the exact linearisation about the reference; gain design study"
+
+_LOOPS = ("error", "kinematic", "closed", "closed_weights")
+_ROBUST = ("none", "tanh")
+_DEFAULT_SCENARIOS = ("line", "circle", "ellipse")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", action="append", metavar="NAME",
+                        help="scenario name or TOML path (repeatable; default: line, circle, ellipse)")
+    parser.add_argument("--loop", action="append", metavar="LOOP",
+                        help=f"loop to linearise, one of {', '.join(_LOOPS[1:])} (repeatable; default: kinematic, closed)")
+    parser.add_argument("--robust", action="append", metavar="VARIANT",
+                        help="robust term of the closed loops: none or tanh (repeatable; default: both)")
+    parser.add_argument("--epsilon", type=float, default=0.05, help="tanh boundary layer (default 0.05)")
+    parser.add_argument("--samples", type=int, default=8,
+                        help="sample times along a time-varying reference (default 8, over one lap)")
+    parser.add_argument("--lap-samples", type=int, default=200,
+                        help="samples for the min/max over one lap of a time-varying reference (default 200)")
+    parser.add_argument("--out", type=Path, help="write linearization.md/.json (and gains.md/.json) here")
+    parser.add_argument("--gains-study", action="store_true",
+                        help="also simulate the paper's gains against designed ones (needs --out)")
+    parser.add_argument("--json", action="store_true", help="print the JSON instead of a table")
+
+
+def _validate(args) -> list[str]:
+    problems = []
+    for loop in args.loop or ():
+        if loop not in _LOOPS:
+            problems.append(f"unknown loop {loop!r}; valid: {', '.join(_LOOPS)}")
+    for rb in args.robust or ():
+        if rb not in _ROBUST:
+            extra = " (sign(e_c) is not differentiable at e_c = 0; use tanh)" if rb == "sign" else ""
+            problems.append(f"unknown robust variant {rb!r}; valid: {', '.join(_ROBUST)}{extra}")
+    if not (isinstance(args.epsilon, float) and math.isfinite(args.epsilon) and args.epsilon > 0):
+        problems.append(f"--epsilon must be a finite number > 0, got {args.epsilon!r}")
+    if args.samples < 1:
+        problems.append(f"--samples must be >= 1, got {args.samples}")
+    if args.lap_samples < 2:
+        problems.append(f"--lap-samples must be >= 2, got {args.lap_samples}")
+    if args.gains_study and args.out is None:
+        problems.append("--gains-study writes files: give --out DIR")
+    return problems
+
+
+def run(args) -> int:
+    from ..errors import UsageError
+
+    problems = _validate(args)
+    if problems:
+        raise UsageError(problems)
+    from ..linearize import scenario_poles
+    from ..scenario import load_scenario
+
+    names = args.scenario or list(_DEFAULT_SCENARIOS)
+    scenarios, bad = [], []
+    for name in names:
+        try:
+            scenarios.append(load_scenario(name))
+        except ValueError as exc:
+            bad.append(str(exc))
+    if bad:
+        raise UsageError(bad)
+    loops = tuple(args.loop or ("kinematic", "closed"))
+    robust = tuple(args.robust or _ROBUST)
+    report = {
+        "format": "nhbot-linearization/1",
+        "method": "exact Jacobians (SymPy, toolbox.linearize) about the reference, e = 0, e_c = 0, W = phi; "
+                  "damping by control.damp",
+        "loops": list(loops), "robust": list(robust), "epsilon": args.epsilon,
+        "scenarios": [scenario_poles(sc, loops=loops, robust=robust, epsilon=args.epsilon,
+                                     n_samples=args.samples, n_lap=args.lap_samples) for sc in scenarios],
+    }
+    text = render_linearization(report)
+    if args.out is not None:
+        write_atomic(args.out / "linearization.json", json.dumps(report, indent=1, default=_json_default) + "\n")
+        write_atomic(args.out / "linearization.md", text)
+        print(f"wrote {args.out / 'linearization.md'} and .json")
+        if args.gains_study:
+            from ..gains import run_gains_study
+
+            study = run_gains_study(epsilon=args.epsilon)
+            write_atomic(args.out / "gains.json", json.dumps(study, indent=1, default=_json_default) + "\n")
+            write_atomic(args.out / "gains.md", render_gains(study))
+            print(f"wrote {args.out / 'gains.md'} and .json")
+    elif args.json:
+        print(json.dumps(report, indent=1, default=_json_default))
+    else:
+        print(text, end="")
+    return 0
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+def _json_default(obj):
+    import numpy as np
+
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, complex):
+        return [obj.real, obj.imag]
+    if isinstance(obj, tuple):
+        return list(obj)
+    raise TypeError(f"not JSON-able: {type(obj).__name__}")
+
+
+def write_atomic(path: Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, prefix=".tmp-", delete=False) as fh:
+        fh.write(text)
+    os.replace(fh.name, path)
+
+
+def _pole(r) -> str:
+    if abs(r["im"]) < 1e-12:
+        return f"{r['re']:.4f}"
+    return f"{r['re']:.4f} {'+' if r['im'] > 0 else '-'} {abs(r['im']):.4f}j"
+
+
+def _distinct(rows):
+    """One row per conjugate pair (the one with im >= 0)."""
+    return [r for r in rows if r["im"] >= -1e-12]
+
+
+def render_linearization(report: dict) -> str:
+    lines = ["# Linearised closed loop: poles, natural frequency, damping", "",
+             "Exact linearisation (SymPy Jacobians of the derived error dynamics, `toolbox.linearize`) "
+             "about the reference: posture error `e = 0`, velocity error `e_c = 0`, network weights at "
+             "their ideal value `W = phi`.  Natural frequency `wn` and damping `zeta` from `control.damp`; "
+             "one row per real pole or conjugate pair.", "",
+             "* `kinematic`: (20) with `nu = v_c` (21), i.e. perfect velocity tracking; states e1..e3.",
+             "* `closed/none`: (20) + (23) with the torque law (25), no robust term; states e1..e5.",
+             f"* `closed/tanh`: the same with `k_d tanh(e_c / epsilon)`, epsilon = {report['epsilon']:g} "
+             "(its slope `k_d / epsilon` adds to K4).",
+             "* The sign robust term is not differentiable at `e_c = 0` and has no linearisation.",
+             "* For a time-varying reference (ellipse) the poles are frozen-time eigenvalues of A(t) "
+             "at sample times, plus their extremes over one lap: a description of the local behaviour, "
+             "not by itself a proof of stability of the LTV system.", ""]
+    for sc in report["scenarios"]:
+        g = sc["gains"]
+        lines += [f"## {sc['scenario']}", "",
+                  f"Gains k1 = {g['k1']:g}, k2 = {g['k2']:g}, k3 = {g['k3']:g}, K4 = {g['K4']}, kd = {g['kd']}; "
+                  f"m = {sc['params']['m']:g}, I = {sc['params']['I']:g}, d = {sc['params']['d']:g}.", ""]
+        for label, entry in sc["loops"].items():
+            lines += [f"### {label}", "", "| t [s] | v_r | omega_r | pole | wn [rad/s] | zeta |",
+                      "|---:|---:|---:|---:|---:|---:|"]
+            for s in entry["samples"]:
+                p = s["point"]
+                first = True
+                for r in _distinct(s["poles"]):
+                    head = (f"| {s['t']:.3f} | {p['v_r']:.4f} | {p['omega_r']:.4f} " if first
+                            else "| | | ")
+                    lines.append(f"{head}| {_pole(r)} | {r['wn']:.4f} | {r['zeta']:.4f} |")
+                    first = False
+                if not s["equilibrium"]:
+                    lines.append("| | | | (x = 0 is not an equilibrium here: d omega_r != 0) | | |")
+            lines.append("")
+            if "lap" in entry:
+                lap = entry["lap"]
+                lines += [f"Over one lap ({lap['samples']} samples, {lap['lap_time']:.3f} s): "
+                          f"max Re(pole) = {lap['max_real']:.4f} (t = {lap['t_at_max_real']:.2f} s), "
+                          f"min zeta = {lap['min_zeta']:.4f} (t = {lap['t_at_min_zeta']:.2f} s), "
+                          f"wn in [{lap['wn_min']:.4f}, {lap['wn_max']:.4f}] rad/s; "
+                          f"{'all frozen-time poles stable' if lap['all_stable'] else 'UNSTABLE frozen-time poles'}.",
+                          ""]
+    return "\n".join(lines) + "\n"
