@@ -256,10 +256,6 @@ class MechanicsEquations:
         return self.solution()[n:, :]
 
     # -- numeric evaluators ------------------------------------------------------------
-    def _args(self):
-        m = self.model
-        return [list(m.q), list(m.nu), list(m.input_symbols), list(m.parameters)]
-
     def numeric(self) -> Callable:
         """``f(q, nu, tau, params) -> (qddot, lam_or_None)`` with NumPy arrays, ordered as
         ``model.q``, ``model.nu``, ``model.input_symbols``, ``model.parameters``.
