@@ -1,0 +1,520 @@
+"""Figures of the study, drawn from results only (matplotlib, Agg; no pyplot state).
+
+Every function takes result objects (:class:`~toolbox.result.SimulationResult`)
+or study records and returns a :class:`matplotlib.figure.Figure`;
+:func:`save_figure` writes it as PNG and SVG.  Nothing here computes a metric
+or runs a simulation.
+
+``paper_figure(result)``            the four panels of the paper's Figs 3-5 (A path, B errors,
+                                    C velocities, D wheel torques)
+``error_overlay(items)``            position error of several runs on one log axis, events marked
+``learning_figure(items, scenario)`` identifiable weight combinations against the true parameters
+``lyapunov_figure(items)``          L(t) on a log axis
+``metric_bars(panels, ...)``        a metric per run as bars, one panel per scenario (failed runs marked)
+``tradeoff_figure(panels, ...)``    one metric against another (tracking error against chattering)
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from .result import SimulationResult, wrap_angle
+from .study import MODEL_PARAMETERS, true_parameters
+
+__all__ = [
+    "error_overlay",
+    "learning_figure",
+    "lyapunov_figure",
+    "metric_bars",
+    "paper_figure",
+    "render_jobs",
+    "save_figure",
+    "study_figure_jobs",
+    "tradeoff_figure",
+]
+
+MAX_POINTS = 1500  # samples per drawn line (min/max envelope, so chattering stays visible)
+STYLE = {
+    "font.size": 8.0, "axes.titlesize": 9.0, "axes.labelsize": 8.0, "legend.fontsize": 7.0,
+    "xtick.labelsize": 7.0, "ytick.labelsize": 7.0, "lines.linewidth": 1.1, "axes.grid": True,
+    "grid.alpha": 0.3, "svg.fonttype": "none", "svg.hashsalt": "nhbot-study", "path.simplify": True,
+}
+COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+          "#bcbd22", "#17becf")
+
+
+def _figure(width: float, height: float) -> Figure:
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.rcParams.update(STYLE)
+    fig = Figure(figsize=(width, height))
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _layout(fig: Figure, *, top: float = 0.9, bottom: float = 0.1, hspace: float = 0.45, wspace: float = 0.28,
+            left: float = 0.08, right: float = 0.98) -> None:
+    # a fixed layout: constrained/tight layout costs a text-extent pass per save
+    fig.subplots_adjust(left=left, right=right, top=top, bottom=bottom, hspace=hspace, wspace=wspace)
+
+
+def _envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``max_points`` samples of ``y(t)``: per bin its minimum and maximum, in time order
+    (so a chattering signal keeps its band instead of aliasing)."""
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    n = min(t.size, y.size)
+    t, y = t[:n], y[:n]
+    if n <= max_points:
+        return t, y
+    bins = max_points // 2
+    width = -(-n // bins)  # ceil
+    pad = bins * width - n
+    yp = np.concatenate([y, np.full(pad, np.nan)]).reshape(bins, width)
+    finite = np.isfinite(yp)
+    any_finite = finite.any(axis=1)
+    lo = np.where(finite, yp, np.inf).argmin(axis=1)
+    hi = np.where(finite, yp, -np.inf).argmax(axis=1)
+    first = np.minimum(lo, hi)
+    second = np.maximum(lo, hi)
+    base = np.arange(bins) * width
+    idx = np.stack([base + first, base + second], axis=1).ravel()
+    idx = np.minimum(idx, n - 1)
+    yy = y[idx].copy()
+    yy[np.repeat(~any_finite, 2)] = np.nan
+    return t[idx], yy
+
+
+def _plot(ax, t, y, *args, **kw):
+    tt, yy = _envelope(t, y)
+    return ax.plot(tt, yy, *args, **kw)
+
+
+def _mark_events(ax, events, *, label: bool = False) -> None:
+    for i, (te, text) in enumerate(events):
+        ax.axvline(te, color="0.35", ls=":", lw=1.0, label=(text if label and i < 3 else None))
+
+
+def _diverged_note(ax, result: SimulationResult) -> None:
+    if result.diverged_at is not None or not result.success:
+        msg = f"diverged at t = {result.diverged_at:.3g} s" if result.diverged_at is not None else "run failed"
+        ax.text(0.5, 0.5, msg, transform=ax.transAxes, ha="center", va="center", color="#d62728",
+                fontsize=9, bbox={"fc": "white", "ec": "#d62728", "alpha": 0.8})
+
+
+def paper_figure(result: SimulationResult, *, title: str | None = None) -> Figure:
+    """The four panels of the paper's Figs 3-5 for one run."""
+    fig = _figure(8.0, 5.6)
+    axs = fig.subplots(2, 2)
+    t, q, ref = result.t, result.q, result.reference
+    ev = result.events
+    ax = axs[0, 0]
+    stride = max(1, t.size // MAX_POINTS)
+    ax.plot(ref[::stride, 0], ref[::stride, 1], "-", color="k", lw=1.2, label="reference path")
+    ax.plot(q[::stride, 0], q[::stride, 1], "-.", color=COLORS[0], lw=1.2, label="robot path")
+    ax.plot(q[0, 0], q[0, 1], "o", color=COLORS[0], ms=4, label="robot start")
+    ax.plot(ref[0, 0], ref[0, 1], "s", color="k", ms=4, label="reference start")
+    for te, _ in ev:
+        k = int(np.searchsorted(t, te - 1e-12))
+        if k < t.size and np.all(np.isfinite(q[k, :2])):
+            ax.plot(q[k, 0], q[k, 1], "x", color="#d62728", ms=6, mew=1.5, label="event")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("X [m]")
+    ax.set_ylabel("Y [m]")
+    ax.set_title("A: reference path and robot path")
+    ax.legend(loc="best", framealpha=0.7)
+    _diverged_note(ax, result)
+
+    ax = axs[0, 1]
+    _plot(ax, t, ref[:, 0] - q[:, 0], "-", color=COLORS[0], label="X error [m]")
+    _plot(ax, t, ref[:, 1] - q[:, 1], "--", color=COLORS[1], label="Y error [m]")
+    _plot(ax, t, wrap_angle(ref[:, 2] - q[:, 2]), "-.", color=COLORS[2], label="orientation error [rad]")
+    _mark_events(ax, ev)
+    ax.set_xlabel("t [s]")
+    ax.set_title("B: tracking errors")
+    ax.legend(loc="upper right")
+
+    ax = axs[1, 0]
+    _plot(ax, t, result.nu[:, 0], "-", color=COLORS[0], label="v [m/s]")
+    _plot(ax, t, result.nu[:, 1], "--", color=COLORS[1], label="omega [rad/s]")
+    _plot(ax, t, ref[:, 3], ":", color="0.3", lw=0.9, label="v_r")
+    _plot(ax, t, ref[:, 4], ":", color="0.6", lw=0.9, label="omega_r")
+    _mark_events(ax, ev)
+    ax.set_xlabel("t [s]")
+    ax.set_title("C: linear and angular velocities")
+    ax.legend(loc="upper right")
+
+    ax = axs[1, 1]
+    if result.tau.size:
+        ts = t[:-1]
+        _plot(ax, ts, result.tau[:, 0], "-", color=COLORS[0], lw=0.9, label="tau_r [N m]")
+        _plot(ax, ts, result.tau[:, 1], "--", color=COLORS[1], lw=0.9, label="tau_l [N m]")
+    _mark_events(ax, ev)
+    ax.set_xlabel("t [s]")
+    ax.set_title("D: wheel torques")
+    ax.legend(loc="upper right")
+    fig.suptitle(title or f"{result.scenario}: {result.controller}")
+    _layout(fig, top=0.91, bottom=0.08, left=0.07)
+    return fig
+
+
+def error_overlay(panels: Mapping[str, Sequence[tuple[str, SimulationResult]]] | Sequence[tuple[str, SimulationResult]],
+                  *, title: str = "") -> Figure:
+    """Position error of every run (label, result) on one log axis per panel, events marked.
+
+    ``panels`` is a list of (label, result) for one axis, or a mapping
+    panel title -> such a list for one axis each (side by side)."""
+    if not isinstance(panels, Mapping):
+        panels = {"": list(panels)}
+    n = max(len(panels), 1)
+    fig = _figure(8.0 if n == 1 else min(4.2 * n, 12.6), 3.6)
+    axs = np.atleast_1d(fig.subplots(1, n))
+    styles = ("-", "--", "-.", ":")
+    for ax, (name, items) in zip(axs, panels.items()):
+        for i, (label, res) in enumerate(items):
+            e = np.where(res.position_error > 0, res.position_error, np.nan)
+            note = "" if (res.success and res.diverged_at is None) else " (diverged)"
+            _plot(ax, res.t, e, styles[(i // len(COLORS)) % 4], color=COLORS[i % len(COLORS)], label=label + note)
+        evs = items[0][1].events if items else ()
+        for te, text in evs:
+            ax.axvline(te, color="0.2", ls=":", lw=1.2)
+            ax.annotate(text, (te, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -10),
+                        textcoords="offset points", fontsize=7, color="0.2", va="top")
+        ax.set_yscale("log")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("position error [m]")
+        ax.set_title(name)
+        ax.legend(loc="upper right", ncol=2 if n == 1 else 1)
+    fig.suptitle(title)
+    _layout(fig, top=0.86, bottom=0.14, wspace=0.3)
+    return fig
+
+
+def learning_figure(items: Sequence[tuple[str, SimulationResult]], scenario, *, model: str = "paper",
+                    title: str = "") -> Figure:
+    """Identifiable weight combinations (e.g. W1 and W2 - W3) against the true base
+    parameters (m and I - m d^2, stepping at a payload change), plus the raw weights."""
+    info = MODEL_PARAMETERS[model]
+    B = np.array(info["base_matrix"])
+    nb = B.shape[0]
+    fig = _figure(8.0, 2.9 * math.ceil((nb + 1) / 2))
+    axs = np.atleast_1d(fig.subplots(math.ceil((nb + 1) / 2), 2)).ravel()
+    t_any = None
+    for i, (label, res) in enumerate(items):
+        if res.n_weights != B.shape[1]:
+            continue
+        est = res.W @ B.T
+        for j in range(nb):
+            _plot(axs[j], res.t, est[:, j], "-", color=COLORS[i % len(COLORS)],
+                  label=f"{label}: {info['estimate_names'][j]}")
+        for j in range(res.n_weights):
+            _plot(axs[nb], res.t, res.W[:, j], ("-", "--", "-.", ":")[j % 4], color=COLORS[i % len(COLORS)],
+                  lw=0.9, label=f"{label}: W{j + 1}")
+        t_any = res.t if t_any is None else t_any
+    if t_any is not None:
+        p0 = scenario.params
+        truth = np.array([B @ true_parameters(model, scenario.params_at(tk).m, scenario.params_at(tk).I, p0.d)
+                          for tk in _change_points(t_any, scenario)])
+        tp = _change_points(t_any, scenario)
+        for j in range(nb):
+            axs[j].step(tp, truth[:, j], where="post", color="k", lw=1.6, ls="--",
+                        label=f"true {info['phi_base'][j]}")
+    for j in range(nb):
+        axs[j].set_title(f"{info['estimate_names'][j]} against {info['phi_base'][j]}")
+        axs[j].set_xlabel("t [s]")
+        axs[j].legend(loc="upper right")
+        _mark_events(axs[j], scenario.events)
+    axs[nb].set_title(f"raw weights W (phi = [{', '.join(info['phi'])}])")
+    axs[nb].set_xlabel("t [s]")
+    axs[nb].legend(loc="upper right", ncol=2)
+    _mark_events(axs[nb], scenario.events)
+    for ax in axs[nb + 1:]:
+        ax.set_visible(False)
+    fig.suptitle(title)
+    _layout(fig, top=0.9, bottom=0.09)
+    return fig
+
+
+def _change_points(t: np.ndarray, scenario) -> np.ndarray:
+    pts = [float(t[0])]
+    if scenario.payload is not None and t[0] < scenario.payload.time <= t[-1]:
+        pts.append(scenario.payload.time)
+    pts.append(float(t[-1]))
+    return np.array(pts)
+
+
+def lyapunov_figure(items: Sequence[tuple[str, SimulationResult]], *, title: str = "") -> Figure:
+    """``L(t)`` (``result.extras["L"]``) of each run on a log axis."""
+    fig = _figure(8.0, 3.2)
+    ax = fig.subplots()
+    events = ()
+    for i, (label, res) in enumerate(items):
+        L = res.extras.get("L")
+        if L is None:
+            continue
+        L = np.asarray(L, dtype=float)
+        t = res.t[: L.size]
+        _plot(ax, t, np.where(L > 0, L, np.nan), ("-", "--", "-.")[i % 3], color=COLORS[i % len(COLORS)],
+              label=label)
+        events = res.events
+    _mark_events(ax, events, label=True)
+    ax.set_yscale("log")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("L")
+    ax.set_title(title)
+    ax.legend(loc="upper right")
+    _layout(fig, top=0.9, bottom=0.15)
+    return fig
+
+
+def metric_bars(panels: Mapping[str, Sequence[tuple[str, Mapping[str, float | None]]]], *, ylabel: str,
+                title: str = "", log: bool = True) -> Figure:
+    """Grouped bars, one panel per key of ``panels`` (a scenario): for each
+    ``(category, {series: value})`` a group of bars; ``None`` (a failed or diverged
+    run) is drawn as a red 'failed' mark at the bottom of the axis."""
+    n = max(len(panels), 1)
+    fig = _figure(min(4.2 * n, 12.6), 3.8)
+    axs = np.atleast_1d(fig.subplots(1, n))
+    for ax, (name, groups) in zip(axs, panels.items()):
+        series = list(dict.fromkeys(s for _, vals in groups for s in vals))
+        good = [v for _, vals in groups for v in vals.values()
+                if v is not None and math.isfinite(v) and (v > 0 or not log)]
+        floor = (min(good) / 3 if good else 1.0) if log else 0.0
+        width = 0.8 / max(len(series), 1)
+        for j, ser in enumerate(series):
+            xs, hs, fails = [], [], []
+            for i, (_, vals) in enumerate(groups):
+                if ser not in vals:
+                    continue
+                v = vals[ser]
+                x = i - 0.4 + width * (j + 0.5)
+                if v is None or not math.isfinite(v) or (log and v <= 0):
+                    fails.append(x)
+                else:
+                    xs.append(x)
+                    hs.append(v)
+            ax.bar(xs, hs, width=width * 0.95, color=COLORS[j % len(COLORS)], label=ser, alpha=0.9)
+            for x in fails:
+                ax.text(x, floor, "failed", rotation=90, ha="center", va="bottom", color="#d62728", fontsize=6.5)
+        if log and good:
+            ax.set_yscale("log")
+            ax.set_ylim(bottom=floor)
+        ax.set_xticks(np.arange(len(groups)), [c for c, _ in groups], rotation=35, ha="right", fontsize=7)
+        ax.set_title(name)
+        ax.set_ylabel(ylabel)
+        if len(series) > 1:
+            ax.legend(loc="upper right", fontsize=6.5)
+    fig.suptitle(title)
+    _layout(fig, top=0.86, bottom=0.28, wspace=0.32)
+    return fig
+
+
+def tradeoff_figure(panels: Mapping[str, Sequence[tuple[str, float | None, float | None]]], *, xlabel: str,
+                    ylabel: str, title: str = "") -> Figure:
+    """One panel per scenario: a point ``(x, y)`` per labelled run (log axes); runs with a
+    missing value are listed as failed."""
+    n = max(len(panels), 1)
+    fig = _figure(min(4.0 * n, 12.0), 3.4)
+    axs = np.atleast_1d(fig.subplots(1, n))
+    for ax, (name, rows) in zip(axs, panels.items()):
+        failed = []
+        for i, (label, xv, yv) in enumerate(rows):
+            if xv is None or yv is None or not (xv > 0 and yv > 0):
+                failed.append(label)
+                continue
+            ax.plot([xv], [yv], "o", color=COLORS[i % len(COLORS)], ms=6, label=label)
+        if failed:
+            ax.text(0.02, 0.02, "failed: " + ", ".join(failed), transform=ax.transAxes, fontsize=7,
+                    color="#d62728")
+        if len(ax.lines):
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.legend(loc="upper right")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_title(name)
+    fig.suptitle(title)
+    _layout(fig, top=0.85, bottom=0.15, wspace=0.3)
+    return fig
+
+
+def save_figure(fig: Figure, directory: str | Path, stem: str, *, dpi: int = 100,
+                formats: Sequence[str] = ("png", "svg")) -> dict[str, Path]:
+    """Write ``fig`` as ``directory/stem.png`` and ``.svg``; returns format -> path."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    out = {}
+    for fmt in formats:
+        path = directory / f"{stem}.{fmt}"
+        fig.savefig(path, dpi=dpi, format=fmt, metadata=_metadata(fmt))
+        out[fmt] = path
+    return out
+
+
+def _metadata(fmt: str) -> dict:
+    # no dates in the files: a regenerated report differs only where the numbers do
+    if fmt == "svg":
+        return {"Date": None}
+    if fmt == "png":
+        return {"Software": None}
+    return {}
+
+
+# --------------------------------------------------------------------------- the study's figures
+
+
+@dataclass(frozen=True)
+class FigureJob:
+    """One figure to draw: ``fn(*args, **kwargs)`` saved as ``stem``; ``key`` names it in the report."""
+
+    key: str
+    stem: str
+    fn: Callable[..., Figure]
+    args: tuple = ()
+    kwargs: dict = field(default_factory=dict)
+    cost: float = 1.0  # for ordering (largest first)
+
+
+def _metric(rec, key):
+    v = rec.metrics.get(key) if rec.status == "ok" else None
+    return v if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+
+def study_figure_jobs(study) -> list[FigureJob]:
+    """The figures of the report for a :class:`~toolbox.study.Study`."""
+    jobs: list[FigureJob] = []
+    for sc in study.scenario_names:
+        main = [r for _, r in study.table("main", sc)]
+        with_result = [r for r in main if r.result is not None]
+        for r in with_result:
+            jobs.append(FigureJob(f"{sc}/{r.spec.controller}", f"{sc}-{r.spec.controller}", paper_figure,
+                                  (r.result,), {"title": f"{sc}: {r.spec.controller}"}, cost=3.0))
+        if with_result:
+            jobs.append(FigureJob(f"{sc}/overlay", f"{sc}-error-overlay", error_overlay,
+                                  ([(r.spec.controller, r.result) for r in with_result],),
+                                  {"title": f"{sc}: position error of every controller"}, cost=2.0))
+        learners = [r for r in main if r.learning is not None]
+        if learners:
+            jobs.append(FigureJob(f"{sc}/learning", f"{sc}-learning", learning_figure,
+                                  ([(r.spec.controller, r.result) for r in learners], study.scenarios[sc]),
+                                  {"model": "paper", "title": f"{sc}: learned weights against the true parameters"},
+                                  cost=2.0))
+        lys = [r for r in main if r.lyapunov is not None and r.spec.controller in ("nn", "nn-printed")]
+        if lys:
+            jobs.append(FigureJob(f"{sc}/lyapunov", f"{sc}-lyapunov", lyapunov_figure,
+                                  ([(r.spec.controller, r.result) for r in lys],),
+                                  {"title": f"{sc}: Lyapunov function L(t) of (31)"}, cost=1.0))
+    scen = study.scenario_names
+    # (a) time histories
+    panels = {sc: [(lab, r.result) for lab, r in study.table("learning", sc) if r.result is not None] for sc in scen}
+    panels = {k: v for k, v in panels.items() if v}
+    if panels:
+        jobs.append(FigureJob("ablation/learning", "ablation-learning", error_overlay, (panels,),
+                              {"title": "(a) nn: baseline, without robust term, learning frozen"}, cost=2.0))
+    # (b) IAE per learning law and Gamma
+    panels = {}
+    for sc in scen:
+        groups: dict[str, dict[str, float | None]] = {}
+        for _, r in study.table("gamma", sc):
+            g = r.spec.overrides_dict().get("gains.Gamma")
+            groups.setdefault(r.spec.controller, {})[f"Gamma = {g[0]:g} I" if g else "Gamma = 1 I"] = \
+                _metric(r, "iae_position")
+        if groups:
+            panels[sc] = [(c, dict(sorted(v.items(), key=lambda kv: float(kv[0].split()[2]))))
+                          for c, v in groups.items()]
+    if panels:
+        jobs.append(FigureJob("ablation/gamma", "ablation-gamma", metric_bars, (panels,),
+                              {"ylabel": "IAE [m s]", "title": "(b) learning rate sweep"}))
+    # (c) tracking error against chattering
+    panels = {sc: [(lab, _metric(r, "torque_variation_rate"), _metric(r, "iae_position"))
+                   for lab, r in study.table("robust", sc)] for sc in scen}
+    panels = {k: v for k, v in panels.items() if v}
+    if panels:
+        jobs.append(FigureJob("ablation/robust", "ablation-robust", tradeoff_figure, (panels,),
+                              {"xlabel": "torque variation [N m/s]", "ylabel": "IAE [m s]",
+                               "title": "(c) robust term: tracking error against chattering"}))
+    # (d), (e) grouped bars
+    for tname, title in (("step", "(d) integration step and zero-order hold"), ("model", "(e) model readings")):
+        panels = {}
+        for sc in scen:
+            groups = {}
+            for lab, r in study.table(tname, sc):
+                series = lab.split(", ", 1)[1] if ", " in lab else lab
+                series = series.replace(" (baseline)", "").replace("(baseline: paper model, d = 0)", "baseline")
+                groups.setdefault(r.spec.controller, {})[series.strip() or "baseline"] = _metric(r, "iae_position")
+            if groups:
+                panels[sc] = list(groups.items())
+        if panels:
+            jobs.append(FigureJob(f"ablation/{tname}", f"ablation-{tname}", metric_bars, (panels,),
+                                  {"ylabel": "IAE [m s]", "title": title}))
+    return jobs
+
+
+_PENDING: list[FigureJob] = []
+_PENDING_DIR: Path | None = None
+
+
+def _render(i: int) -> tuple[int, str | None]:
+    job = _PENDING[i]
+    try:
+        fig = job.fn(*job.args, **job.kwargs)
+        save_figure(fig, _PENDING_DIR, job.stem)
+        return i, None
+    except Exception as exc:  # noqa: BLE001 - one bad figure must not sink the report
+        return i, f"{type(exc).__name__}: {exc}"
+
+
+def render_jobs(jobs: Sequence[FigureJob], directory: str | Path, *, workers: int = 2,
+                progress: bool = False) -> tuple[dict[str, str], list[str]]:
+    """Draw and save ``jobs`` into ``directory`` (``workers`` forked processes when > 1).
+
+    Returns ``key -> "figures/<stem>.png"`` (relative to the report) for the figures
+    made, and the error messages of those that failed."""
+    global _PENDING, _PENDING_DIR
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    order = sorted(range(len(jobs)), key=lambda i: -jobs[i].cost)
+    _PENDING, _PENDING_DIR = list(jobs), directory
+    done: dict[str, str] = {}
+    errors: list[str] = []
+    bar = None
+    if progress:
+        from .study import ProgressBar  # noqa: PLC0415
+
+        bar = ProgressBar(len(jobs))
+    try:
+        results: Iterable[tuple[int, str | None]]
+        ctx = None
+        if workers > 1 and len(jobs) > 1:
+            import multiprocessing as mp  # noqa: PLC0415
+
+            if "fork" in mp.get_all_start_methods():
+                ctx = mp.get_context("fork")
+        if ctx is not None:
+            with ctx.Pool(min(workers, len(jobs))) as pool:
+                for i, err in pool.imap_unordered(_render, order, chunksize=1):
+                    _collect(jobs[i], err, directory, done, errors, bar)
+        else:
+            for i in order:
+                _, err = _render(i)
+                _collect(jobs[i], err, directory, done, errors, bar)
+    finally:
+        _PENDING, _PENDING_DIR = [], None
+        if bar:
+            bar.close()
+    return {j.key: done[j.key] for j in jobs if j.key in done}, errors
+
+
+def _collect(job, err, directory, done, errors, bar):
+    if err is None:
+        done[job.key] = f"{directory.name}/{job.stem}.png"
+    else:
+        errors.append(f"figure {job.stem}: {err}")
+    if bar:
+        bar.update(1, f"figure {job.stem}")

@@ -1,0 +1,1094 @@
+"""The study report: Markdown, one self-contained HTML file, metrics.json / metrics.csv.
+
+Data flow: :class:`~toolbox.study.Study` -> :func:`report_data` (JSON-able rows and
+context) -> :func:`build_document` (a list of blocks) -> :func:`render_markdown` /
+:func:`render_html`.  Both documents are rendered from the same blocks, so they
+say the same things.  Figures are drawn by :mod:`toolbox.figures` (from the
+results) in :func:`write_report`, which builds everything in a temporary
+directory next to the output and swaps it in only at the end.
+
+Traceability.  Every table is preceded by an HTML comment
+``<!-- table {"source": "runs", "columns": [...]} -->`` naming, per column, the
+JSON path of its values in the row of ``metrics.json`` whose ``id`` is in the
+first column (``"metrics.iae_position"``, ``"learning.estimate.0"``, ...); the
+tests parse the tables back and compare.  ``"source": "errata"`` tables come
+from the derivation's ``errata.json`` (rows by position).
+
+Findings.  :func:`findings` turns the rows into sentences; every number and
+every comparison in them is computed, nothing is typed in.
+"""
+from __future__ import annotations
+
+import base64
+import csv
+import hashlib
+import html
+import io
+import json
+import math
+import os
+import platform
+import re
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+__all__ = [
+    "METRIC_COLUMNS",
+    "ReportData",
+    "build_document",
+    "findings",
+    "format_value",
+    "render_html",
+    "render_markdown",
+    "report_data",
+    "scenario_choices",
+    "source_hash",
+    "versions",
+    "write_atomically",
+    "write_report",
+]
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# metric key -> column header (all: lower is better)
+METRIC_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("final_position_error", "final error [m]"),
+    ("iae_position", "IAE [m s]"),
+    ("max_position_error_after_event", "max error after event [m]"),
+    ("rms_wheel_torque", "RMS torque [N m]"),
+    ("torque_variation_rate", "torque variation [N m/s]"),
+)
+LOWER_IS_BETTER = {k for k, _ in METRIC_COLUMNS}
+DASH = "–"
+
+
+# =========================================================================== formatting
+
+
+def format_value(x: Any, digits: int = 4) -> str:
+    """Numbers with ``digits`` significant digits; None as a dash."""
+    if x is None:
+        return DASH
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, (int, float)):
+        if not math.isfinite(x):
+            return str(x)
+        if x == 0:
+            return "0"
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def _pct(new: float, base: float) -> str:
+    """``new`` relative to ``base`` as a signed percentage (or a factor when large)."""
+    if base == 0:
+        return "n/a"
+    r = new / base
+    if r >= 3 or r <= 1 / 3:
+        return f"{r:.3g}x"
+    ch = (r - 1) * 100
+    if abs(ch) < 0.05:
+        return "unchanged (< 0.05 %)"
+    return f"{ch:+.1f} %"
+
+
+def _rel_change(new: float, base: float) -> float:
+    return (new - base) / base if base else math.inf
+
+
+def _get(row: Mapping, path: str) -> Any:
+    """``"metrics.iae_position"``, ``"learning.estimate.0"`` -> the value in a row (None if absent)."""
+    node: Any = row
+    for part in path.split("."):
+        if node is None:
+            return None
+        if isinstance(node, Mapping):
+            node = node.get(part)
+        elif isinstance(node, (list, tuple)):
+            try:
+                node = node[int(part)]
+            except (ValueError, IndexError):
+                return None
+        else:
+            return None
+    return node
+
+
+def _code(s: str) -> str:
+    return f"`{s}`"
+
+
+# =========================================================================== document blocks
+
+
+@dataclass
+class Heading:
+    level: int
+    text: str
+
+    @property
+    def anchor(self) -> str:
+        return _slug(self.text)
+
+
+@dataclass
+class Para:
+    text: str
+
+
+@dataclass
+class Bullets:
+    items: list[str]
+
+
+@dataclass
+class Table:
+    header: list[str]
+    rows: list[list[str]]
+    source: str = "runs"
+    columns: list[str] | None = None  # JSON path of each column (first: "id")
+    caption: str = ""
+
+
+@dataclass
+class Image:
+    path: str  # relative to the report directory (PNG)
+    caption: str
+
+
+@dataclass
+class Code:
+    text: str
+    lang: str = ""
+
+
+@dataclass
+class Details:
+    summary: str
+    blocks: list
+
+
+Block = Heading | Para | Bullets | Table | Image | Code | Details
+
+
+def _slug(text: str) -> str:
+    s = re.sub(r"[^\w\- ]", "", text.lower()).strip().replace(" ", "-")
+    return re.sub(r"-+", "-", s)
+
+
+# --------------------------------------------------------------------------- Markdown
+
+
+def _md_cell(s: str) -> str:
+    return str(s).replace("|", "\\|").replace("\n", " ")
+
+
+def render_markdown(blocks: Sequence[Block]) -> str:
+    out: list[str] = []
+    for b in blocks:
+        if isinstance(b, Heading):
+            out.append(f"{'#' * b.level} {b.text}\n")
+        elif isinstance(b, Para):
+            out.append(b.text + "\n")
+        elif isinstance(b, Bullets):
+            out.append("\n".join(f"- {it}" for it in b.items) + "\n")
+        elif isinstance(b, Table):
+            meta = {"source": b.source, "columns": b.columns}
+            if b.caption:
+                out.append(b.caption + "\n")
+            lines = [f"<!-- table {json.dumps(meta)} -->",
+                     "| " + " | ".join(_md_cell(h) for h in b.header) + " |",
+                     "|" + "|".join("---" for _ in b.header) + "|"]
+            lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in b.rows]
+            out.append("\n".join(lines) + "\n")
+        elif isinstance(b, Image):
+            out.append(f"![{b.caption}]({b.path})\n\n*{b.caption}*\n")
+        elif isinstance(b, Code):
+            fence = "````" if "```" in b.text else "```"
+            out.append(f"{fence}{b.lang}\n{b.text.rstrip()}\n{fence}\n")
+        elif isinstance(b, Details):
+            out.append(f"<details><summary>{html.escape(b.summary)}</summary>\n")
+            out.append(render_markdown(b.blocks))
+            out.append("</details>\n")
+        else:  # pragma: no cover
+            raise TypeError(f"unknown block {b!r}")
+    return "\n".join(out)
+
+
+# --------------------------------------------------------------------------- HTML
+
+_CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;max-width:1100px;margin:2em auto;
+padding:0 1em;line-height:1.45;color:#222}
+h1,h2,h3,h4{line-height:1.2}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:2em}
+table{border-collapse:collapse;margin:.6em 0 1.2em;font-size:.85em;display:block;overflow-x:auto}
+th,td{border:1px solid #ccc;padding:.25em .5em;text-align:left;vertical-align:top}
+th{background:#f3f3f3}tr:nth-child(even) td{background:#fafafa}
+figure{margin:1em 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
+figcaption{font-size:.85em;color:#555}
+pre{background:#f6f8fa;padding:.8em;overflow-x:auto;font-size:.82em}
+code{background:#f3f3f3;padding:0 .2em;border-radius:3px}pre code{background:none;padding:0}
+.fail{color:#b00}details{margin:.5em 0}summary{cursor:pointer;font-weight:600}
+"""
+
+_INLINE_CODE = re.compile(r"`([^`]+)`")
+_BOLD = re.compile(r"\*\*(.+?)\*\*")
+_LINK = re.compile(r"\[([^\]]+)\]\(([^)\s]+)\)")
+
+
+def _inline_html(text: str) -> str:
+    """The Markdown subset used in blocks (code spans, bold, links) as HTML.
+
+    Links to anything but an anchor in the page become plain text with the target
+    shown as code: the HTML file refers to nothing outside itself."""
+    codes: list[str] = []
+
+    def keep(m):
+        codes.append(m.group(1))
+        return f"\x00{len(codes) - 1}\x00"
+
+    s = _INLINE_CODE.sub(keep, text)
+    s = html.escape(s, quote=False)
+    s = _BOLD.sub(r"<strong>\1</strong>", s)
+
+    def link(m):
+        label, target = m.group(1), m.group(2)
+        if target.startswith("#"):
+            return f'<a href="{html.escape(target)}">{label}</a>'
+        return f"{label} (<code>{html.escape(target)}</code>)"
+
+    s = _LINK.sub(link, s)
+    s = re.sub(r"\x00(\d+)\x00", lambda m: f"<code>{html.escape(codes[int(m.group(1))])}</code>", s)
+    return s
+
+
+def render_html(blocks: Sequence[Block], *, title: str, image_loader: Callable[[str], bytes]) -> str:
+    """One self-contained page: CSS inline, every figure a ``data:`` URI (read through
+    ``image_loader(relative path)``), no external references."""
+    body: list[str] = []
+
+    def emit(bs):
+        for b in bs:
+            if isinstance(b, Heading):
+                body.append(f'<h{b.level} id="{b.anchor}">{_inline_html(b.text)}</h{b.level}>')
+            elif isinstance(b, Para):
+                body.append(f"<p>{_inline_html(b.text)}</p>")
+            elif isinstance(b, Bullets):
+                body.append("<ul>" + "".join(f"<li>{_inline_html(it)}</li>" for it in b.items) + "</ul>")
+            elif isinstance(b, Table):
+                if b.caption:
+                    body.append(f"<p>{_inline_html(b.caption)}</p>")
+                head = "".join(f"<th>{_inline_html(h)}</th>" for h in b.header)
+                rows = "".join("<tr>" + "".join(f"<td>{_inline_html(c)}</td>" for c in r) + "</tr>" for r in b.rows)
+                body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>")
+            elif isinstance(b, Image):
+                data = base64.b64encode(image_loader(b.path)).decode("ascii")
+                alt = html.escape(b.caption)
+                body.append(f'<figure><img alt="{alt}" src="data:image/png;base64,{data}">'
+                            f"<figcaption>{_inline_html(b.caption)}</figcaption></figure>")
+            elif isinstance(b, Code):
+                body.append(f"<pre><code>{html.escape(b.text.rstrip())}</code></pre>")
+            elif isinstance(b, Details):
+                body.append(f"<details><summary>{_inline_html(b.summary)}</summary>")
+                emit(b.blocks)
+                body.append("</details>")
+            else:  # pragma: no cover
+                raise TypeError(f"unknown block {b!r}")
+
+    emit(blocks)
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\"><title>{html.escape(title)}"
+            f"</title><style>{_CSS}</style></head>\n<body>\n" + "\n".join(body) + "\n</body></html>\n")
+
+
+# =========================================================================== context
+
+
+def versions() -> dict[str, str]:
+    """Versions of Python and the packages the results depend on (read from the
+    installed metadata; nothing is imported)."""
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for pkg in ("numpy", "casadi", "sympy", "scipy", "matplotlib", "pillow", "control"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def source_hash(root: Path = ROOT) -> str:
+    """SHA-256 over the sources that determine the results: ``toolbox/`` and
+    ``derivation/`` Python files and the scenario TOML files (paths and contents)."""
+    h = hashlib.sha256()
+    files = sorted([*root.glob("toolbox/**/*.py"), *root.glob("toolbox/scenarios/*.toml"),
+                    *root.glob("derivation/**/*.py")])
+    for p in files:
+        if "__pycache__" in p.parts:
+            continue
+        h.update(p.relative_to(root).as_posix().encode())
+        h.update(b"\0")
+        h.update(p.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+_CHOICE = re.compile(r"\bchoice:\s*", re.I)
+
+
+def scenario_choices(toml_text: str) -> list[str]:
+    """Every ``# choice:`` comment of a scenario file as ``[table] key = value: text``
+    (a comment-only line continues the previous choice)."""
+    out: list[str] = []
+    table = ""
+    last_was_choice = False
+    for line in toml_text.splitlines():
+        stripped = line.strip()
+        m_tab = re.match(r"^\[([^\]]+)\]", stripped)
+        if m_tab:
+            table = m_tab.group(1)
+        code, sep, comment = line.partition("#")
+        code, comment = code.strip(), comment.strip()
+        if not sep:
+            last_was_choice = False
+            continue
+        m = _CHOICE.search(comment)
+        if m:
+            text = comment[m.end():] if comment[: m.start()].strip() == "" else comment
+            where = f"[{table}] " if table else ""
+            if m_tab:
+                code = ""
+            out.append(f"{where}`{code}`: {text}" if code else f"{where}{text}")
+            last_was_choice = True
+        elif not code and last_was_choice and out:
+            out[-1] += " " + comment
+        else:
+            last_was_choice = False
+    return out
+
+
+def _git_describe(root: Path = ROOT) -> str | None:
+    head = root / ".git" / "HEAD"
+    try:
+        ref = head.read_text().strip()
+        if ref.startswith("ref: "):
+            return (root / ".git" / ref[5:]).read_text().strip()
+        return ref
+    except OSError:
+        return None
+
+
+@dataclass
+class ReportData:
+    """Everything the documents are made of (JSON-able except nothing: all plain data)."""
+
+    rows: list[dict]
+    scenarios: dict[str, dict]  # name -> {description, toml, notes, events, choices, params, n_steps, dt, T}
+    controllers: dict[str, str] = field(default_factory=dict)  # name -> description
+    errata: list[dict] | None = None
+    errata_source: str | None = None
+    versions: dict[str, str] = field(default_factory=dict)
+    source_hash: str = ""
+    git_commit: str | None = None
+    command: str = ""
+    quick: bool = False
+    timings: dict[str, float] = field(default_factory=dict)
+    links: dict[str, str] = field(default_factory=dict)  # name -> relative path (exists)
+    figures: dict[str, str] = field(default_factory=dict)  # key -> relative PNG path
+    animations: dict[str, str] = field(default_factory=dict)  # scenario -> relative GIF path
+    notes: list[str] = field(default_factory=list)  # e.g. "Pillow missing: ..."
+
+    def metrics_json(self) -> dict:
+        return {"runs": self.rows, "versions": self.versions, "source_hash": self.source_hash,
+                "git_commit": self.git_commit, "command": self.command, "quick": self.quick,
+                "timings": {k: round(v, 3) for k, v in self.timings.items()},
+                "scenarios": {k: {kk: vv for kk, vv in v.items() if kk != "toml"} for k, v in self.scenarios.items()}}
+
+
+def report_data(study, *, command: str = "", errata_path: Path | None = None,
+                links: Mapping[str, str] | None = None) -> ReportData:
+    """Rows and context of a :class:`~toolbox.study.Study` (no figures yet)."""
+    from .scenario import scenario_toml_text  # noqa: PLC0415
+    from .study import controller_descriptions  # noqa: PLC0415
+
+    scen = {}
+    for name in study.scenario_names:
+        sc = study.scenarios[name]
+        try:
+            text = scenario_toml_text(sc.source or name)
+        except Exception:  # noqa: BLE001 - a scenario built in memory has no file
+            text = ""
+        scen[name] = {
+            "description": sc.description, "toml": text, "source": sc.source and Path(sc.source).name,
+            "notes": list(sc.notes), "events": [[t, lab] for t, lab in sc.events], "choices": scenario_choices(text),
+            "params": {"m": sc.params.m, "I": sc.params.I, "d": sc.params.d, "R": sc.params.R, "r": sc.params.r},
+            "payload": None if sc.payload is None else {"time": sc.payload.time, "m": sc.payload.m, "I": sc.payload.I},
+            "dt": sc.dt, "T": sc.T, "n_steps": sc.n_steps,
+        }
+    errata, errata_src = None, None
+    path = errata_path if errata_path is not None else ROOT / "reports" / "derivation" / "errata.json"
+    if path.is_file():
+        try:
+            raw = json.loads(path.read_text(encoding="utf-8"))
+            errata = raw if isinstance(raw, list) else raw.get("errata") or raw.get("entries") or \
+                next((v for v in raw.values() if isinstance(v, list)), None)
+            errata_src = str(path)
+        except (OSError, ValueError):
+            errata = None
+    return ReportData(
+        rows=study.rows(), scenarios=scen, controllers=controller_descriptions(), errata=errata,
+        errata_source=errata_src, versions=versions(), source_hash=source_hash(), git_commit=_git_describe(),
+        command=command, quick=study.quick, timings=dict(study.timings), links=dict(links or {}),
+    )
+
+
+# =========================================================================== findings
+
+
+def _tables_of(row) -> list[str]:
+    return [t[0] for t in row.get("tables", [])]
+
+
+def _main_rows(rows, scenario):
+    return [r for r in rows if r["scenario"] == scenario and "main" in _tables_of(r)]
+
+
+def _find(rows, scenario, controller, variant="baseline"):
+    for r in rows:
+        if r["scenario"] == scenario and r["controller"] == controller and r["variant"] == variant:
+            return r
+    return None
+
+
+def _metric(row, key):
+    if row is None or row.get("status") != "ok":
+        return None
+    v = (row.get("metrics") or {}).get(key)
+    return v if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+def _status_text(row) -> str:
+    if row["status"] == "diverged":
+        at = (row.get("metrics") or {}).get("diverged_at")
+        return f"diverged at t = {format_value(at)} s" if at is not None else "diverged"
+    if row["status"] == "failed":
+        return "failed" + (f" ({row['message']})" if row.get("message") else "")
+    return "ok"
+
+
+def _scenario_order(rows) -> list[str]:
+    return list(dict.fromkeys(r["scenario"] for r in rows))
+
+
+def findings(rows: Sequence[Mapping], scenarios: Mapping[str, Mapping] | None = None) -> list[str]:
+    """Sentences generated from the numbers of ``rows`` (metrics.json's runs)."""
+    out: list[str] = []
+    scenarios = scenarios or {}
+    for sc in _scenario_order(rows):
+        main = _main_rows(rows, sc)
+        ok = sorted([r for r in main if _metric(r, "iae_position") is not None],
+                    key=lambda r: _metric(r, "iae_position"))
+        if ok:
+            best = ok[0]
+            s = (f"On `{sc}`, `{best['controller']}` has the lowest IAE of the position error "
+                 f"({format_value(_metric(best, 'iae_position'))} m s)")
+            if len(ok) > 1:
+                nxt = ok[1]
+                gap = 1 - _metric(best, "iae_position") / _metric(nxt, "iae_position")
+                s += (f", {gap * 100:.1f} % below the next best, `{nxt['controller']}` "
+                      f"({format_value(_metric(nxt, 'iae_position'))} m s)")
+            nn = next((r for r in ok if r["controller"] == "nn"), None)
+            if nn is not None and nn is not best:
+                rank = ok.index(nn) + 1
+                s += (f"; the paper's controller `nn` ranks {rank} of {len(ok)} "
+                      f"({format_value(_metric(nn, 'iae_position'))} m s, "
+                      f"{_metric(nn, 'iae_position') / _metric(best, 'iae_position'):.3g} times the best)")
+            out.append(s + ".")
+        bad = [r for r in main if r["status"] != "ok"]
+        if bad:
+            out.append(f"On `{sc}`, {len(bad)} of {len(main)} controllers did not complete: "
+                       + "; ".join(f"`{r['controller']}` {_status_text(r)}" for r in bad) + ".")
+        # derived vs printed learning law
+        nn, pr = _find(rows, sc, "nn"), _find(rows, sc, "nn-printed")
+        if nn is not None and pr is not None:
+            a, b = _metric(nn, "iae_position"), _metric(pr, "iae_position")
+            if a is not None and b is not None:
+                word = "lower" if a < b else ("higher" if a > b else "equal")
+                out.append(f"On `{sc}`, the derived learning law (`nn`) gives an IAE {word} than the printed "
+                           f"law (38) (`nn-printed`): {format_value(a)} against {format_value(b)} m s "
+                           f"(printed relative to derived: {_pct(b, a)}).")
+            elif a is not None and pr["status"] != "ok":
+                out.append(f"On `{sc}`, the printed learning law (38) (`nn-printed`) {_status_text(pr)}, "
+                           f"while `nn` completes with IAE {format_value(a)} m s.")
+        # learning: did W converge to the true base parameters?
+        if nn is not None and nn.get("learning"):
+            out.append(_learning_sentence(sc, nn["learning"]))
+        # events
+        evs = (scenarios.get(sc) or {}).get("events") or []
+        if evs and main:
+            after = sorted([(r["controller"], _metric(r, "max_position_error_after_event")) for r in main
+                            if _metric(r, "max_position_error_after_event") is not None], key=lambda x: x[1])
+            if after:
+                t_ev, label = evs[0]
+                nn_after = _metric(nn, "max_position_error_after_event") if nn else None
+                s = (f"After the event on `{sc}` ({label} at t = {format_value(t_ev)} s) the smallest peak "
+                     f"position error is `{after[0][0]}`'s ({format_value(after[0][1])} m)")
+                if nn_after is not None and after[0][0] != "nn":
+                    s += f"; `nn` peaks at {format_value(nn_after)} m"
+                out.append(s + ".")
+        # Lyapunov function
+        for ctrl in ("nn", "nn-printed"):
+            r = _find(rows, sc, ctrl)
+            ly = r.get("lyapunov") if r else None
+            if ly:
+                out.append(f"On `{sc}`, L(t) of `{ctrl}` falls from {format_value(ly['L0'])} to "
+                           f"{format_value(ly['L_final'])}; it grows on {ly['increase_fraction'] * 100:.1f} % of "
+                           f"the steps (largest single-step growth {format_value(ly['max_increase'])}).")
+    out += _ablation_findings(rows)
+    return out
+
+
+def _learning_sentence(sc: str, ln: Mapping) -> str:
+    names, est, true, rel = ln["names"], ln["estimate"], ln["true"], ln["relative_error"]
+    worst = max(rel) if rel else math.inf
+    parts = ", ".join(f"{en} = {format_value(e)} against {n} = {format_value(t)}"
+                      for en, e, t, n in zip(ln["estimate_names"], est, true, names))
+    if worst <= 0.05:
+        verdict = f"converge to the true base parameters within {worst * 100:.1f} %"
+    else:
+        verdict = f"do not converge to the true base parameters (largest error {worst * 100:.0f} %)"
+    settle = "settled" if ln.get("settled") else "still moving over the last 10 % of the run"
+    s = f"On `{sc}`, the weights of `nn` {verdict} at the end ({parts}); they are {settle}."
+    be = ln.get("before_event")
+    if be:
+        rel_b = [abs(e - t) / abs(t) if t else math.inf for e, t in zip(be["estimate"], be["true"])]
+        s += (f" Just before the event (t = {format_value(be['time'])} s) the largest error was "
+              f"{max(rel_b) * 100:.0f} %.")
+    return s
+
+
+def _ablation_findings(rows) -> list[str]:
+    out = []
+    for sc in _scenario_order(rows):
+        base = _find(rows, sc, "nn")
+        b_iae = _metric(base, "iae_position")
+        if b_iae is None:
+            continue
+        # (a)
+        for variant, what in (("no-robust", "without the robust term"), ("Gamma=0", "with learning frozen (Gamma = 0)")):
+            r = _find(rows, sc, "nn", variant)
+            if r is None:
+                continue
+            v = _metric(r, "iae_position")
+            if v is None:
+                out.append(f"(a) On `{sc}`, `nn` {what} {_status_text(r)}.")
+            else:
+                out.append(f"(a) On `{sc}`, `nn` {what}: IAE {format_value(v)} m s ({_pct(v, b_iae)} against the "
+                           "baseline).")
+        # (b)
+        for ctrl in ("nn", "nn-printed"):
+            pts = []
+            for r in rows:
+                if r["scenario"] == sc and r["controller"] == ctrl and "gamma" in _tables_of(r):
+                    g = _gamma_of(r)
+                    pts.append((g, _metric(r, "iae_position"), r))
+            pts.sort(key=lambda p: p[0])
+            good = [(g, v) for g, v, _ in pts if v is not None]
+            if len(good) >= 2:
+                gbest, vbest = min(good, key=lambda p: p[1])
+                vals = [v for _, v in good]
+                trend = ("decreases" if all(x > y for x, y in zip(vals, vals[1:])) else
+                         "increases" if all(x < y for x, y in zip(vals, vals[1:])) else "is not monotonic")
+                s = (f"(b) On `{sc}`, the IAE of `{ctrl}` over Gamma = "
+                     f"{', '.join(format_value(g) for g, _ in good)} I {trend} in Gamma; the lowest is "
+                     f"{format_value(vbest)} m s at Gamma = {format_value(gbest)} I")
+                failed = [format_value(g) for g, v, _ in pts if v is None]
+                if failed:
+                    s += f"; Gamma = {', '.join(failed)} I did not complete"
+                out.append(s + ".")
+        # (c)
+        b_tv = _metric(base, "torque_variation_rate")
+        for r in rows:
+            if r["scenario"] == sc and r["controller"] == "nn" and r["variant"].startswith("tanh"):
+                eps = r["settings"].get("epsilon")
+                v, tv = _metric(r, "iae_position"), _metric(r, "torque_variation_rate")
+                if v is None or tv is None or b_tv is None:
+                    out.append(f"(c) On `{sc}`, tanh with eps = {format_value(eps)}: {_status_text(r)}.")
+                    continue
+                out.append(f"(c) On `{sc}`, tanh(e/eps) with eps = {format_value(eps)} instead of sign: torque "
+                           f"variation {format_value(tv)} against {format_value(b_tv)} N m/s ({_pct(tv, b_tv)}), "
+                           f"IAE {_pct(v, b_iae)}.")
+        # (d)
+        changes = []
+        for r in rows:
+            if r["scenario"] == sc and r["variant"] == "dt=0.01":
+                b = _find(rows, sc, r["controller"])
+                vb, vc = _metric(b, "iae_position"), _metric(r, "iae_position")
+                if vb is not None and vc is not None:
+                    changes.append((abs(_rel_change(vc, vb)), r["controller"], vc, vb))
+                elif vb is not None:
+                    changes.append((math.inf, r["controller"], None, vb))
+        if changes:
+            changes.sort(key=lambda c: -c[0])
+            worst = changes[0]
+            if worst[2] is None:
+                s = f"(d) On `{sc}`, at dt = 1e-2 `{worst[1]}` does not complete (it does at dt = 1e-3)"
+            else:
+                s = (f"(d) On `{sc}`, going from dt = 1e-3 to 1e-2 changes the IAE by at most "
+                     f"{worst[0] * 100:.2g} % (`{worst[1]}`: {format_value(worst[3])} -> {format_value(worst[2])} m s)")
+            out.append(s + ".")
+        z = _find(rows, sc, "nn", "zoh-100Hz")
+        if z is not None:
+            v = _metric(z, "iae_position")
+            out.append(f"(d) On `{sc}`, `nn` with the control held at 100 Hz: " +
+                       (f"IAE {format_value(v)} m s ({_pct(v, b_iae)})." if v is not None else _status_text(z) + "."))
+        # (e)
+        for ctrl in ("nn", "computed-torque"):
+            b = _find(rows, sc, ctrl)
+            vb = _metric(b, "iae_position")
+            for variant, what in (("d=0.1", "with d = 0.1 m"), ("plant=com", "with the `com` model as the plant")):
+                r = _find(rows, sc, ctrl, variant)
+                if r is None or vb is None:
+                    continue
+                v = _metric(r, "iae_position")
+                out.append(f"(e) On `{sc}`, `{ctrl}` {what}: " +
+                           (f"IAE {format_value(v)} m s ({_pct(v, vb)})." if v is not None else _status_text(r) + "."))
+    return out
+
+
+def _gamma_of(row) -> float:
+    g = (row.get("settings") or {}).get("overrides", {}).get("gains.Gamma")
+    return float(g[0]) if g else 1.0
+
+
+# =========================================================================== the document
+
+
+def _run_id(row) -> str:
+    return _code(row["id"])
+
+
+def _metric_cells(rows: Sequence[Mapping], keys: Sequence[str], *, mark_best: bool = True) -> list[list[str]]:
+    best = {}
+    if mark_best:
+        for k in keys:
+            vals = [_metric(r, k) for r in rows]
+            vals = [v for v in vals if v is not None]
+            if len(vals) >= 2:
+                best[k] = min(vals) if k in LOWER_IS_BETTER else max(vals)
+    out = []
+    for r in rows:
+        cells = []
+        for k in keys:
+            v = _metric(r, k)
+            if r["status"] != "ok":
+                cells.append(r["status"])
+            elif v is None:
+                cells.append(DASH)
+            else:
+                s = format_value(v)
+                cells.append(f"**{s}**" if k in best and v == best[k] else s)
+        out.append(cells)
+    return out
+
+
+def _metrics_table(rows: Sequence[Mapping], *, label_col: str, labels: Sequence[str],
+                   keys: Sequence[str] | None = None, mark_best: bool = True, caption: str = "") -> Table:
+    keys = list(keys or [k for k, _ in METRIC_COLUMNS])
+    heads = dict(METRIC_COLUMNS)
+    header = ["run", label_col, "status", *[heads[k] for k in keys]]
+    cells = _metric_cells(rows, keys, mark_best=mark_best)
+    body = [[_run_id(r), lab, _status_text(r), *c] for r, lab, c in zip(rows, labels, cells)]
+    return Table(header, body, "runs", ["id", "", "status", *[f"metrics.{k}" for k in keys]], caption)
+
+
+def _fig(data: ReportData, key: str, caption: str) -> list[Block]:
+    path = data.figures.get(key)
+    return [Image(path, caption)] if path else []
+
+
+def build_document(data: ReportData) -> list[Block]:
+    """The report as blocks (see :func:`render_markdown`, :func:`render_html`)."""
+    rows = data.rows
+    B: list[Block] = []
+    n_fail = sum(r["status"] != "ok" for r in rows)
+    scen_names = _scenario_order(rows)
+    controllers = list(dict.fromkeys(r["controller"] for r in rows if "main" in _tables_of(r)))
+    B.append(Heading(1, "Hu & Yang (2001): comparative study" + (" (quick run)" if data.quick else "")))
+    B.append(Para(
+        f"Generated by {_code(data.command or 'python -m toolbox study')} from {len(rows)} simulations "
+        f"({len(scen_names)} scenarios, {len(controllers)} controllers plus ablations); "
+        f"{n_fail} did not complete and are shown as such. Source hash {_code(data.source_hash[:16])}"
+        + (f", commit {_code(data.git_commit[:12])}" if data.git_commit else "") + ". "
+        "Every number below is read from `metrics.json` in this directory; the findings are generated from "
+        "those numbers."))
+    if data.quick:
+        B.append(Para("**Quick run**: every scenario at dt = 1e-2 s with a reduced set of ablations. The full "
+                      "study is `python -m toolbox study`."))
+    sections = ["Findings", "Controllers", *[f"Scenario {s}" for s in scen_names], "Ablations", "Errata",
+                "Lyapunov verification", "Reproducibility", "Performance"]
+    B.append(Para("Contents: " + " · ".join(f"[{s}](#{_slug(s)})" for s in sections)))
+
+    # findings
+    B.append(Heading(2, "Findings"))
+    B.append(Bullets(findings(rows, data.scenarios) or ["No run completed: no findings."]))
+
+    # controllers
+    B.append(Heading(2, "Controllers"))
+    B.append(Bullets([f"{_code(c)}: {data.controllers.get(c) or 'no description in the registry'}"
+                      for c in controllers]))
+
+    # scenarios
+    for sc in scen_names:
+        info = data.scenarios.get(sc, {})
+        B.append(Heading(2, f"Scenario {sc}"))
+        main = _main_rows(rows, sc)
+        dts = sorted({(r["settings"].get("overrides") or {}).get("dt", info.get("dt")) for r in main} - {None})
+        if info.get("description") or dts:
+            B.append(Para((info.get("description") or "") + " Horizon T = "
+                          f"{format_value(info.get('T'))} s, integration step dt = "
+                          f"{' / '.join(format_value(d) for d in dts)} s in the runs below"
+                          + (f" (the scenario file's dt = {format_value(info.get('dt'))} s)"
+                             if dts != [info.get('dt')] else "") + "."))
+        B.append(Heading(3, f"{sc}: metrics"))
+        B.append(_metrics_table(main, label_col="controller", labels=[r["controller"] for r in main],
+                                caption="Best value per column in bold (lower is better for every column)."))
+        B += _fig(data, f"{sc}/overlay", f"{sc}: position error of every controller (log scale), event marked")
+        if sc in data.animations:
+            B.append(Para(f"Animation of every controller on this path: [{data.animations[sc]}]"
+                          f"({data.animations[sc]})."))
+        B.append(Heading(3, f"{sc}: the paper's panels for each controller"))
+        B.append(Para("A: reference path (solid) and robot path (dash-dot); B: tracking errors in X, Y and "
+                      "orientation; C: linear and angular velocity; D: wheel torques (as in Figs 3-5)."))
+        for r in main:
+            if r["status"] == "failed":
+                B.append(Para(f"`{r['id']}`: **failed**, no figure ({r.get('message', '')})."))
+                continue
+            cap = f"{sc} / {r['controller']}" + ("" if r["status"] == "ok" else f" ({_status_text(r)})")
+            B += _fig(data, f"{sc}/{r['controller']}", cap)
+        # learning
+        learners = [r for r in main if r.get("learning")]
+        B.append(Heading(3, f"{sc}: learning"))
+        if learners:
+            ln0 = learners[0]["learning"]
+            B.append(Para(
+                "The network weights W estimate phi = [m, I, m d^2] (the derivation's regressor for the `paper` "
+                "model). With the regressor's second and third columns equal up to sign, only "
+                f"{', '.join(ln0['names'])} are identifiable; the table compares "
+                f"{', '.join(ln0['estimate_names'])} with them (after the payload change: its new values)."))
+            header = ["run", "status"]
+            cols = ["id", "status"]
+            for j, (n, en) in enumerate(zip(ln0["names"], ln0["estimate_names"])):
+                header += [f"true {n}", f"{en} (end)", f"rel. error {en}"]
+                cols += [f"learning.true.{j}", f"learning.estimate.{j}", f"learning.relative_error.{j}"]
+            header.append("settled")
+            cols.append("learning.settled")
+            body = []
+            for r in learners:
+                ln = r["learning"]
+                row = [_run_id(r), _status_text(r)]
+                for j in range(len(ln["names"])):
+                    row += [format_value(ln["true"][j]), format_value(ln["estimate"][j]),
+                            format_value(ln["relative_error"][j])]
+                row.append(format_value(bool(ln["settled"])))
+                body.append(row)
+            B.append(Table(header, body, "runs", cols))
+            B += _fig(data, f"{sc}/learning", f"{sc}: identifiable weight combinations against the true parameters")
+        else:
+            B.append(Para("No run with learned weights completed on this scenario."))
+        # Lyapunov
+        lys = [r for r in main if r.get("lyapunov") and r["controller"] in ("nn", "nn-printed")]
+        B.append(Heading(3, f"{sc}: Lyapunov function L(t)"))
+        if lys:
+            header = ["run", "L(0)", "L(end)", "max L", "share of steps with L growing", "largest growth"]
+            cols = ["id", "lyapunov.L0", "lyapunov.L_final", "lyapunov.L_max", "lyapunov.increase_fraction",
+                    "lyapunov.max_increase"]
+            body = [[_run_id(r), *[format_value(r["lyapunov"][k]) for k in
+                                   ("L0", "L_final", "L_max", "increase_fraction", "max_increase")]] for r in lys]
+            B.append(Table(header, body, "runs", cols))
+            B += _fig(data, f"{sc}/lyapunov", f"{sc}: L(t) of (31) for nn and nn-printed")
+        else:
+            B.append(Para("The simulator reported no L(t) for `nn` / `nn-printed` on this scenario."))
+
+    # ablations
+    B.append(Heading(2, "Ablations"))
+    from .study import TABLES  # noqa: PLC0415
+
+    for tname in ("learning", "gamma", "robust", "step", "model"):
+        trs = [(lab, r) for r in rows for t, lab in r.get("tables", []) if t == tname]
+        if not trs:
+            continue
+        B.append(Heading(3, TABLES[tname]))
+        B.append(Para(_ABLATION_TEXT[tname]))
+        for sc in scen_names:
+            sub = [(lab, r) for lab, r in trs if r["scenario"] == sc]
+            if not sub:
+                continue
+            B.append(_metrics_table([r for _, r in sub], label_col="variant", labels=[lab for lab, _ in sub],
+                                    caption=f"**{sc}** (best per column in bold)"))
+        B += _fig(data, f"ablation/{tname}", TABLES[tname])
+
+    # errata
+    B.append(Heading(2, "Errata"))
+    B += _errata_blocks(data)
+
+    # Lyapunov verification and linearisation (other commands' reports)
+    B.append(Heading(2, "Lyapunov verification"))
+    if "lyapunov" in data.links:
+        B.append(Para(f"The numerical verification of L and L-dot along the closed loop (`python -m toolbox "
+                      f"verify`) is in [{data.links['lyapunov']}]({data.links['lyapunov']})."))
+    else:
+        B.append(Para("No verification report found (`python -m toolbox verify --out reports/lyapunov` writes it; "
+                      "`make study` runs both)."))
+    if "linearize" in data.links:
+        B.append(Para(f"Poles and damping of the exactly linearised loops (`python -m toolbox linearize`): "
+                      f"[{data.links['linearize']}]({data.links['linearize']})."))
+    if "gains" in data.links:
+        B.append(Para(f"The paper's gains against designed ones: [{data.links['gains']}]({data.links['gains']})."))
+
+    # reproducibility
+    B.append(Heading(2, "Reproducibility"))
+    B.append(Para(f"Command: {_code(data.command)}"))
+    B.append(Bullets([f"{k}: {_code(v)}" for k, v in data.versions.items()]
+                     + [f"source hash (SHA-256 of `toolbox/`, `derivation/` and the scenario files): "
+                        f"{_code(data.source_hash)}"]
+                     + ([f"git commit: {_code(data.git_commit)}"] if data.git_commit else [])))
+    B.append(Heading(3, "Values the paper leaves out, and the choices made"))
+    items = []
+    for sc in scen_names:
+        info = data.scenarios.get(sc, {})
+        items += [f"{_code(sc)} {c}" for c in info.get("choices", [])]
+        items += [f"{_code(sc)} note: {n}" for n in info.get("notes", [])]
+    items += [f"study: {c}" for c in _STUDY_CHOICES]
+    items += [f"report: {n}" for n in data.notes]
+    B.append(Bullets(items))
+    B.append(Heading(3, "Scenario files"))
+    for sc in scen_names:
+        info = data.scenarios.get(sc, {})
+        if info.get("toml"):
+            B.append(Details(f"{sc}: {info.get('source') or sc + '.toml'}", [Code(info["toml"], "toml")]))
+
+    # performance
+    B.append(Heading(2, "Performance"))
+    t = data.timings
+    B.append(Para("Wall-clock times of this run: " + ", ".join(f"{k} {v:.1f} s" for k, v in t.items()) + "."))
+    slow = sorted(rows, key=lambda r: -r.get("wall_time", 0))[:8]
+    B.append(Table(["run", "wall time [s]"], [[_run_id(r), format_value(r.get("wall_time"), 3)] for r in slow],
+                   "runs", ["id", "wall_time"], caption="Slowest runs (batched runs share their batch's time equally)."))
+    return B
+
+
+_ABLATION_TEXT = {
+    "learning": "`nn` with the robust term of (29) removed (simulator option `robust='none'`), and with the "
+                "learning rate set to zero (the weights stay at W0 = 0).",
+    "gamma": "Learning rate Gamma = g I for g = 0, 1, 10, 100 with the derived learning law (`nn`) and the "
+             "printed one (38) (`nn-printed`); g = 1 is the scenario's value.",
+    "robust": "The robust term with sgn(e_c) (baseline) against the smooth tanh(e_c / eps): tracking error "
+              "(IAE) against chattering (torque variation per second over the second half of the run).",
+    "step": "Every controller integrated with dt = 1e-2 s beside the scenario's 1e-3 s, and `nn` integrated at "
+            "1e-3 s with its control computed at 100 Hz and held in between (zero-order hold).",
+    "model": "The mass-centre offset d = 0.1 m (plant and controller), and the `com` reading of the model "
+             "(I about the mass centre) as the plant while the controller keeps the `paper` model.",
+}
+
+_STUDY_CHOICES = (
+    "position error = distance between the reference point and the robot's point (x, y); IAE integrates it "
+    "over the whole run (trapezoid rule)",
+    "chattering is measured by the torque variation rate: total variation of both wheel torques per second "
+    "over the second half of the run",
+    "'without the robust term' removes gamma of (29) entirely (simulator option robust='none')",
+    "learning frozen: Gamma = 0 (weights stay at W0 = 0)",
+    "the Gamma sweep multiplies the identity of the weights' dimension: 0, 1, 10, 100",
+    "tanh robust term: tanh(e_c / eps) with eps = 0.01 and 0.05",
+    "zero-order hold: control computed every 0.01 s and held, plant integrated at the scenario's step",
+    "a weight estimate counts as converged within 5 % of the true base parameter, and as settled when it "
+    "moves by less than 1 % over the last 10 % of the run",
+)
+
+# what each printed equation changes in the simulation, and where the study measures it:
+# equation -> (description, [(scenario-independent) comparison: (controller, variant), (controller, variant)])
+_ERRATA_MEASURES: dict[str, tuple[str, tuple[str, str], tuple[str, str]]] = {
+    "(38)": ("the sign of the learning law", ("nn", "baseline"), ("nn-printed", "baseline")),
+    "(29)": ("the robust term as printed", ("nn", "baseline"), ("nn-literal", "baseline")),
+    "(17)": ("phi as printed (matters only with d != 0)", ("nn", "baseline"), ("nn", "d=0.1")),
+    "(15)": ("the reduced inertia (which point I refers to)", ("nn", "baseline"), ("nn", "plant=com")),
+    "(14)": ("the inertia matrix (which point I refers to)", ("nn", "baseline"), ("nn", "plant=com")),
+}
+
+
+def _errata_blocks(data: ReportData) -> list[Block]:
+    out: list[Block] = []
+    if not data.errata:
+        out.append(Para("No errata found (`python -m derivation` writes `reports/derivation/errata.json`; "
+                        "`make study` runs it first)."))
+        return out
+    link = "../derivation/errata.md"
+    out.append(Para(f"Verdicts of the derivation (`python -m derivation`; full text with printed and derived "
+                    f"forms in [{link}]({link})). {sum(e.get('verdict') == 'differs' for e in data.errata)} of "
+                    f"{len(data.errata)} printed entries differ from the derivation."))
+    header = ["#", "equation", "quantity", "verdict", "explanation"]
+    body = []
+    for i, e in enumerate(data.errata):
+        expl = " ".join(str(e.get("explanation", "")).split())
+        body.append([str(i), str(e.get("equation", "")), str(e.get("quantity", "")), str(e.get("verdict", "")),
+                     expl[:300] + ("…" if len(expl) > 300 else "")])
+    out.append(Table(header, body, "errata", ["index", "equation", "quantity", "verdict", ""]))
+    out.append(Heading(3, "What the differing entries change in simulation"))
+    lines = []
+    for e in data.errata:
+        if e.get("verdict") != "differs":
+            continue
+        eq = str(e.get("equation", ""))
+        what = f"{eq} {e.get('quantity', '')}"
+        meas = _ERRATA_MEASURES.get(eq)
+        if meas is None:
+            lines.append(f"{what}: not an input of any simulated controller or plant; not measured by the study.")
+            continue
+        desc, (ca, va), (cb, vb) = meas
+        parts = []
+        for sc in _scenario_order(data.rows):
+            ra, rb = _find(data.rows, sc, ca, va), _find(data.rows, sc, cb, vb)
+            if ra is None or rb is None:
+                continue
+            a, b = _metric(ra, "iae_position"), _metric(rb, "iae_position")
+            if a is not None and b is not None:
+                parts.append(f"{sc}: IAE {format_value(a)} -> {format_value(b)} m s ({_pct(b, a)})")
+            else:
+                parts.append(f"{sc}: `{rb['id']}` {_status_text(rb)}" if b is None else f"{sc}: `{ra['id']}` "
+                             f"{_status_text(ra)}")
+        cmp_ = f"`{ca}`{'' if va == 'baseline' else ' ' + va} against `{cb}`{'' if vb == 'baseline' else ' ' + vb}"
+        lines.append(f"{what} ({desc}): {cmp_} — " + ("; ".join(parts) if parts else "not run in this study") + ".")
+    out.append(Bullets(lines or ["No entry differs."]))
+    return out
+
+
+# =========================================================================== files
+
+
+def metrics_csv(rows: Sequence[Mapping]) -> str:
+    """One CSV line per run (settings and metrics flattened; lists joined by ';')."""
+    flat = []
+    for r in rows:
+        d = {"id": r["id"], "scenario": r["scenario"], "controller": r["controller"], "variant": r["variant"],
+             "status": r["status"], "message": r.get("message", "")}
+        for k, v in r["settings"].items():
+            d[f"settings.{k}"] = json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else v
+        for k, v in (r.get("metrics") or {}).items():
+            d[f"metrics.{k}"] = ";".join(repr(x) for x in v) if isinstance(v, list) else v
+        d["wall_time"] = r.get("wall_time")
+        flat.append(d)
+    cols = list(dict.fromkeys(k for d in flat for k in d))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
+    w.writeheader()
+    for d in flat:
+        w.writerow({k: ("" if d.get(k) is None else d.get(k)) for k in cols})
+    return buf.getvalue()
+
+
+def write_atomically(out: Path, build: Callable[[Path], None]) -> Path:
+    """Run ``build(tmp)`` on a fresh directory next to ``out``, then swap it in.
+
+    If ``build`` raises, the temporary directory is removed and ``out`` is left as
+    it was.  The swap is two renames (old out of the way, new in place), so the
+    window without a report is a few microseconds."""
+    out = Path(out).resolve()
+    parent = out.parent
+    parent.mkdir(parents=True, exist_ok=True)
+    _clean_stale(parent, out.name)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
+    try:
+        build(tmp)
+        os.chmod(tmp, 0o755)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if out.exists():
+        old = parent / f".{out.name}.old-{os.getpid()}-{time.time_ns()}"
+        os.rename(out, old)
+    os.rename(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return out
+
+
+def _clean_stale(parent: Path, name: str, age: float = 3600.0) -> None:
+    now = time.time()
+    for p in parent.glob(f".{name}.*"):
+        if p.is_dir() and (".tmp-" in p.name or ".old-" in p.name):
+            try:
+                if now - p.stat().st_mtime > age:
+                    shutil.rmtree(p, ignore_errors=True)
+            except OSError:
+                pass
+
+
+def _relative_links(out: Path) -> dict[str, str]:
+    """Reports of the other commands next to ``out`` (``reports/``), as paths relative to ``out``."""
+    links = {}
+    parent = out.parent
+    if (parent / "lyapunov" / "verify.md").is_file():
+        links["lyapunov"] = "../lyapunov/verify.md"
+    for name, fname in (("linearize", "linearization.md"), ("gains", "gains.md")):
+        found = sorted(p for p in parent.glob(f"*/{fname}") if p.parent.resolve() != out)
+        if found:
+            links[name] = f"../{found[0].parent.name}/{fname}"
+    if (parent / "derivation" / "errata.md").is_file():
+        links["errata"] = "../derivation/errata.md"
+    return links
+
+
+def write_report(study, out: str | Path, *, command: str = "", animate: bool = False, workers: int = 2,
+                 errata_path: Path | None = None, progress: bool = True, started: float | None = None,
+                 _fail_after: str | None = None) -> ReportData:
+    """Figures, report.md, report.html, metrics.json, metrics.csv (and GIFs with
+    ``animate``) for ``study``, written atomically to ``out``.  ``started``: the
+    ``time.perf_counter()`` at the start of the whole command, for the "total" time.
+
+    ``_fail_after`` (tests only) raises after the named stage to check that a crash
+    leaves the previous report in place."""
+    from . import figures  # noqa: PLC0415 - matplotlib is imported only when writing
+
+    out = Path(out)
+    data = report_data(study, command=command, errata_path=errata_path, links=_relative_links(out.resolve()))
+
+    def build(tmp: Path) -> None:
+        t0 = time.perf_counter()
+        data.figures, errors = figures.render_jobs(figures.study_figure_jobs(study), tmp / "figures",
+                                                   workers=workers, progress=progress)
+        data.notes += errors
+        if _fail_after == "figures":
+            raise RuntimeError("injected failure after figures")
+        data.timings["figures"] = time.perf_counter() - t0
+        if animate:
+            t1 = time.perf_counter()
+            from . import animate as anim  # noqa: PLC0415
+
+            data.animations, notes = anim.render_animations(study, tmp / "animations")
+            data.notes += notes
+            data.timings["animations"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        if started is not None:
+            data.timings["total"] = t2 - started
+        blocks = build_document(data)
+        md = render_markdown(blocks)
+        (tmp / "report.md").write_text(md, encoding="utf-8")
+        page = render_html(blocks, title="Hu & Yang comparative study",
+                           image_loader=lambda rel: (tmp / rel).read_bytes())
+        (tmp / "report.html").write_text(page, encoding="utf-8")
+        if _fail_after == "report":
+            raise RuntimeError("injected failure after report.md")
+        data.timings["report"] = time.perf_counter() - t2
+        (tmp / "metrics.json").write_text(json.dumps(data.metrics_json(), indent=1, sort_keys=False,
+                                                     allow_nan=False) + "\n", encoding="utf-8")
+        (tmp / "metrics.csv").write_text(metrics_csv(data.rows), encoding="utf-8")
+
+    write_atomically(out, build)
+    return data
