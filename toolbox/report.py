@@ -291,7 +291,8 @@ def render_html(blocks: Sequence[Block], *, title: str, image_loader: Callable[[
             elif isinstance(b, Image):
                 data = base64.b64encode(image_loader(b.path)).decode("ascii")
                 alt = html.escape(b.caption)
-                body.append(f'<figure><img alt="{alt}" src="data:image/png;base64,{data}">'
+                mime = "image/gif" if b.path.endswith(".gif") else "image/png"
+                body.append(f'<figure><img alt="{alt}" src="data:{mime};base64,{data}">'
                             f"<figcaption>{_inline_html(b.caption)}</figcaption></figure>")
             elif isinstance(b, Code):
                 body.append(f"<pre><code>{html.escape(b.text.rstrip())}</code></pre>")
@@ -761,8 +762,11 @@ def build_document(data: ReportData) -> list[Block]:
                                 caption="Best value per column in bold (lower is better for every column)."))
         B += _fig(data, f"{sc}/overlay", f"{sc}: position error of every controller (log scale), event marked")
         if sc in data.animations:
-            B.append(Para(f"Animation of every controller on this path: [{data.animations[sc]}]"
-                          f"({data.animations[sc]})."))
+            anim = data.animations[sc]
+            if anim.endswith(".gif"):
+                B.append(Image(anim, f"{sc}: every controller on the path (reference point red; robot not to scale)"))
+            else:
+                B.append(Para(f"Animation frames of every controller on this path: `{anim}/`."))
         B.append(Heading(3, f"{sc}: the paper's panels for each controller"))
         B.append(Para("A: reference path (solid) and robot path (dash-dot); B: tracking errors in X, Y and "
                       "orientation; C: linear and angular velocity; D: wheel torques (as in Figs 3-5)."))
