@@ -1,0 +1,293 @@
+"""The study report (toolbox.report): tables traceable to metrics.json, generated findings,
+failed runs shown as failed, atomic writing, a self-contained HTML file."""
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from tests.test_study import fake
+from toolbox.report import (
+    DASH,
+    build_document,
+    findings,
+    render_markdown,
+    scenario_choices,
+    write_report,
+)
+from toolbox.study import run_study, study_plan
+
+ERRATA = [
+    {"equation": "(38)", "quantity": "Wdot", "verdict": "differs", "printed": "-Gamma Y^T e_c",
+     "derived": "Gamma Y^T e_c", "difference": "2 Gamma Y^T e_c", "explanation": "sign of the learning law"},
+    {"equation": "(15)", "quantity": "Mbar", "verdict": "matches", "printed": "", "derived": "", "difference": "0",
+     "explanation": "as printed | with a pipe"},
+    {"equation": "(7)", "quantity": "reduced dynamics", "verdict": "differs", "printed": "", "derived": "",
+     "difference": "x", "explanation": "something not simulated"},
+]
+
+
+def small_study(**fake_kw):
+    plan = study_plan(["line", "ellipse"], ["nn", "nn-printed", "kinematic"], quick=True)
+    return run_study(plan, simulate=fake(**fake_kw), progress=False, quick=True)
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    """A report with one failed and one diverged run (written once for the module)."""
+    tmp = tmp_path_factory.mktemp("study")
+    errata = tmp / "errata.json"
+    errata.write_text(json.dumps(ERRATA))
+    study = small_study(fail_on=[("ellipse", "kinematic")], diverge_on=[("line", "nn-printed")])
+    out = tmp / "paper-study"
+    data = write_report(study, out, command="python -m toolbox study --quick", errata_path=errata, progress=False)
+    return out, data, study
+
+
+# --------------------------------------------------------------------------- parsing helpers
+
+_TABLE_META = re.compile(r"^<!-- table (\{.*\}) -->$")
+
+
+def _cells(line: str) -> list[str]:
+    inner = line.strip()[1:-1]
+    parts = re.split(r"(?<!\\)\|", inner)
+    return [p.strip().replace("\\|", "|") for p in parts]
+
+
+def parse_tables(md: str) -> list[tuple[dict, list[str], list[list[str]]]]:
+    lines = md.splitlines()
+    out = []
+    for i, line in enumerate(lines):
+        m = _TABLE_META.match(line.strip())
+        if not m:
+            continue
+        meta = json.loads(m.group(1))
+        header = _cells(lines[i + 1])
+        assert set(lines[i + 2].replace("|", "")) <= {"-"}, lines[i + 2]
+        rows = []
+        for row_line in lines[i + 3:]:
+            if not row_line.startswith("|"):
+                break
+            rows.append(_cells(row_line))
+        out.append((meta, header, rows))
+    return out
+
+
+def _get(row, path):
+    node = row
+    for part in path.split("."):
+        if isinstance(node, dict):
+            node = node.get(part)
+        elif isinstance(node, list):
+            node = node[int(part)]
+        else:
+            return None
+    return node
+
+
+def _check_cell(cell: str, value, row, path):
+    cell = cell.replace("**", "")
+    if path == "status":
+        assert (cell == "ok") == (row["status"] == "ok") and cell.startswith(row["status"]), (cell, row["status"])
+        return
+    if path.startswith("metrics.") and row["status"] != "ok":
+        assert cell == row["status"], (row["id"], path, cell)
+        return
+    if value is None:
+        assert cell == DASH, (row["id"], path, cell)
+    elif isinstance(value, bool):
+        assert cell == ("yes" if value else "no"), (row["id"], path, cell)
+    elif isinstance(value, (int, float)):
+        got = float(cell)
+        assert got == pytest.approx(value, rel=1e-3, abs=1e-12), (row["id"], path, cell, value)
+    else:
+        assert cell == str(value), (row["id"], path, cell, value)
+
+
+# --------------------------------------------------------------------------- tests
+
+
+def test_every_table_value_is_traceable_to_metrics_json(report):
+    out, _, _ = report
+    md = (out / "report.md").read_text()
+    metrics = json.loads((out / "metrics.json").read_text())
+    runs = {r["id"]: r for r in metrics["runs"]}
+    tables = parse_tables(md)
+    assert len(tables) >= 10
+    checked = 0
+    for meta, header, rows in tables:
+        cols = meta["columns"]
+        assert len(cols) == len(header)
+        for cells in rows:
+            assert len(cells) == len(header), cells
+            if meta["source"] == "runs":
+                row = runs[cells[0].strip("`")]
+            else:
+                assert meta["source"] == "errata"
+                row = ERRATA[int(cells[0])]
+            for cell, path in zip(cells[1:], cols[1:]):
+                if not path:
+                    continue
+                _check_cell(cell, _get(row, path), row, path)
+                checked += 1
+    assert checked > 100
+    # every run of the study appears in some table; the main tables list every controller
+    in_tables = {cells[0].strip("`") for meta, _, rows in tables if meta["source"] == "runs" for cells in rows}
+    assert set(runs) <= in_tables | {r for r in runs if "main" not in [t[0] for t in runs[r]["tables"]]}
+
+
+def test_best_value_per_column_is_marked(report):
+    out, _, _ = report
+    md = (out / "report.md").read_text()
+    meta, header, rows = next(t for t in parse_tables(md) if t[2] and t[2][0][0] == "`line/nn/baseline`")
+    col = header.index("IAE [m s]")
+    vals = [(float(r[col].strip("*")), r[col].startswith("**")) for r in rows if r[col] not in ("diverged", "failed")]
+    best = min(v for v, _ in vals)
+    assert [b for v, b in vals] == [v == best for v, _ in vals]
+
+
+def test_failed_and_diverged_runs_are_shown_not_dropped(report):
+    out, data, _ = report
+    md = (out / "report.md").read_text()
+    assert re.search(r"\| `ellipse/kinematic/baseline` \| kinematic \| failed \(RuntimeError: synthetic failure", md)
+    assert re.search(r"\| `line/nn-printed/baseline` \| nn-printed \| diverged at t = ", md)
+    runs = {r["id"]: r for r in json.loads((out / "metrics.json").read_text())["runs"]}
+    assert runs["ellipse/kinematic/baseline"]["status"] == "failed"
+    assert runs["line/nn-printed/baseline"]["status"] == "diverged"
+    assert "figures/ellipse-kinematic.png" not in md  # no figure for a run without a result
+    assert "figures/line-nn-printed.png" in md  # a diverged run is drawn up to the blow-up
+    text = " ".join(findings(data.rows, data.scenarios))
+    assert "`kinematic` failed" in text and "`nn-printed` diverged at t =" in text
+
+
+def test_metrics_files(report):
+    out, _, study = report
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"runs", "versions", "source_hash"} <= set(metrics)
+    assert {"python", "numpy", "casadi", "matplotlib"} <= set(metrics["versions"])
+    assert re.fullmatch(r"[0-9a-f]{64}", metrics["source_hash"])
+    assert len(metrics["runs"]) == len(study.records)
+    for r in metrics["runs"]:
+        assert {"scenario", "controller", "variant", "settings", "metrics"} <= set(r)
+    with (out / "metrics.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["id"] for r in rows] == [r["id"] for r in metrics["runs"]]
+    for c, j in zip(rows, metrics["runs"]):
+        v = j["metrics"]["iae_position"]
+        assert (c["metrics.iae_position"] == "") if v is None else float(c["metrics.iae_position"]) == v
+    for f in (out / "figures").glob("*.png"):
+        assert (out / "figures" / (f.stem + ".svg")).is_file()
+
+
+def test_report_contents(report):
+    out, _, _ = report
+    md = (out / "report.md").read_text()
+    for needle in ("## Findings", "## Scenario line", "## Scenario ellipse", "line: learning", "Lyapunov function L(t)",
+                   "(a) Robust term", "(b) Learning rate", "(c) Robust term", "(e) Model readings", "## Errata",
+                   "## Reproducibility", "python -m toolbox study --quick", "```toml", "[gains] `kd = [1.0, 1.0]`",
+                   "figures/line-error-overlay.png", "figures/ellipse-learning.png", "figures/ablation-robust.png"):
+        assert needle in md, needle
+    # errata: one line per differing entry, with the study's numbers where it measures them
+    assert re.search(r"- \(38\) Wdot \(the sign of the learning law\): `nn` against `nn-printed` — ", md)
+    assert re.search(r"ellipse: IAE [0-9.e+-]+ -> [0-9.e+-]+ m s", md)
+    assert "- (7) reduced dynamics: not an input of any simulated controller or plant" in md
+    # every relative figure path exists
+    for path in re.findall(r"\]\((figures/[^)]+)\)", md):
+        assert (out / path).is_file(), path
+
+
+def test_html_is_self_contained(report):
+    out, _, _ = report
+    page = (out / "report.html").read_text()
+    md = (out / "report.md").read_text()
+    assert page.count("<img ") == md.count("![")
+    for attr, value in re.findall(r"""\b(src|href|srcset|action|poster|data)\s*=\s*["']([^"']*)["']""", page):
+        if attr == "src":
+            assert value.startswith("data:image/"), value[:60]
+        elif attr == "href":
+            assert value.startswith("#"), value
+    assert "url(" not in page and "@import" not in page and "<link" not in page and "<script" not in page
+    assert not re.search(r"https?://", page)
+    ids = set(re.findall(r'id="([^"]+)"', page))
+    for target in re.findall(r'href="#([^"]+)"', page):
+        assert target in ids, target
+
+
+def test_findings_follow_the_numbers(report):
+    _, data, _ = report
+    rows = copy.deepcopy(data.rows)
+    scen = data.scenarios
+
+    def set_iae(controller, scenario, value):
+        r = next(r for r in rows if r["id"] == f"{scenario}/{controller}/baseline")
+        r["status"] = "ok"
+        r["metrics"]["iae_position"] = value
+
+    set_iae("nn", "line", 1.0)
+    set_iae("kinematic", "line", 2.0)
+    set_iae("nn-printed", "line", 4.0)
+    a = findings(rows, scen)
+    line_a = next(s for s in a if s.startswith("On `line`, `"))
+    assert line_a.startswith("On `line`, `nn` has the lowest IAE") and "50.0 % below the next best, `kinematic`" in line_a
+    set_iae("kinematic", "line", 0.5)
+    b = findings(rows, scen)
+    line_b = next(s for s in b if s.startswith("On `line`, `"))
+    assert line_b.startswith("On `line`, `kinematic` has the lowest IAE") and "`nn` ranks 2 of 3" in line_b
+    assert a != b
+    law = next(s for s in b if "derived learning law" in s and "`line`" in s)
+    assert "lower than the printed" in law and "4x" in law
+
+
+def test_findings_on_learning_convergence(report):
+    _, data, _ = report
+    rows = copy.deepcopy(data.rows)
+    nn = next(r for r in rows if r["id"] == "ellipse/nn/baseline")
+    nn["learning"] = dict(nn["learning"], estimate=[7.4, 3.7], true=[7.5, 3.75], relative_error=[0.0133, 0.0133],
+                          settled=True)
+    text = " ".join(findings(rows, data.scenarios))
+    assert "the weights of `nn` converge to the true base parameters within 1.3 %" in text
+    nn["learning"]["relative_error"] = [0.5, 0.01]
+    text = " ".join(findings(rows, data.scenarios))
+    assert "do not converge to the true base parameters (largest error 50 %)" in text
+
+
+def test_a_crash_half_way_leaves_the_previous_report(tmp_path):
+    study = run_study(study_plan(["circle"], ["kinematic"], quick=True), simulate=fake(), progress=False, quick=True)
+    out = tmp_path / "paper-study"
+    write_report(study, out, command="first", progress=False, workers=1)
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    for stage in ("figures", "report"):
+        with pytest.raises(RuntimeError, match="injected failure"):
+            write_report(study, out, command="second", progress=False, workers=1, _fail_after=stage)
+        after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+        assert after == before
+    assert [p.name for p in tmp_path.iterdir()] == ["paper-study"]  # no temporary directory left
+    write_report(study, out, command="third", progress=False, workers=1)
+    assert "third" in (out / "report.md").read_text()
+
+
+def test_scenario_choices_from_comments():
+    text = """T = 20.0  # choice: the paper does not state the horizon
+dt = 1e-3
+[gains]
+kd = [1.0, 1.0]   # choice: no value for k_d
+# choice: the start is not on the path;
+# we start at the bottom point.
+[friction]
+# no friction (choice: the paper mentions none)
+"""
+    got = scenario_choices(text)
+    assert got == ["`T = 20.0`: the paper does not state the horizon", "[gains] `kd = [1.0, 1.0]`: no value for k_d",
+                   "[gains] the start is not on the path; we start at the bottom point.",
+                   "[friction] no friction (choice: the paper mentions none)"]
+
+
+def test_markdown_escapes_pipes_in_cells(report):
+    _, data, _ = report
+    md = render_markdown(build_document(data))
+    assert "as printed \\| with a pipe" in md

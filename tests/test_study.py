@@ -1,0 +1,309 @@
+"""The study's run plan and runner (toolbox.study) against a synthetic simulator, and the
+committed report against a fresh ``--quick`` run of the real one.
+
+``fake_simulate`` is a small numpy stand-in for ``toolbox.simulate.simulate`` (also used
+by tests/test_report.py and tests/test_report_browser.py): the paper's controller
+structure closed around ``diag(m, I) nudot = taubar - friction`` with explicit Euler,
+so results have the shapes, events and rough behaviour of real runs at millisecond cost.
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+import subprocess
+import sys
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from toolbox.errors import UsageError
+from toolbox.result import SimulationResult
+from toolbox.study import (
+    CONTROLLERS,
+    MODEL_PARAMETERS,
+    ProgressBar,
+    RunSpec,
+    learning_summary,
+    lyapunov_summary,
+    run_study,
+    study_plan,
+    true_parameters,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+COMMITTED = ROOT / "reports" / "paper-study" / "metrics.json"
+
+_FACTOR = {"nn": 1.0, "nn-printed": 0.6, "nn-literal": 0.8, "computed-torque": 1.4,
+           "computed-torque-oracle": 1.5, "kinematic": 0.5, "ideal-kinematic": 2.0}
+
+
+def fake_simulate(*, scenario, controller, plant_model="paper", controller_model="paper", robust="sign",
+                  epsilon=0.05, gamma=None, control_period=None, plant="reduced", fail_on=(), diverge_on=(),
+                  coarse=None, **_ignored) -> SimulationResult:
+    """Synthetic closed loop (see the module docstring).  ``fail_on``/``diverge_on``: controller
+    names or (scenario, controller) pairs that raise / diverge half-way; ``coarse``: use this dt."""
+    if (scenario.name, controller) in fail_on or controller in fail_on:
+        raise RuntimeError(f"synthetic failure of {scenario.name}/{controller}")
+    if coarse is not None:
+        scenario = scenario.with_overrides({"dt": coarse})
+    t = scenario.time_grid()
+    n, dt = t.size - 1, scenario.dt
+    ref = scenario.reference.sample(t)
+    g, p = scenario.gains, scenario.params
+    f = _FACTOR.get(controller, 1.0)
+    k4 = np.array(g.K4) * f
+    kd = np.array(g.kd) * (0.0 if robust == "none" else 1.0)
+    Gam = np.array(g.Gamma)
+    q = np.zeros((n + 1, 3))
+    nu = np.zeros((n + 1, 2))
+    W = np.zeros((n + 1, len(g.W0)))
+    vc = np.zeros((n + 1, 2))
+    tau = np.zeros((n, 2))
+    L = np.zeros(n + 1)
+    q[0] = [scenario.initial.x, scenario.initial.y, scenario.initial.theta]
+    nu[0] = [scenario.initial.v, scenario.initial.omega]
+    W[0] = g.W0
+    vc_prev = None
+    for k in range(n + 1):
+        x, y, th = q[k]
+        c, s = np.cos(th), np.sin(th)
+        dx, dy = ref[k, 0] - x, ref[k, 1] - y
+        e1, e2 = c * dx + s * dy, -s * dx + c * dy
+        e3 = np.arctan2(np.sin(ref[k, 2] - th), np.cos(ref[k, 2] - th))
+        vr, wr = ref[k, 3], ref[k, 4]
+        vc[k] = [vr * np.cos(e3) + g.k1 * e1, wr + g.k2 * vr * e2 + g.k3 * vr * np.sin(e3)]
+        ec = vc[k] - nu[k]
+        L[k] = g.k1 * (e1**2 + e2**2) + 2 * g.k1 / g.k2 * (1 - np.cos(e3)) + 0.5 * (p.m * ec[0]**2 + p.I * ec[1]**2)
+        if k == n:
+            break
+        vcd = np.zeros(2) if vc_prev is None else (vc[k] - vc_prev) / dt
+        vc_prev = vc[k].copy()
+        Y = np.array([[vcd[0], 0, 0], [0, vcd[1], -vcd[1]]])[:, : W.shape[1]]
+        shape = np.tanh(ec / epsilon) if robust == "tanh" else np.sign(ec)
+        taubar = Y @ W[k] + k4 * ec + kd * shape
+        tau[k] = [0.025 * taubar[0] + 0.05 * taubar[1], 0.025 * taubar[0] - 0.05 * taubar[1]]
+        pp = scenario.params_at(t[k])
+        fr = np.zeros(2) if scenario.friction is None else scenario.friction.levels(t[k]) * np.sign(nu[k])
+        nu[k + 1] = nu[k] + dt * (taubar - fr) / np.array([pp.m, pp.I])
+        q[k + 1] = q[k] + dt * np.array([nu[k, 0] * c, nu[k, 0] * s, nu[k, 1]])
+        W[k + 1] = W[k] + dt * Gam * (Y.T @ ec)
+    diverged_at = None
+    if (scenario.name, controller) in diverge_on or controller in diverge_on:
+        h = n // 2
+        diverged_at = float(t[h])
+        for a in (q, nu, W, vc, L):
+            a[h:] = np.nan
+        tau[h:] = np.nan
+    return SimulationResult(
+        scenario=scenario.name, controller=controller, t=t, q=q, nu=nu, W=W, tau=tau, reference=ref, vc=vc,
+        extras={"L": L}, events=scenario.events, settings={"dt": dt, "robust": robust, "epsilon": epsilon},
+        success=diverged_at is None, message="" if diverged_at is None else "state blew up",
+        diverged_at=diverged_at)
+
+
+def fake(**kw):
+    """``fake_simulate`` with options bound (default: coarse dt = 0.05 for speed)."""
+    kw.setdefault("coarse", 0.05)
+    return partial(fake_simulate, **kw)
+
+
+# --------------------------------------------------------------------------- the plan
+
+
+def test_full_plan_covers_every_scenario_controller_and_ablation():
+    plan = study_plan()
+    keys = {s.key for s in plan}
+    for sc in ("line", "circle", "ellipse"):
+        for c in CONTROLLERS:
+            assert f"{sc}/{c}/baseline" in keys
+            assert f"{sc}/{c}/dt=0.01" in keys  # (d) every controller at the coarse step
+        for v in ("no-robust", "Gamma=0", "Gamma=10", "Gamma=100", "tanh-eps=0.01", "tanh-eps=0.05",
+                  "zoh-100Hz", "d=0.1", "plant=com"):
+            assert f"{sc}/nn/{v}" in keys, v
+        for v in ("Gamma=0", "Gamma=10", "Gamma=100"):
+            assert f"{sc}/nn-printed/{v}" in keys
+    # one simulation per distinct setting; the nn baseline is the reference row of every ablation
+    assert len({s.identity() for s in plan}) == len(plan)
+    base = next(s for s in plan if s.key == "line/nn/baseline")
+    assert {t for t, _ in base.tables} == {"main", "learning", "gamma", "robust", "step", "model"}
+    zoh = next(s for s in plan if s.key == "line/nn/zoh-100Hz")
+    assert zoh.settings()["control_period"] == 0.01 and zoh.settings()["overrides"] == {}
+    gam = next(s for s in plan if s.key == "line/nn-printed/Gamma=100")
+    assert gam.settings()["overrides"] == {"gains.Gamma": [100.0, 100.0, 100.0]}
+    com = next(s for s in plan if s.key == "ellipse/computed-torque/plant=com")
+    assert com.settings()["plant_model"] == "com" and com.settings()["controller_model"] == "paper"
+
+
+def test_quick_plan_is_smaller_and_its_main_runs_are_the_full_plans_coarse_runs():
+    full = {s.identity(): s for s in study_plan()}
+    quick = study_plan(quick=True)
+    assert len(quick) < len(full) / 1.5
+    main = [s for s in quick if any(t == "main" for t, _ in s.tables)]
+    assert len(main) == 3 * len(CONTROLLERS)
+    for s in main:
+        assert s.settings()["overrides"]["dt"] == 0.01
+        assert s.identity() in full, s.key  # same simulation as the full plan's (d) run
+        assert full[s.identity()].variant == "dt=0.01"
+
+
+def test_plan_selection_and_bad_names():
+    plan = study_plan(["circle"], ["nn", "kinematic"])
+    assert {s.scenario for s in plan} == {"circle"}
+    assert {s.controller for s in plan} == {"nn", "kinematic"}
+    with pytest.raises(UsageError) as exc:
+        study_plan(["square"], ["nn", "pid"])
+    msg = str(exc.value)
+    assert "square" in msg and "pid" in msg and "line" in msg and "computed-torque" in msg
+
+
+def test_true_parameters_match_the_derivation():
+    """MODEL_PARAMETERS (phi and its identifiable combinations) against the derivation."""
+    pytest.importorskip("sympy")
+    from derivation import models, symbols as S
+    from derivation.derive import derive
+
+    vals = {S.m: 10.0, S.I: 5.0, S.d: 0.1, S.R: 0.5, S.r: 0.05}
+    for name in ("paper", "com"):
+        d = derive(getattr(models, name)())
+        phi = np.array([float(x.subs(vals)) for x in d["phi"]])
+        phi_base = np.array([float(x.subs(vals)) for x in d["phi_base"]])
+        np.testing.assert_allclose(true_parameters(name, 10.0, 5.0, 0.1), phi, rtol=1e-12)
+        B = np.array(MODEL_PARAMETERS[name]["base_matrix"])
+        np.testing.assert_allclose(B @ phi, phi_base, rtol=1e-12)
+        assert len(MODEL_PARAMETERS[name]["phi"]) == len(phi)
+        assert len(MODEL_PARAMETERS[name]["phi_base"]) == len(phi_base)
+
+
+# --------------------------------------------------------------------------- running
+
+
+def test_runner_records_failed_and_diverged_runs_without_stopping():
+    plan = study_plan(["line", "circle"], ["nn", "kinematic", "computed-torque"], quick=True)
+    study = run_study(plan, simulate=fake(fail_on=[("circle", "kinematic")], diverge_on=[("line", "computed-torque")]),
+                      progress=False, quick=True)
+    assert [r.spec for r in study.records] == plan
+    failed = study.get("circle", "kinematic")
+    assert failed.status == "failed" and "synthetic failure" in failed.message and failed.result is None
+    assert failed.metrics["iae_position"] is None
+    div = study.get("line", "computed-torque")
+    assert div.status == "diverged" and div.metrics["diverged"] and div.metrics["iae_position"] is None
+    ok = study.get("line", "nn")
+    assert ok.status == "ok" and ok.metrics["iae_position"] > 0
+    assert ok.learning["names"] == ["m", "I - m d^2"] and ok.learning["true"] == [10.0, 5.0]
+    assert ok.lyapunov["L0"] > ok.lyapunov["L_final"]
+    row = ok.as_row()
+    json.dumps(row, allow_nan=False)
+    assert row["id"] == "line/nn/baseline" and row["settings"]["controller"] == "nn"
+
+
+def test_learning_summary_after_payload_change():
+    plan = [s for s in study_plan(["ellipse"], ["nn"], quick=True) if s.variant == "baseline"]
+    study = run_study(plan, simulate=fake(), progress=False)
+    rec = study.records[0]
+    ln = learning_summary(rec.result, study.scenarios["ellipse"])
+    assert ln["true"] == [7.5, 3.75]  # after the drop
+    assert ln["before_event"]["true"] == [10.0, 5.0]
+    est = rec.result.W[-1]
+    assert ln["estimate"] == pytest.approx([est[0], est[1] - est[2]])
+
+
+def test_lyapunov_summary_counts_growth():
+    t = np.linspace(0, 1, 11)
+    L = np.array([5, 4, 4.5, 3, 2, 2.5, 1, 0.5, 0.4, 0.3, 0.2])
+    res = _stub_result(t, L)
+    ly = lyapunov_summary(res)
+    assert ly["increase_fraction"] == pytest.approx(2 / 10)
+    assert ly["max_increase"] == pytest.approx(0.5)
+    assert ly["L0"] == 5 and ly["L_final"] == 0.2
+
+
+def _stub_result(t, L):
+    n = t.size
+    ref = np.zeros((n, 7))
+    ref[:, 3] = 1
+    return SimulationResult(scenario="s", controller="c", t=t, q=np.zeros((n, 3)), nu=np.zeros((n, 2)),
+                            W=np.zeros((n, 0)), tau=np.zeros((n - 1, 2)), reference=ref, vc=np.zeros((n, 2)),
+                            extras={"L": L}, events=(), settings={}, success=True, message="")
+
+
+def test_batches_are_used_and_mapped_back_in_order():
+    calls = []
+
+    def batch(*, scenarios, controller, **kw):
+        calls.append((controller, [s.with_overrides({}).gains.Gamma for s in scenarios]))
+        return [fake_simulate(scenario=s, controller=controller, **kw) for s in scenarios]
+
+    plan = study_plan(["circle"], ["nn"], quick=True)
+    study = run_study(plan, simulate=fake(), simulate_batch=batch, progress=False)
+    assert calls, "simulate_batch was not used"
+    for r in study.records:
+        assert r.status == "ok"
+        g = r.spec.overrides_dict().get("gains.Gamma")
+        if g is not None and r.result is not None:
+            assert np.all(r.result.W[-1] == r.result.W[0]) == (g[0] == 0.0)
+
+
+def test_progress_bar_is_one_line_per_update_when_not_a_tty():
+    buf = io.StringIO()
+    bar = ProgressBar(4, stream=buf, width=8)
+    for i in range(4):
+        bar.update(1, f"run {i}")
+    bar.close()
+    lines = buf.getvalue().splitlines()
+    assert len(lines) == 4 and lines[-1].startswith("[########]   4/4")
+
+
+def test_runspec_settings_are_json_and_identify_the_run():
+    a = RunSpec("line", "nn", "x", (("robust", "tanh"),), (("dt", 0.01),))
+    b = RunSpec("line", "nn", "other-name", (("robust", "tanh"),), (("dt", 0.01),))
+    assert a.identity() == b.identity()
+    assert json.loads(a.identity())["robust"] == "tanh"
+
+
+# --------------------------------------------------------------------------- committed report
+
+
+def _simulator_available() -> bool:
+    try:
+        import toolbox.simulate  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@pytest.mark.slow
+def test_fresh_quick_run_reproduces_the_committed_report(tmp_path):
+    """Decision: the committed full report contains every controller at dt = 1e-2 (ablation (d));
+    the quick plan's main runs have exactly those settings.  A fresh ``--quick`` run must
+    reproduce the committed metrics of every run whose settings coincide."""
+    if not COMMITTED.is_file():
+        pytest.skip("no committed reports/paper-study/metrics.json")
+    if not _simulator_available():
+        pytest.skip("toolbox.simulate is not available")
+    committed = json.loads(COMMITTED.read_text())
+    out = tmp_path / "quick"
+    proc = subprocess.run([sys.executable, "-m", "toolbox", "study", "--quick", "--quiet", "--out", str(out),
+                           "--controller", "nn,nn-printed,computed-torque,kinematic"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    fresh = json.loads((out / "metrics.json").read_text())
+    by_settings = {json.dumps(r["settings"], sort_keys=True): r for r in committed["runs"]}
+    matched = 0
+    for r in fresh["runs"]:
+        old = by_settings.get(json.dumps(r["settings"], sort_keys=True))
+        if old is None:
+            continue
+        matched += 1
+        assert r["status"] == old["status"], r["id"]
+        for k, v in r["metrics"].items():
+            w = old["metrics"][k]
+            if isinstance(v, float) and isinstance(w, float):
+                assert math.isclose(v, w, rel_tol=1e-6, abs_tol=1e-9), (r["id"], k, v, w)
+            elif isinstance(v, list) and isinstance(w, list):
+                np.testing.assert_allclose(v, w, rtol=1e-6, atol=1e-9, err_msg=f"{r['id']} {k}")
+            else:
+                assert v == w, (r["id"], k)
+    assert matched >= 3 * 4, f"only {matched} runs of the quick plan found in the committed report"
