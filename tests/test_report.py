@@ -44,7 +44,8 @@ def report(tmp_path_factory):
     errata.write_text(json.dumps(ERRATA))
     study = small_study(fail_on=[("ellipse", "kinematic")], diverge_on=[("line", "nn-printed")])
     out = tmp / "paper-study"
-    data = write_report(study, out, command="python -m toolbox study --quick", errata_path=errata, progress=False)
+    data = write_report(study, out, command="python -m toolbox study --quick", errata_path=errata, progress=False,
+                        figure_cache=tmp / "cache")
     return out, data, study
 
 
@@ -258,17 +259,34 @@ def test_findings_on_learning_convergence(report):
 
 def test_a_crash_half_way_leaves_the_previous_report(tmp_path):
     study = run_study(study_plan(["circle"], ["kinematic"], quick=True), simulate=fake(), progress=False, quick=True)
-    out = tmp_path / "paper-study"
-    write_report(study, out, command="first", progress=False, workers=1)
+    parent = tmp_path / "reports"
+    out = parent / "paper-study"
+    kw = dict(progress=False, workers=1, figure_cache=tmp_path / "cache")
+    write_report(study, out, command="first", **kw)
     before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     for stage in ("figures", "report"):
         with pytest.raises(RuntimeError, match="injected failure"):
-            write_report(study, out, command="second", progress=False, workers=1, _fail_after=stage)
+            write_report(study, out, command="second", _fail_after=stage, **kw)
         after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
         assert after == before
-    assert [p.name for p in tmp_path.iterdir()] == ["paper-study"]  # no temporary directory left
-    write_report(study, out, command="third", progress=False, workers=1)
+    assert [p.name for p in parent.iterdir()] == ["paper-study"]  # no temporary directory left
+    write_report(study, out, command="third", **kw)
     assert "third" in (out / "report.md").read_text()
+
+
+def test_unchanged_figures_come_from_the_cache(tmp_path):
+    study = run_study(study_plan(["circle"], ["kinematic"], quick=True), simulate=fake(), progress=False, quick=True)
+    cache = tmp_path / "cache"
+    a = write_report(study, tmp_path / "a", progress=False, workers=1, figure_cache=cache)
+    b = write_report(study, tmp_path / "b", progress=False, workers=1, figure_cache=cache)
+    assert a.figure_stats["drawn"] > 0 and a.figure_stats["cached"] == 0
+    assert b.figure_stats == {"drawn": 0, "cached": a.figure_stats["drawn"]}
+    for f in (tmp_path / "a" / "figures").iterdir():
+        assert f.read_bytes() == (tmp_path / "b" / "figures" / f.name).read_bytes()
+    other = run_study(study_plan(["circle"], ["kinematic"], quick=True), simulate=fake(coarse=0.04),
+                      progress=False, quick=True)
+    c = write_report(other, tmp_path / "c", progress=False, workers=1, figure_cache=cache)
+    assert c.figure_stats["cached"] == 0  # other numbers, other figures
 
 
 def test_scenario_choices_from_comments():

@@ -71,7 +71,7 @@ def test_report_html_loads_every_figure_and_nothing_else(tmp_path, chromium):
     study = run_study(study_plan(["ellipse"], ["nn", "kinematic"], quick=True), simulate=fake(), progress=False,
                       quick=True)
     out = tmp_path / "paper-study"
-    write_report(study, out, command="browser test", progress=False)
+    write_report(study, out, command="browser test", progress=False, figure_cache=False)
     page = (out / "report.html").read_text()
     n_img = page.count("<img ")
     assert n_img >= 5

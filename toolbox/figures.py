@@ -15,7 +15,11 @@ or runs a simulation.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
@@ -470,17 +474,71 @@ def _render(i: int) -> tuple[int, str | None]:
         return i, f"{type(exc).__name__}: {exc}"
 
 
-def render_jobs(jobs: Sequence[FigureJob], directory: str | Path, *, workers: int = 2,
-                progress: bool = False) -> tuple[dict[str, str], list[str]]:
+def default_cache_dir() -> Path:
+    """``$NHBOT_FIGURE_CACHE`` if set, else ``<repo root>/.cache/figures``."""
+    env = os.environ.get("NHBOT_FIGURE_CACHE")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / ".cache" / "figures"
+
+
+def _digest(h, obj) -> None:
+    """Feed a figure input into a hash: result arrays by content, scenarios by their data."""
+    if isinstance(obj, SimulationResult):
+        h.update(f"R:{obj.scenario}:{obj.controller}:{obj.success}:{obj.diverged_at}:{obj.events}".encode())
+        for name in ("t", "q", "nu", "W", "tau", "reference", "vc"):
+            a = np.ascontiguousarray(getattr(obj, name))
+            h.update(f"{name}{a.shape}".encode())
+            h.update(a.tobytes())
+        for k in sorted(obj.extras):
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(obj.extras[k]).tobytes())
+    elif hasattr(obj, "to_dict") and hasattr(obj, "reference_spec"):  # a Scenario
+        h.update(json.dumps(obj.to_dict(), sort_keys=True, default=str).encode())
+    elif isinstance(obj, Mapping):
+        h.update(b"{")
+        for k in sorted(obj, key=str):
+            h.update(repr(k).encode())
+            _digest(h, obj[k])
+        h.update(b"}")
+    elif isinstance(obj, (list, tuple)):
+        h.update(b"[")
+        for x in obj:
+            _digest(h, x)
+        h.update(b"]")
+    elif isinstance(obj, np.ndarray):
+        h.update(np.ascontiguousarray(obj).tobytes())
+    else:
+        h.update(repr(obj).encode())
+
+
+def job_key(job: FigureJob) -> str:
+    """Content hash of a figure: its function, inputs, this module's source and matplotlib's version."""
+    import matplotlib  # noqa: PLC0415
+
+    h = hashlib.sha256()
+    h.update(Path(__file__).read_bytes())
+    h.update(matplotlib.__version__.encode())
+    h.update(job.fn.__name__.encode())
+    _digest(h, job.args)
+    _digest(h, job.kwargs)
+    return h.hexdigest()[:32]
+
+
+def render_jobs(jobs: Sequence[FigureJob], directory: str | Path, *, workers: int = 2, progress: bool = False,
+                cache: str | Path | None | bool = True, formats: Sequence[str] = ("png", "svg"),
+                stats: dict | None = None) -> tuple[dict[str, str], list[str]]:
     """Draw and save ``jobs`` into ``directory`` (``workers`` forked processes when > 1).
 
+    ``cache``: a directory of figures by content hash (:func:`job_key`; True: the
+    default :func:`default_cache_dir`, False/None: no cache).  A figure whose inputs
+    are unchanged is copied from there instead of drawn again.
+
     Returns ``key -> "figures/<stem>.png"`` (relative to the report) for the figures
-    made, and the error messages of those that failed."""
+    made, and the error messages of those that failed; ``stats`` (if given) receives
+    ``drawn`` and ``cached`` counts."""
     global _PENDING, _PENDING_DIR
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    order = sorted(range(len(jobs)), key=lambda i: -jobs[i].cost)
-    _PENDING, _PENDING_DIR = list(jobs), directory
+    cache_dir = default_cache_dir() if cache is True else (Path(cache) if cache else None)
     done: dict[str, str] = {}
     errors: list[str] = []
     bar = None
@@ -488,27 +546,61 @@ def render_jobs(jobs: Sequence[FigureJob], directory: str | Path, *, workers: in
         from .study import ProgressBar  # noqa: PLC0415
 
         bar = ProgressBar(len(jobs))
+    keys: dict[int, str] = {}
+    todo = []
+    for i, job in enumerate(jobs):
+        if cache_dir is not None:
+            keys[i] = job_key(job)
+            cached = [cache_dir / f"{keys[i]}.{fmt}" for fmt in formats]
+            if all(p.is_file() for p in cached):
+                for p, fmt in zip(cached, formats):
+                    shutil.copyfile(p, directory / f"{job.stem}.{fmt}")
+                    os.utime(p)  # recently used: kept by the pruning
+                _collect(job, None, directory, done, errors, bar)
+                continue
+        todo.append(i)
+    order = sorted(todo, key=lambda i: -jobs[i].cost)
+    if stats is not None:
+        stats.update(drawn=len(order), cached=len(jobs) - len(order))
+    _PENDING, _PENDING_DIR = list(jobs), directory
+
+    def finish(i, err):
+        _collect(jobs[i], err, directory, done, errors, bar)
+        if err is None and cache_dir is not None:
+            cache_dir.mkdir(parents=True, exist_ok=True)
+            for fmt in formats:
+                tmp = cache_dir / f".{keys[i]}.{fmt}.{os.getpid()}"
+                shutil.copyfile(directory / f"{jobs[i].stem}.{fmt}", tmp)
+                os.replace(tmp, cache_dir / f"{keys[i]}.{fmt}")
+
     try:
-        results: Iterable[tuple[int, str | None]]
         ctx = None
-        if workers > 1 and len(jobs) > 1:
+        if workers > 1 and len(order) > 1:
             import multiprocessing as mp  # noqa: PLC0415
 
             if "fork" in mp.get_all_start_methods():
                 ctx = mp.get_context("fork")
         if ctx is not None:
-            with ctx.Pool(min(workers, len(jobs))) as pool:
+            with ctx.Pool(min(workers, len(order))) as pool:
                 for i, err in pool.imap_unordered(_render, order, chunksize=1):
-                    _collect(jobs[i], err, directory, done, errors, bar)
+                    finish(i, err)
         else:
             for i in order:
-                _, err = _render(i)
-                _collect(jobs[i], err, directory, done, errors, bar)
+                finish(*_render(i))
     finally:
         _PENDING, _PENDING_DIR = [], None
         if bar:
             bar.close()
+    if cache_dir is not None and cache_dir.is_dir():
+        _prune(cache_dir)
     return {j.key: done[j.key] for j in jobs if j.key in done}, errors
+
+
+def _prune(cache_dir: Path, keep: int = 600) -> None:
+    files = sorted((p for p in cache_dir.iterdir() if p.is_file() and not p.name.startswith(".")),
+                   key=lambda p: p.stat().st_mtime, reverse=True)
+    for p in files[keep:]:
+        p.unlink(missing_ok=True)
 
 
 def _collect(job, err, directory, done, errors, bar):

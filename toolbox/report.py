@@ -404,6 +404,7 @@ class ReportData:
     figures: dict[str, str] = field(default_factory=dict)  # key -> relative PNG path
     animations: dict[str, str] = field(default_factory=dict)  # scenario -> relative GIF path
     notes: list[str] = field(default_factory=list)  # e.g. "Pillow missing: ..."
+    figure_stats: dict = field(default_factory=dict)  # {"drawn": n, "cached": n}
 
     def metrics_json(self) -> dict:
         return {"runs": self.rows, "versions": self.versions, "source_hash": self.source_hash,
@@ -881,7 +882,11 @@ def build_document(data: ReportData) -> list[Block]:
     # performance
     B.append(Heading(2, "Performance"))
     t = data.timings
-    B.append(Para("Wall-clock times of this run: " + ", ".join(f"{k} {v:.1f} s" for k, v in t.items()) + "."))
+    fs = data.figure_stats
+    B.append(Para("Wall-clock times of this run: " + ", ".join(f"{k} {v:.1f} s" for k, v in t.items()) + "."
+                  + (f" Figures: {fs.get('drawn', 0)} drawn, {fs.get('cached', 0)} copied from the figure cache "
+                     "(`.cache/figures`, keyed by a hash of the results drawn and of `toolbox/figures.py`)."
+                     if fs else "")))
     slow = sorted(rows, key=lambda r: -r.get("wall_time", 0))[:8]
     B.append(Table(["run", "wall time [s]"], [[_run_id(r), format_value(r.get("wall_time"), 3)] for r in slow],
                    "runs", ["id", "wall_time"], caption="Slowest runs (batched runs share their batch's time equally)."))
@@ -1051,10 +1056,12 @@ def _relative_links(out: Path) -> dict[str, str]:
 
 def write_report(study, out: str | Path, *, command: str = "", animate: bool = False, workers: int = 2,
                  errata_path: Path | None = None, progress: bool = True, started: float | None = None,
+                 figure_cache: str | Path | bool | None = True,
                  _fail_after: str | None = None) -> ReportData:
     """Figures, report.md, report.html, metrics.json, metrics.csv (and GIFs with
     ``animate``) for ``study``, written atomically to ``out``.  ``started``: the
     ``time.perf_counter()`` at the start of the whole command, for the "total" time.
+    ``figure_cache``: see :func:`toolbox.figures.render_jobs` (True: ``.cache/figures``).
 
     ``_fail_after`` (tests only) raises after the named stage to check that a crash
     leaves the previous report in place."""
@@ -1065,9 +1072,12 @@ def write_report(study, out: str | Path, *, command: str = "", animate: bool = F
 
     def build(tmp: Path) -> None:
         t0 = time.perf_counter()
+        stats: dict = {}
         data.figures, errors = figures.render_jobs(figures.study_figure_jobs(study), tmp / "figures",
-                                                   workers=workers, progress=progress)
+                                                   workers=workers, progress=progress, cache=figure_cache,
+                                                   stats=stats)
         data.notes += errors
+        data.figure_stats = stats
         if _fail_after == "figures":
             raise RuntimeError("injected failure after figures")
         data.timings["figures"] = time.perf_counter() - t0

@@ -29,6 +29,8 @@ def configure(parser) -> None:
     parser.add_argument("--animate", action="store_true", help="also write a GIF per scenario")
     parser.add_argument("--workers", type=int, default=2, metavar="N",
                         help="processes drawing figures (default: 2)")
+    parser.add_argument("--no-figure-cache", action="store_true",
+                        help="draw every figure (default: reuse figures whose inputs are unchanged, .cache/figures)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -60,12 +62,16 @@ def run(args) -> int:
     if not args.quiet:
         print(f"study: simulations done in {study.timings['simulation']:.1f} s; drawing figures", file=sys.stderr)
     data = write_report(study, args.out, command=_command(args), animate=args.animate, workers=args.workers,
-                        progress=not args.quiet, started=t0)
+                        progress=not args.quiet, started=t0,
+                        figure_cache=not args.no_figure_cache)
     total = time.perf_counter() - t0
     bad = [r for r in study.records if r.status != "ok"]
     print(f"wrote {args.out}/report.md, report.html, metrics.json, metrics.csv, "
           f"{len(data.figures)} figures{', animations' if data.animations else ''}")
     print(f"{len(study.records)} runs, {len(bad)} not completed"
           + (": " + ", ".join(f"{r.spec.key} ({r.status})" for r in bad[:10]) if bad else ""))
-    print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in data.timings.items()) + f"; total {total:.1f} s")
+    fs = data.figure_stats
+    print("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in data.timings.items() if k != "total")
+          + f"; total {total:.1f} s" + (f" (figures: {fs.get('drawn', 0)} drawn, {fs.get('cached', 0)} cached)"
+                                         if fs else ""))
     return 0
