@@ -31,7 +31,7 @@ and ``.quantities`` (a dict of derived SymPy objects, see :class:`Context`).
 """
 from __future__ import annotations
 
-import math
+import itertools
 import random
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable
@@ -73,7 +73,8 @@ class ErrataEntry:
     difference: str  # latex (or a sentence: shape error, counterexample)
     explanation: str
     condition: str | None = None  # latex, for holds-only-if
-    condition_expr: Any = None  # sympy Eq, for holds-only-if
+    condition_expr: Any = None  # sympy Eq (or And of Eq), for holds-only-if
+    condition_subs: dict | None = None  # the condition as a substitution {symbol: value}
     difference_expr: Any = None  # the simplified difference (sympy), when there is one
 
     def __post_init__(self):
@@ -271,6 +272,10 @@ class Context:
         self.parameters = tuple(mdl.parameters)
         self.pose_rates = tuple(mdl.rate_of(p_) for p_ in mdl.pose)
         self._cache: dict = {}
+        vc = _matrix(Q["vc"])
+        # error coordinates of the closed loop: nu = v_c - e_c
+        self.to_errors = {self.nu[0]: vc[0] - sy.e4, self.nu[1]: vc[1] - sy.e5}
+        self.from_errors = {sy.e4: vc[0] - self.nu[0], sy.e5: vc[1] - self.nu[1]}
 
     # -- the motion ----------------------------------------------------------------
     def nudot_motion(self, tau_bar=None, tau_bar_d=None) -> sp.Matrix:
@@ -315,7 +320,7 @@ class Context:
     # -- the closed loop ------------------------------------------------------------------
     def L_dot(self, *, e_dot, ec_dyn, phitilde_dot) -> sp.Expr:
         """d/dt of the derived L given e_M-dot, Mbar e_c-dot and phitilde-dot."""
-        L = sp.sympify(self.Q["L"])
+        L = sp.sympify(_s(self.Q["L"]))
         out = sum((sp.diff(L, e_) * r_ for e_, r_ in zip(sy.e_M, e_dot)), sp.Integer(0))
         ec_dot = self.Mbar.LUsolve(ec_dyn)
         out += sum((sp.diff(L, e_) * r_ for e_, r_ in zip(sy.e_c, ec_dot)), sp.Integer(0))
@@ -419,24 +424,22 @@ def _candidates(ctx: Context, diff: sp.Matrix, extra=()) -> list:
     return out
 
 
-def _coefficient_equations(exprs, unknown, constants) -> list | None:
-    """Coefficients of the numerators with respect to everything that is not a constant."""
+def _coefficient_equations(exprs, unknowns, constants) -> list | None:
+    """Coefficients of the numerators with respect to everything that is neither a constant nor one of
+    the unknowns (functions of the state, such as sin(theta) or sign(e4), count as generators)."""
+    unknowns = set(unknowns)
     eqs = []
     for e in exprs:
-        num = sp.numer(sp.together(sp.expand(e)))
-        num = sp.expand(num)
+        num = sp.expand(sp.numer(sp.together(sp.expand(e))))
         atoms = {}
         for f in num.atoms(sp.Function):
-            if f.free_symbols - constants - {unknown}:
-                if unknown in f.free_symbols:
-                    continue
+            if f.free_symbols - constants - unknowns and not f.free_symbols & unknowns:
                 atoms[f] = sp.Dummy()
         num = num.xreplace(atoms)
         dummies = set(atoms.values())
-        gens = sorted((s_ for s_ in num.free_symbols if s_ not in constants and s_ != unknown and s_ not in dummies),
-                      key=str)
-        gens += list(dummies)
-        gens = [g for g in gens if num.has(g)]
+        gens = sorted((s_ for s_ in num.free_symbols if s_ not in constants and s_ not in unknowns
+                       and s_ not in dummies), key=str)
+        gens += [g for g in dummies if num.has(g)]
         try:
             poly = sp.Poly(num, *gens) if gens else None
         except sp.PolynomialError:
@@ -445,50 +448,66 @@ def _coefficient_equations(exprs, unknown, constants) -> list | None:
     return [q_ for q_ in eqs if q_ != 0]
 
 
-def _find_condition(ctx: Context, diff: sp.Matrix, extra=()):
-    """A condition cand = value under which every entry of diff vanishes identically."""
+def _plain_coefficients(exprs, unknowns, constants):
+    """Coefficients with respect to the plain state symbols only (those that appear outside functions):
+    lets a relation between a printed-only symbol and the state (theta_c = theta) be found."""
+    unknowns = set(unknowns)
+    eqs = []
+    for e in exprs:
+        num = sp.expand(sp.numer(sp.together(sp.expand(e))))
+        inside = set().union(*(f.free_symbols for f in num.atoms(sp.Function))) if num.atoms(sp.Function) else set()
+        gens = sorted((s_ for s_ in num.free_symbols - constants - unknowns if s_ not in inside), key=str)
+        try:
+            poly = sp.Poly(num, *gens) if gens else None
+        except sp.PolynomialError:
+            return None
+        eqs += (poly.coeffs() if poly is not None else [num])
+    return [q_ for q_ in eqs if q_ != 0]
+
+
+def _condition_expr(cond: dict):
+    eqs = [sp.Eq(k_, v_, evaluate=False) for k_, v_ in cond.items()]
+    return eqs[0] if len(eqs) == 1 else sp.And(*eqs, evaluate=False)
+
+
+def _find_condition(ctx: Context, diff: sp.Matrix, extra=(), *, gain_pairs=False) -> dict | None:
+    """{symbol: value} under which every entry of diff vanishes identically in the state: one candidate
+    at a time, then pairs of parameters (e.g. d = 0 and I_w = 0), and with ``gain_pairs`` also pairs of a
+    parameter and a gain.  When a gain is solved for, the reference speed v_r counts as a constant (a
+    relation such as k3 v_r = k1/k2 is a condition for a constant-speed reference)."""
     nonzero = [e for e in diff if e != 0]
-    for cand in _candidates(ctx, diff, extra):
-        solve_for = sp.Dummy(str(cand), real=True) if cand.is_positive else cand
-        exprs = [e.xreplace({cand: solve_for}) for e in nonzero]
-        constants = ctx.constants - {cand}
-        for state_functions in (True, False):
-            if state_functions:
-                eqs = _coefficient_equations(exprs, solve_for, constants)
-            else:  # only plain symbols as generators: lets theta_c = theta be found
-                eqs = [sp.numer(sp.together(sp.expand(e))) for e in exprs]
-                eqs = _plain_coefficients(eqs, solve_for, constants)
-            if not eqs or any(not q_.has(solve_for) for q_ in eqs):
-                continue  # an empty system, or a coefficient the candidate cannot touch
+    cands = _candidates(ctx, diff, extra)
+    params = [c_ for c_ in cands if c_ in ctx.parameters]
+    pool = cands if gain_pairs else params
+    groups = [(c_,) for c_ in cands] + list(itertools.combinations(pool, 2))
+    for group in groups:
+        dummies = {c_: (sp.Dummy(str(c_), real=True) if c_.is_positive else c_) for c_ in group}
+        unknowns = set(dummies.values())
+        exprs = [e.xreplace(dummies) for e in nonzero]
+        constants = ctx.constants - set(group)
+        if set(group) & set(GAINS):
+            constants = constants | {sy.v_r}
+        for split in (_coefficient_equations, _plain_coefficients):
+            eqs = split(exprs, unknowns, constants)
+            if not eqs or any(not q_.has(*unknowns) for q_ in eqs):
+                continue  # an empty system, or a coefficient the candidates cannot touch
             try:
-                sols = sp.solve(eqs, solve_for, dict=True)
+                sols = sp.solve(eqs, list(unknowns), dict=True)
             except (NotImplementedError, ValueError):
                 continue
+            back_map = {d_: c_ for c_, d_ in dummies.items()}
             for sol in sols:
-                value = sol.get(solve_for)
-                if value is None or value.has(sp.I) or (cand.is_positive and value == 0 and cand in GAINS):
+                if any(dummies[c_] not in sol for c_ in group):
                     continue
-                value = value.xreplace({solve_for: cand})
-                back = _subs(diff, {cand: value}).applyfunc(_cheap)
-                if _numerically_zero(back) and all(_symbolically_zero(b) for b in back):
-                    return sp.Eq(cand, value)
+                cond = {c_: sol[dummies[c_]].xreplace(back_map) for c_ in group}
+                if any(v_.has(sp.I) or v_.free_symbols & set(group) for v_ in cond.values()):
+                    continue
+                if any(c_.is_positive and v_ == 0 and c_ in GAINS for c_, v_ in cond.items()):
+                    continue  # a gain that must vanish is no condition
+                back = _subs(diff, cond).applyfunc(_cheap)
+                if _numerically_zero(back) and all(_symbolically_zero(b_) for b_ in back):
+                    return cond
     return None
-
-
-def _plain_coefficients(nums, unknown, constants):
-    eqs = []
-    for num in nums:
-        num = sp.expand(num)
-        gens = []
-        for s_ in sorted(num.free_symbols - constants - {unknown}, key=str):
-            if not any(s_ in f.free_symbols for f in num.atoms(sp.Function)):
-                gens.append(s_)
-        try:
-            poly = sp.Poly(num, *gens) if gens else None
-        except sp.PolynomialError:
-            return None
-        eqs += (poly.coeffs() if poly is not None else [num])
-    return [q_ for q_ in eqs if q_ != 0]
 
 
 def _judge(ctx: Context, printed_val, derived_val, *, extra=(), to_nu=True) -> _Outcome:
@@ -632,6 +651,7 @@ class _Pair:
     extra: tuple = ()
     to_nu: bool = True
     judge: Callable | None = None  # a custom judge (regressor test, seeded search)
+    bring: dict | None = None  # a substitution applied to both sides first (e.g. to error coordinates)
 
 
 COMPARATORS: dict[tuple[str, str], Callable[[pr.PrintedEquation, Context], _Pair]] = {}
@@ -812,34 +832,38 @@ def _c16(entry, ctx):
 
 
 def _regressor_test(ctx, Y):
-    """Is there a constant phi* with Y phi* = Mbar nudot + Cbar nu?  Returns (ok, condition, residual eqs)."""
+    """Is there a constant phi* with Y phi* = Mbar nudot + Cbar nu?  Returns (ok, condition, violated
+    coefficient equations)."""
     target = ctx.Mbar * ctx.nudot + ctx.Cbar * ctx.nu
     unknowns = sp.symbols(f"phistar_1:{Y.cols + 1}")
     resid = Y * sp.Matrix(unknowns) - target
-    constants = (ctx.constants | set(unknowns))
-    eqs = _coefficient_equations(list(resid), sp.Dummy(), constants) or []
+    constants = ctx.constants | set(unknowns)
+    eqs = _coefficient_equations(list(resid), (), constants) or []
     bad = [e_ for e_ in eqs if not (e_.free_symbols & set(unknowns))]
     if not eqs or (not bad and sp.solve(eqs, unknowns, dict=True)):
         return True, None, []
-    for cand in _candidates(ctx, sp.Matrix(eqs)):
-        solve_for = sp.Dummy(str(cand), real=True) if cand.is_positive else cand
-        sols = sp.solve([e_.xreplace({cand: solve_for}) for e_ in eqs], list(unknowns) + [solve_for], dict=True)
+    cands = _candidates(ctx, sp.Matrix(eqs))
+    params = [c_ for c_ in cands if c_ in ctx.parameters]
+    for group in [(c_,) for c_ in cands] + list(itertools.combinations(params, 2)):
+        dummies = {c_: (sp.Dummy(str(c_), real=True) if c_.is_positive else c_) for c_ in group}
+        back_map = {d_: c_ for c_, d_ in dummies.items()}
+        sols = sp.solve([e_.xreplace(dummies) for e_ in eqs], list(unknowns) + list(dummies.values()), dict=True)
         for sol in sols:
-            if solve_for in sol and not sol[solve_for].free_symbols & set(unknowns):
-                return False, sp.Eq(cand, sol[solve_for].xreplace({solve_for: cand})), bad
+            if all(dummies[c_] in sol and not sol[dummies[c_]].free_symbols & set(unknowns) for c_ in group):
+                return False, {c_: sol[dummies[c_]].xreplace(back_map) for c_ in group}, bad
     return False, None, bad
 
 
 def _judge_regressor(ctx, pair):
     ok, cond, bad = _regressor_test(ctx, _matrix(pair.printed))
-    diff = sp.Matrix([sp.Eq(b, 0) for b in bad]) if bad else None
+    diff = sp.Matrix(bad) if bad else None  # coefficients that would have to vanish
     if ok:
         return _Outcome("matches", sp.zeros(1, 1), detail="some constant phi gives Y phi = Mbar vdot + Cbar v")
     if cond is not None:
-        return _Outcome("holds-only-if", diff, cond, "Y phi = Mbar vdot + Cbar v is solvable for a constant phi"
-                                                      " only under the condition")
-    return _Outcome("differs", diff, detail="no constant phi gives Y phi = Mbar vdot + Cbar v; the coefficient"
-                                            " equations that involve no phi are violated")
+        return _Outcome("holds-only-if", diff, cond, "listed: the coefficients of Mbar vdot + Cbar v that no"
+                                                      " constant phi reaches")
+    return _Outcome("differs", diff, detail="no constant phi gives Y phi = Mbar vdot + Cbar v; listed: the"
+                                            " coefficients that involve no phi and would have to vanish")
 
 
 @_register("(17)", "Y")
@@ -906,6 +930,14 @@ def _ec_env(ctx, tau_bar, **kw):
 
 @_register("(23)", "velocity error dynamics")
 def _c23(entry, ctx):
+    if "ec_dynamics" in ctx.Q:  # the derivation's own open-loop e_c dynamics, in (e, nu, taubar)
+        ec_dyn = _matrix(ctx.Q["ec_dynamics"])
+        taubar = sorted((s_ for s_ in ec_dyn.free_symbols if str(s_).startswith("taubar")), key=str)
+        vc, vcd = _matrix(ctx.Q["vc"]), _matrix(ctx.Q["vc_dot"])
+        env = ctx.env(tau_bar=sp.Matrix(taubar), Yphi=ctx.Mbar * vcd + ctx.Cbar * vc)
+        _, rhs = _rel(entry, env)
+        return _Pair(rhs, ec_dyn, "the derived open-loop rhs of Mbar e_c-dot (v = v_c - e_c, derived v_c and its"
+                                  " rate) against the printed one with Y phi as (24) defines it", bring=ctx.to_errors)
     nu = V_C - sp.Matrix(sy.e_c)
     env, _ = _ec_env(ctx, TAU_BAR, Yphi=ctx.Mbar * VC_DOT + ctx.Cbar_at(nu) * V_C)
     lhs, rhs = _rel(entry, env)
@@ -930,7 +962,7 @@ def _derived_Yc(ctx):
 def _c25(entry, ctx):
     env = ctx.env(tau_NN=_derived_Yc(ctx) * ctx.W, gamma=_matrix(ctx.Q["gamma"]))
     return _Pair(_evaluate(entry.printed, env), ctx.Q["tau_bar"],
-                 "tau_NN + k4 e_c - gamma with the derived network output and gamma against the derived tau_bar")
+                 "tau_NN + k4 e_c - gamma with the derived network output and gamma against the derived tau_bar", bring=ctx.to_errors)
 
 
 @_register("(26)", "tau_NN")
@@ -938,7 +970,7 @@ def _c26(entry, ctx):
     env = ctx.env(Yc=_derived_Yc(ctx))
     nn = _matrix(ctx.Q["tau_bar"]) - sy.K4 * sy.e_c + _matrix(ctx.Q["gamma"])
     return _Pair(_evaluate(entry.printed, env), nn, "Y(v_c, vc_dot) W with the derived regressor against the network"
-                                                   " part of the derived tau_bar (tau_bar - K4 e_c + gamma)")
+                                                   " part of the derived tau_bar (tau_bar - K4 e_c + gamma)", bring=ctx.to_errors)
 
 
 @_register("(27)", "closed-loop velocity error dynamics")
@@ -1017,7 +1049,7 @@ def _c33(entry, ctx):
     Yc = _derived_Yc(ctx)
     env = ctx.env(Yc=Yc, phitilde_dot=-_matrix(ctx.Q["learning_law"]))
     lhs, rhs = _rel(entry, env)
-    return _Pair(rhs, lhs, "Y^T e_c + Gamma^-1 phitilde-dot at phitilde-dot = -Wdot of the derived learning law")
+    return _Pair(rhs, lhs, "Y^T e_c + Gamma^-1 phitilde-dot at phitilde-dot = -Wdot of the derived learning law", bring=ctx.to_errors)
 
 
 @_register("(34)", "L_dot")
@@ -1042,17 +1074,34 @@ def _judge_bound(ctx, pair):
     lhs, rhs = pair.printed
     require = [_requirement(pr.entry("(30)", "k_d > b_d"), ctx)]
     viol, point = _search_bound(ctx, lhs, rhs, require=require)
+    diagnosis = _bound_at_rest(ctx, lhs, rhs)
     if viol is None:
-        return _Outcome("matches", sp.zeros(1, 1), detail=f"no counterexample at {NUMERIC_SAMPLES} seeded samples")
+        return _Outcome("matches", sp.zeros(1, 1),
+                        detail=f"no counterexample at {NUMERIC_SAMPLES} seeded samples; {diagnosis}")
     found = f"counterexample L-dot - bound = {viol:.3g} > 0 at {_fmt_point(point)}"
+    also = []
     for cand in [p_ for p_ in ctx.parameters if p_ == sy.d or p_ not in sy.PHYSICAL]:
         if cand in sp.sympify(lhs - rhs).free_symbols:
-            v2, _ = _search_bound(ctx, lhs, rhs, fixed={cand: 0}, require=require)
+            v2, p2 = _search_bound(ctx, lhs, rhs, fixed={cand: 0}, require=require)
             if v2 is None:
-                return _Outcome("holds-only-if", found, sp.Eq(cand, 0),
-                                f"no counterexample at {NUMERIC_SAMPLES} seeded samples once {cand} = 0")
-    found = f"counterexample L-dot - bound = {viol:.3g} > 0 at {_fmt_point(point)}"
-    return _Outcome("differs", found)
+                return _Outcome("holds-only-if", found, {cand: sp.Integer(0)},
+                                f"no counterexample at {NUMERIC_SAMPLES} seeded samples once {cand} = 0; {diagnosis}")
+            also.append(f"it fails also with {cand} = 0 (L-dot - bound = {v2:.3g} at {_fmt_point(p2)})")
+    return _Outcome("differs", found, detail="; ".join(also + [diagnosis]))
+
+
+def _bound_at_rest(ctx, lhs, rhs) -> str:
+    """Diagnosis (not a verdict): the bound against L-dot at e_c = 0 without disturbance, where the
+    printed bound should be exact; a condition that makes them equal is searched as for relations."""
+    rest = {sy.e4: 0, sy.e5: 0, sy.taud_1: 0, sy.taud_2: 0}
+    gap = _cheap(sp.sympify(rhs - lhs).subs(rest))
+    if gap == 0 or _numerically_zero(sp.Matrix([[gap]])):
+        return "at e_c = 0 the bound equals L-dot"
+    cond = _find_condition(ctx, sp.Matrix([[gap]]), gain_pairs=True)
+    text = f"at e_c = 0, bound - L-dot = {_describe(_tidy(gap), 160)}"
+    if cond:
+        text += f", which vanishes only if {_describe(cond)}"
+    return text
 
 
 def _bound_pair(entry, ctx):
@@ -1076,7 +1125,7 @@ for _q in ("(35)", "(36)", "(37)"):
 @_register("(38)", "Wdot")
 def _c38(entry, ctx):
     env = ctx.env(Yc=_derived_Yc(ctx))
-    return _Pair(_evaluate(entry.printed, env), ctx.Q["learning_law"], "printed learning law against the derived one")
+    return _Pair(_evaluate(entry.printed, env), ctx.Q["learning_law"], "printed learning law against the derived one", bring=ctx.to_errors)
 
 
 # ------------------------------------------------------------------ public API
@@ -1087,10 +1136,12 @@ def _explain(entry, outcome: _Outcome, how: str) -> str:
     diff = _describe(outcome.difference)
     cond = _describe(outcome.condition)
     if entry.kind == "inequality":
+        short = _describe(outcome.difference, 1000).split(" at ")[0]
         text = {
             "matches": f"The printed bound holds{where}.",
-            "differs": f"The printed bound fails: {diff}.",
-            "holds-only-if": f"The printed bound fails in general ({diff}); {outcome.detail}.",
+            "differs": f"The printed bound fails ({short} at a sampled point, given under difference)"
+                       + (f"; {outcome.detail}." if outcome.detail else "."),
+            "holds-only-if": f"The printed bound fails in general ({short}); {outcome.detail}.",
             "inconsistent": f"The printed bound cannot be evaluated: {outcome.detail}.",
         }[v]
     elif entry.kind == "condition" and isinstance(outcome.difference, str):
@@ -1115,8 +1166,8 @@ def _describe(x, limit=220) -> str:
         return ""
     if isinstance(x, str):
         s_ = x
-    elif isinstance(x, sp.Equality):
-        s_ = f"{sp.sstr(x.lhs)} = {sp.sstr(x.rhs)}"
+    elif isinstance(x, dict):
+        s_ = " and ".join(f"{sp.sstr(k_)} = {sp.sstr(v_)}" for k_, v_ in x.items())
     elif isinstance(x, sp.MatrixBase):
         if x.shape == (1, 1):
             s_ = sp.sstr(x[0, 0])
@@ -1141,6 +1192,8 @@ def compare(entry: pr.PrintedEquation, derived) -> ErrataEntry:
     try:
         pair = fn(entry, ctx)
         derived_latex = _latex(_show(pair.derived))
+        if pair.bring:
+            pair = replace(pair, printed=_bring(pair.printed, pair.bring), derived=_bring(pair.derived, pair.bring))
         outcome = pair.judge(ctx, pair) if pair.judge else _judge(ctx, pair.printed, pair.derived, extra=pair.extra,
                                                                       to_nu=pair.to_nu)
         how = pair.how
@@ -1154,9 +1207,15 @@ def compare(entry: pr.PrintedEquation, derived) -> ErrataEntry:
         printed=entry.latex, derived=derived_latex,
         difference=diff if isinstance(diff, str) else _latex(diff),
         explanation=_explain(entry, outcome, how),
-        condition=_latex(outcome.condition) if outcome.condition is not None else None,
-        condition_expr=outcome.condition, difference_expr=None if isinstance(diff, str) else diff,
+        condition=_latex(_condition_expr(outcome.condition)) if outcome.condition else None,
+        condition_expr=_condition_expr(outcome.condition) if outcome.condition else None,
+        condition_subs=dict(outcome.condition) if outcome.condition else None,
+        difference_expr=None if isinstance(diff, str) else diff,
     )
+
+
+def _bring(x, mapping):
+    return x if _is_scalar_zero(x) else _subs(_matrix(x), mapping)
 
 
 def _show(x):

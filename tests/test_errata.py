@@ -140,20 +140,32 @@ def derived(name: str):
 
 
 @functools.lru_cache(maxsize=None)
+def entries(name: str) -> tuple:
+    return tuple(er.compare(e, derived(name)) for e in pr.PRINTED)
+
+
+@functools.lru_cache(maxsize=None)
 def verdicts(name: str) -> dict:
-    return {(r["equation"], r["quantity"]): r for r in er.errata(derived(name))}
+    return {(r.equation, r.quantity): r.as_dict() for r in entries(name)}
 
 
 # ---------------------------------------------------------------- tests
+def test_errata_returns_one_record_per_printed_entry():
+    rows = er.errata(derived("paper"))
+    assert [(r["equation"], r["quantity"]) for r in rows] == [(e.number, e.quantity) for e in pr.PRINTED]
+    assert {"equation", "quantity", "verdict", "printed", "derived", "difference", "explanation"} <= set(rows[0])
+    assert rows == [r.as_dict() for r in entries("paper")]
+
+
 @pytest.mark.parametrize("name", ["paper", "com"])
 def test_every_entry_gets_a_verdict(name):
-    rows = er.errata(derived(name))
-    assert len(rows) == len(pr.PRINTED)
-    for row in rows:
+    for row in verdicts(name).values():
         assert row["verdict"] in er.VERDICTS, row
         assert row["printed"] and row["explanation"]
         if row["verdict"] == "holds-only-if":
             assert row.get("condition")
+        if row["verdict"] == "inconsistent":
+            assert "shape" in row["difference"].lower()
 
 
 def test_every_printed_entry_has_a_comparison():
@@ -187,17 +199,13 @@ def test_replacing_a_printed_entry_by_the_derived_form_flips_it_to_matches(numbe
 @pytest.mark.parametrize("name", ["paper", "com"])
 def test_holds_only_if_condition_makes_the_difference_vanish(name):
     found = 0
-    for entry in pr.PRINTED:
-        if entry.kind == "inequality":
-            continue
-        out = er.compare(entry, derived(name))
-        if out.verdict != "holds-only-if":
+    for entry, out in zip(pr.PRINTED, entries(name)):
+        if entry.kind == "inequality" or out.verdict != "holds-only-if":
             continue
         found += 1
-        cond = out.condition_expr
-        back = out.difference_expr.subs(cond.lhs, cond.rhs).applyfunc(
+        back = out.difference_expr.subs(out.condition_subs).applyfunc(
             lambda e: sp.trigsimp(sp.cancel(sp.expand(e))))
-        assert all(e == 0 for e in back), (entry.number, entry.quantity, cond, back)
+        assert all(e == 0 for e in back), (entry.number, entry.quantity, out.condition, back)
     assert found > 0
 
 
@@ -228,3 +236,36 @@ def test_the_bounds_are_refuted_with_a_counterexample():
         row = verdicts("paper")[(number, "L_dot bound")]
         assert row["verdict"] in ("differs", "holds-only-if")
         assert "counterexample" in row["difference"]
+
+
+def test_a_bound_that_holds_is_not_refuted():
+    """The seeded search does not invent counterexamples: L-dot <= L-dot + |e_c|^2 holds."""
+    entry = pr.entry("(37)", "L_dot bound")
+    loose = dataclasses.replace(entry, printed=(pr.L_dot, pr.L_dot + pr.norm_ec**2))
+    ctx = er.context(derived("paper"))
+    pair = er.COMPARATORS[(entry.number, entry.quantity)](loose, ctx)
+    lhs, _ = pair.printed
+    viol, _ = er._search_bound(ctx, lhs, lhs + pr.norm_ec**2)
+    assert viol is None
+
+
+def test_wheel_model_needs_two_conditions():
+    """phi of (17) needs both d = 0 and I_w = 0 for the model with wheel inertia."""
+    model = models.registry()["paper-wheels"]()
+    derive = _real_derive()
+    if derive is None:
+        pytest.skip("the stand-in derivation is too slow for the wheel model")
+    out = er.compare(pr.entry("(17)", "phi"), derive(model))
+    assert out.verdict == "holds-only-if"
+    assert set(out.condition_subs) == {sy.d, models.I_w}
+    assert all(v == 0 for v in out.condition_subs.values())
+
+
+@pytest.mark.slow
+def test_stand_in_and_project_derivation_give_the_same_verdicts():
+    """Two independent derivations (this file's stand-in and derivation.derive) agree entry by entry."""
+    if _real_derive() is None:
+        pytest.skip("derivation.derive not available")
+    standin = standin_derive(models.paper())
+    mine = [er.compare(e, standin).verdict for e in pr.PRINTED]
+    assert mine == [r.verdict for r in entries("paper")]
