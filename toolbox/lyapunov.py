@@ -2,9 +2,10 @@
 
 Three CasADi functions are generated from :func:`derivation.derive.derive`
 (through :func:`toolbox.codegen.sx.to_casadi`) and kept in the content-hashed
-:class:`~toolbox.codegen.cache.FunctionCache`; the key hashes every source file
-of ``derivation/``, the SymPy -> CasADi bridge, this module and the CasADi
-version, so the warm path (key found on disk) never imports SymPy.
+:class:`~toolbox.codegen.cache.FunctionCache`; the key hashes the source files
+of ``derivation/`` that ``derive()`` imports (:func:`derivation_sources`), the
+SymPy -> CasADi bridge, this module and the CasADi version, so the warm path
+(key found on disk) never imports SymPy.
 
 ``<model>_lyapunov_errors``  L and L_dot in the *error coordinates* of the proof
     inputs  ``e`` (5: e1..e5), ``phit`` (p: phitilde_i = phi_i - W_i),
@@ -92,11 +93,43 @@ def _sanitize(name: str) -> str:
     return re.sub(r"\W+", "_", name).strip("_")
 
 
+def derivation_sources(roots=("__init__.py", "derive.py", "models.py")) -> list[Path]:
+    """The files of ``derivation/`` that :func:`derivation.derive.derive` and the model
+    registry import, found by parsing their import statements transitively (no import,
+    no SymPy).  Other files there (errata, cross-checks, exports) do not change L or L_dot."""
+    import ast
+
+    base = REPO / "derivation"
+    seen: set[str] = set()
+    todo = list(roots)
+    while todo:
+        name = todo.pop()
+        if name in seen or not (base / name).is_file():
+            continue
+        seen.add(name)
+        tree = ast.parse((base / name).read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                mod = node.module or ""
+                if node.level >= 1 or mod == "derivation" or mod.startswith("derivation."):
+                    mod = mod.removeprefix("derivation").lstrip(".")
+                    if mod:
+                        todo.append(mod.split(".")[0] + ".py")
+                    else:
+                        todo.extend(a.name + ".py" for a in node.names)
+            elif isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.name.startswith("derivation."):
+                        todo.append(a.name.split(".")[1] + ".py")
+    return sorted(base / n for n in seen)
+
+
 def function_key(model_name: str) -> str:
-    """Content hash of everything the generated functions depend on."""
+    """Content hash of everything the generated functions depend on: the derivation's
+    sources (:func:`derivation_sources`), the SymPy -> CasADi bridge, this module, the
+    model name and the casadi version."""
     parts = [GENERATOR_VERSION, model_name, ca.__version__]
-    sources = sorted((REPO / "derivation").glob("*.py")) + [
-        REPO / "toolbox" / "codegen" / "sx.py", Path(__file__).resolve()]
+    sources = derivation_sources() + [REPO / "toolbox" / "codegen" / "sx.py", Path(__file__).resolve()]
     for path in sources:
         parts += [path.name, path.read_bytes()]
     return content_hash(*parts)

@@ -73,17 +73,18 @@ class Region:
                 problems.append(f"{name} = [{lo!r}, {hi!r}] must be finite with lo < hi")
             else:
                 object.__setattr__(self, name, (lo, hi))
+        ok = {}
         for name in ("phit_bound", "v_r_min", "v_r_max", "b_d"):
             val = getattr(self, name)
-            if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val):
+            ok[name] = isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val)
+            if not ok[name]:
                 problems.append(f"{name} must be a finite number, got {val!r}")
-        if not problems:
-            if not self.phit_bound >= 0:
-                problems.append(f"phit_bound must be >= 0, got {self.phit_bound!r}")
-            if not self.b_d >= 0:
-                problems.append(f"b_d must be >= 0 (|taud_i| <= b_d), got {self.b_d!r}")
-            if not self.v_r_min < self.v_r_max:
-                problems.append(f"v_r_min = {self.v_r_min!r} must be < v_r_max = {self.v_r_max!r}")
+        if ok["phit_bound"] and not self.phit_bound >= 0:
+            problems.append(f"phit_bound must be >= 0, got {self.phit_bound!r}")
+        if ok["b_d"] and not self.b_d >= 0:
+            problems.append(f"b_d must be >= 0 (|taud_i| <= b_d), got {self.b_d!r}")
+        if ok["v_r_min"] and ok["v_r_max"] and not self.v_r_min < self.v_r_max:
+            problems.append(f"v_r_min = {self.v_r_min!r} must be < v_r_max = {self.v_r_max!r}")
         try:
             kd = tuple(float(k) for k in self.kd)
         except (TypeError, ValueError):

@@ -1,0 +1,127 @@
+"""``python -m toolbox verify``: numerical verification of the Lyapunov decrease (section 2.3).
+
+Region checks (sampling + IPOPT search of L_dot over a box) and, along the paper's
+runs, L(t) and the exact L_dot(t).  Writes ``verify.json``, ``verify.md`` and
+figures into ``--out`` (default ``reports/lyapunov``), atomically.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+HELP = "numerical verification of the Lyapunov decrease: region sampling, IPOPT search, trajectories"
+DEFAULT_OUT = Path("reports/lyapunov")
+
+
+def _int(text: str) -> int:
+    """Integers, also written as 1e6."""
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
+    if not math.isfinite(value) or value != int(value):
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}")
+    return int(value)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--controller", nargs="+", metavar="NAME",
+                        help="controllers with a learning law: nn, nn-printed (default: both)")
+    parser.add_argument("--scenario", nargs="+", metavar="NAME",
+                        help="scenarios for the trajectory checks (default: line circle ellipse)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
+    parser.add_argument("--samples", type=_int, default=1_000_000, help="points per region check (default 1e6)")
+    parser.add_argument("--starts", type=_int, default=8,
+                        help="IPOPT starts per sign orthant: this many best samples and this many random (default 8)")
+    parser.add_argument("--seed", type=_int, default=0, help="random seed (default 0)")
+    parser.add_argument("--tol-rel", type=float, default=1e-9,
+                        help="violation when L_dot > tol_rel * scale + tol_abs (default 1e-9)")
+    parser.add_argument("--tol-abs", type=float, default=1e-12, help="see --tol-rel (default 1e-12)")
+    parser.add_argument("--vr-min", type=float, default=None, help="smallest reference speed of the region (default 0.1)")
+    parser.add_argument("--vr-max", type=float, default=None, help="largest reference speed (default 1.5)")
+    parser.add_argument("--bd", type=float, default=None,
+                        help="disturbance bound |taud_i| <= b_d of the region (default 0.8; must be < k_d)")
+    parser.add_argument("--phit-bound", type=float, default=None, help="|phitilde_i| bound (default 20)")
+    parser.add_argument("--epsilon", type=float, default=0.05, help="tanh boundary layer of the tanh check (default 0.05)")
+    parser.add_argument("--allow-outside-assumptions", action="store_true",
+                        help="accept a region with v_r_min <= 0 or b_d >= k_d (the proof's assumptions fail there)")
+    parser.add_argument("--gains-scenario", default="line",
+                        help="scenario whose gains and m, I, R, r the region checks use (default line)")
+    parser.add_argument("--model", default="paper", help="robot model of the derivation (default paper)")
+    parser.add_argument("--threads", type=_int, default=2, help="threads of the batched evaluation (default 2)")
+    parser.add_argument("--no-region", action="store_true", help="skip the region checks")
+    parser.add_argument("--no-trajectories", action="store_true", help="skip the trajectory checks")
+    parser.add_argument("--no-figures", action="store_true", help="write no figures")
+    parser.add_argument("--quiet", action="store_true", help="no progress messages")
+
+
+def _settings(args):
+    from ..errors import UsageError
+    from ..region import Region
+    from ..scenario import list_scenarios, load_scenario
+    from ..verify import CONTROLLERS, PAPER_SCENARIOS, VerifySettings
+
+    problems = []
+    controllers = tuple(args.controller or CONTROLLERS)
+    for c in controllers:
+        if c not in CONTROLLERS:
+            problems.append(f"unknown controller {c!r}; valid (controllers with a learning law): "
+                            f"{', '.join(CONTROLLERS)}")
+    scenarios = tuple(args.scenario or PAPER_SCENARIOS)
+    for s in scenarios:
+        if s not in list_scenarios() and not s.endswith(".toml"):
+            problems.append(f"unknown scenario {s!r}; valid: {', '.join(list_scenarios())} (or a .toml path)")
+    for name in ("tol_rel", "tol_abs"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v >= 0):
+            problems.append(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v!r}")
+    if args.samples < 1:
+        problems.append(f"--samples must be >= 1, got {args.samples}")
+    if args.starts < 0:
+        problems.append(f"--starts must be >= 0, got {args.starts}")
+    if args.threads < 1:
+        problems.append(f"--threads must be >= 1, got {args.threads}")
+    if not (math.isfinite(args.epsilon) and args.epsilon > 0):
+        problems.append(f"--epsilon must be a finite number > 0, got {args.epsilon!r}")
+    gains_scenario = None
+    try:
+        gains_scenario = load_scenario(args.gains_scenario)
+    except ValueError as exc:
+        problems.append(f"--gains-scenario: {exc}")
+    region = None
+    if gains_scenario is not None:
+        changes = {k: v for k, v in (("v_r_min", args.vr_min), ("v_r_max", args.vr_max), ("b_d", args.bd),
+                                     ("phit_bound", args.phit_bound)) if v is not None}
+        try:
+            region = Region(kd=gains_scenario.gains.kd, allow_outside_assumptions=args.allow_outside_assumptions,
+                            **changes)
+        except UsageError as exc:
+            problems.extend(exc.problems)
+    if problems:
+        raise UsageError(problems)
+    return VerifySettings(controllers=controllers, scenarios=scenarios, samples=args.samples, seed=args.seed,
+                          starts=args.starts, tol_rel=args.tol_rel, tol_abs=args.tol_abs, region=region,
+                          gains_scenario=args.gains_scenario, model=args.model, epsilon=args.epsilon,
+                          threads=args.threads, region_checks=not args.no_region,
+                          trajectories=not args.no_trajectories)
+
+
+def run(args) -> int:
+    settings = _settings(args)
+    from ..verify import run_verify, write_report
+
+    say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    result = run_verify(settings, progress=say)
+    command = "python -m toolbox verify " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["verify"] else ""
+    out = write_report(result, args.out, command=command.strip(), figures=not args.no_figures)
+    for c in result.checks:
+        print(f"{c['controller']:>10}  {c['condition']['label']:<52} max L_dot = {c['max_L_dot']:+.4g}  "
+              f"{c['verdict']}")
+    for tr in result.trajectories:
+        print(f"{tr['scenario']:>8} / {tr['controller']:<10} fraction L_dot > tol = "
+              f"{tr['fraction_L_dot_positive']:.4g}, max L_dot = {tr['max_L_dot']:+.4g}, "
+              f"L(0) = {tr['L0']:.4g}, L(T) = {tr['L_final']:.4g}")
+    print(f"wrote {out / 'verify.md'} and {out / 'verify.json'}")
+    return 0  # verdicts are findings, not failures: 0 whenever the run completed
