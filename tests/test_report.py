@@ -22,12 +22,18 @@ from toolbox.report import (
 from toolbox.study import run_study, study_plan
 
 ERRATA = [
-    {"equation": "(38)", "quantity": "Wdot", "verdict": "differs", "printed": "-Gamma Y^T e_c",
+    {"model": "paper", "equation": "(38)", "quantity": "Wdot", "verdict": "differs", "printed": "-Gamma Y^T e_c",
      "derived": "Gamma Y^T e_c", "difference": "2 Gamma Y^T e_c", "explanation": "sign of the learning law"},
-    {"equation": "(15)", "quantity": "Mbar", "verdict": "matches", "printed": "", "derived": "", "difference": "0",
-     "explanation": "as printed | with a pipe"},
-    {"equation": "(7)", "quantity": "reduced dynamics", "verdict": "differs", "printed": "", "derived": "",
-     "difference": "x", "explanation": "something not simulated"},
+    {"model": "com", "equation": "(38)", "quantity": "Wdot", "verdict": "differs", "printed": "", "derived": "",
+     "difference": "", "explanation": "same"},
+    {"model": "paper", "equation": "(15)", "quantity": "Mbar", "verdict": "matches", "printed": "", "derived": "",
+     "difference": "0", "explanation": "as printed | with a pipe"},
+    {"model": "com", "equation": "(15)", "quantity": "Mbar", "verdict": "holds-only-if", "printed": "",
+     "derived": "", "difference": "-2 d^2 m", "explanation": "only if d = 0"},
+    {"model": "paper", "equation": "(7)", "quantity": "reduced dynamics", "verdict": "differs", "printed": "",
+     "derived": "", "difference": "x", "explanation": "something not simulated"},
+    {"model": "paper", "equation": "(36)", "quantity": "L_dot bound", "verdict": "differs", "printed": "",
+     "derived": "", "difference": "x", "explanation": "bound fails"},
 ]
 
 
@@ -130,7 +136,14 @@ def test_every_table_value_is_traceable_to_metrics_json(report):
                 row = runs[cells[0].strip("`")]
             else:
                 assert meta["source"] == "errata"
-                row = ERRATA[int(cells[0])]
+                entries = {e["model"]: e for e in ERRATA if (e["equation"], e["quantity"]) == (cells[0], cells[1])}
+                assert entries, cells
+                for cell, path in zip(cells[2:], cols[2:]):
+                    if path.startswith("verdict@"):
+                        e = entries.get(path.split("@", 1)[1])
+                        assert cell == (e["verdict"] if e else DASH), (cells, path)
+                        checked += 1
+                continue
             for cell, path in zip(cells[1:], cols[1:]):
                 if not path:
                     continue
@@ -194,9 +207,14 @@ def test_report_contents(report):
                    "figures/line-error-overlay.png", "figures/ellipse-learning.png", "figures/ablation-robust.png"):
         assert needle in md, needle
     # errata: one line per differing entry, with the study's numbers where it measures them
-    assert re.search(r"- \(38\) Wdot \(the sign of the learning law\): `nn` against `nn-printed` — ", md)
-    assert re.search(r"ellipse: IAE [0-9.e+-]+ -> [0-9.e+-]+ m s", md)
-    assert "- (7) reduced dynamics: not an input of any simulated controller or plant" in md
+    assert re.search(r"- \(38\) Wdot \(paper: differs, com: differs\): the printed learning law \(38\) "
+                     r"\(sign of Wdot\)\. Measured: IAE `nn` -> `nn-printed`: line: `line/nn-printed/baseline` "
+                     r"diverged at t = [0-9.]+ s; ellipse [0-9.e+-]+ -> [0-9.e+-]+ m s", md)
+    assert "- (7) reduced dynamics (paper: differs): no plant or controller of the study uses the printed form" in md
+    assert re.search(r"- \(15\) Mbar \(paper: matches, com: holds-only-if\): which point I refers to .*"
+                     r"IAE `nn` \(d=0.1\) -> `nn` \(plant=com,d=0.1\): line [0-9.e+-]+ -> ", md)
+    assert re.search(r"- \(36\) L_dot bound \(paper: differs\): a step of the stability argument.*"
+                     r"ellipse `nn` [0-9.]+ %", md)
     # every relative figure path exists
     for path in re.findall(r"\]\((figures/[^)]+)\)", md):
         assert (out / path).is_file(), path

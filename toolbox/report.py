@@ -654,7 +654,8 @@ def _ablation_findings(rows) -> list[str]:
         for ctrl in ("nn", "computed-torque"):
             b = _find(rows, sc, ctrl)
             vb = _metric(b, "iae_position")
-            for variant, what in (("d=0.1", "with d = 0.1 m"), ("plant=com", "with the `com` model as the plant")):
+            for variant, what in (("d=0.1", "with d = 0.1 m"), ("plant=com", "with the `com` model as the plant (d = 0)"),
+                                  ("plant=com,d=0.1", "with the `com` model as the plant and d = 0.1 m")):
                 r = _find(rows, sc, ctrl, variant)
                 if r is None or vb is None:
                     continue
@@ -903,7 +904,8 @@ _ABLATION_TEXT = {
     "step": "Every controller integrated with dt = 1e-2 s beside the scenario's 1e-3 s, and `nn` integrated at "
             "1e-3 s with its control computed at 100 Hz and held in between (zero-order hold).",
     "model": "The mass-centre offset d = 0.1 m (plant and controller), and the `com` reading of the model "
-             "(I about the mass centre) as the plant while the controller keeps the `paper` model.",
+             "(I about the mass centre) as the plant while the controller keeps the `paper` model, at d = 0 "
+             "(where the two readings describe the same robot) and at d = 0.1 m.",
 }
 
 _STUDY_CHOICES = (
@@ -920,15 +922,68 @@ _STUDY_CHOICES = (
     "moves by less than 1 % over the last 10 % of the run",
 )
 
-# what each printed equation changes in the simulation, and where the study measures it:
-# equation -> (description, [(scenario-independent) comparison: (controller, variant), (controller, variant)])
-_ERRATA_MEASURES: dict[str, tuple[str, tuple[str, str], tuple[str, str]]] = {
-    "(38)": ("the sign of the learning law", ("nn", "baseline"), ("nn-printed", "baseline")),
-    "(29)": ("the robust term as printed", ("nn", "baseline"), ("nn-literal", "baseline")),
-    "(17)": ("phi as printed (matters only with d != 0)", ("nn", "baseline"), ("nn", "d=0.1")),
-    "(15)": ("the reduced inertia (which point I refers to)", ("nn", "baseline"), ("nn", "plant=com")),
-    "(14)": ("the inertia matrix (which point I refers to)", ("nn", "baseline"), ("nn", "plant=com")),
+# What a non-matching printed entry would change in a simulation, and which runs of the
+# study measure it: equation -> (what, [(run A, run B) pairs as (controller, variant)]).
+# The numbers in the report's lines come from the runs; this table only says which runs.
+_LAW = "the printed learning law (38) (sign of Wdot)"
+_ERRATA_MEASURES: dict[str, tuple[str, tuple[tuple[tuple[str, str], tuple[str, str]], ...]]] = {
+    "(38)": (_LAW, ((("nn", "baseline"), ("nn-printed", "baseline")),)),
+    "(29)": ("the robust term as printed (k_1 e_5 / (k_3 k_3 v_r), k_d added to a vector)",
+             ((("nn-printed", "baseline"), ("nn-literal", "baseline")),)),
+    "(17)": ("phi as printed (agrees with the derivation only at d = 0)",
+             ((("nn", "baseline"), ("nn", "d=0.1")),)),
+    "(20)": ("the printed error dynamics (agree with the derivation only at d = 0)",
+             ((("nn", "baseline"), ("nn", "d=0.1")),)),
 }
+_COM_READING = ("which point I refers to (the `com` reading differs from `paper` only at d != 0)",
+                ((("nn", "baseline"), ("nn", "plant=com")), (("nn", "d=0.1"), ("nn", "plant=com,d=0.1")),
+                 (("computed-torque", "d=0.1"), ("computed-torque", "plant=com,d=0.1"))))
+for _eq in ("(8)", "(14)", "(15)", "(24)", "(27)"):
+    _ERRATA_MEASURES.setdefault(_eq, _COM_READING)
+_PROOF_EQUATIONS = ("(31)", "(32)", "(33)", "(34)", "(35)", "(36)", "(37)")
+
+
+def _run_label(controller: str, variant: str) -> str:
+    return f"`{controller}`" + ("" if variant == "baseline" else f" ({variant})")
+
+
+def _errata_measure_line(data: ReportData, eq: str) -> str:
+    rows = data.rows
+    if eq in _ERRATA_MEASURES:
+        what, pairs = _ERRATA_MEASURES[eq]
+        parts = []
+        for (ca, va), (cb, vb) in pairs:
+            per = []
+            for sc in _scenario_order(rows):
+                ra, rb = _find(rows, sc, ca, va), _find(rows, sc, cb, vb)
+                if ra is None or rb is None:
+                    continue
+                a, b = _metric(ra, "iae_position"), _metric(rb, "iae_position")
+                if a is not None and b is not None:
+                    per.append(f"{sc} {format_value(a)} -> {format_value(b)} m s ({_pct(b, a)})")
+                else:
+                    bad = ra if a is None else rb
+                    per.append(f"{sc}: `{bad['id']}` {_status_text(bad)}")
+            if per:
+                parts.append(f"IAE {_run_label(ca, va)} -> {_run_label(cb, vb)}: " + "; ".join(per))
+        if parts:
+            return f"{what}. Measured: " + ". ".join(parts) + "."
+        return f"{what}. The runs that measure it are not part of this study's plan."
+    if eq in _PROOF_EQUATIONS:
+        per = []
+        for sc in _scenario_order(rows):
+            for ctrl in ("nn", "nn-printed"):
+                r = _find(rows, sc, ctrl)
+                ly = r.get("lyapunov") if r else None
+                if ly:
+                    per.append(f"{sc} `{ctrl}` {ly['increase_fraction'] * 100:.1f} %")
+        txt = ("a step of the stability argument, not an input of any simulation. What the study shows instead: "
+               "the share of steps on which L(t) of (31) grows")
+        return txt + (": " + "; ".join(per) + "." if per else " (no L(t) was reported).") + \
+            (" The L-dot verification is in " + f"[{data.links['lyapunov']}]({data.links['lyapunov']})."
+             if "lyapunov" in data.links else "")
+    return "no plant or controller of the study uses the printed form (they use the derived functions); " \
+           "not measured."
 
 
 def _errata_blocks(data: ReportData) -> list[Block]:
@@ -937,43 +992,40 @@ def _errata_blocks(data: ReportData) -> list[Block]:
         out.append(Para("No errata found (`python -m derivation` writes `reports/derivation/errata.json`; "
                         "`make study` runs it first)."))
         return out
-    link = "../derivation/errata.md"
-    out.append(Para(f"Verdicts of the derivation (`python -m derivation`; full text with printed and derived "
-                    f"forms in [{link}]({link})). {sum(e.get('verdict') == 'differs' for e in data.errata)} of "
-                    f"{len(data.errata)} printed entries differ from the derivation."))
-    header = ["#", "equation", "quantity", "verdict", "explanation"]
+    entries = [e for e in data.errata if isinstance(e, Mapping)]
+    models = list(dict.fromkeys(str(e.get("model", "")) for e in entries))
+    pairs = list(dict.fromkeys((str(e.get("equation", "")), str(e.get("quantity", ""))) for e in entries))
+    by = {(str(e.get("equation", "")), str(e.get("quantity", "")), str(e.get("model", ""))): e for e in entries}
+    link = data.links.get("errata", "../derivation/errata.md")
+    n_diff = sum(e.get("verdict") == "differs" for e in entries)
+    out.append(Para(f"Verdicts of the derivation (`python -m derivation`), computed, not typed in: "
+                    f"{len(pairs)} printed entries, {n_diff} (entry, model) pairs `differs`; the printed and "
+                    f"derived forms are in [{link}]({link}). Explanations below are the `{models[0]}` model's "
+                    "(shortened)."))
+    header = ["eq.", "quantity", *[f"verdict `{m}`" if m else "verdict" for m in models], "explanation"]
+    cols = ["equation", "quantity", *[f"verdict@{m}" for m in models], ""]
     body = []
-    for i, e in enumerate(data.errata):
-        expl = " ".join(str(e.get("explanation", "")).split())
-        body.append([str(i), str(e.get("equation", "")), str(e.get("quantity", "")), str(e.get("verdict", "")),
-                     expl[:300] + ("…" if len(expl) > 300 else "")])
-    out.append(Table(header, body, "errata", ["index", "equation", "quantity", "verdict", ""]))
-    out.append(Heading(3, "What the differing entries change in simulation"))
+    for eq, qty in pairs:
+        cells = [eq, qty]
+        for m in models:
+            e = by.get((eq, qty, m))
+            cells.append(str(e.get("verdict", "")) if e else DASH)
+        first = next((by[(eq, qty, m)] for m in models if (eq, qty, m) in by), {})
+        expl = " ".join(str(first.get("explanation", "")).split())
+        cells.append(expl[:220] + ("…" if len(expl) > 220 else ""))
+        body.append(cells)
+    out.append(Table(header, body, "errata", cols))
+    out.append(Heading(3, "What the non-matching entries change in simulation"))
     lines = []
-    for e in data.errata:
-        if e.get("verdict") != "differs":
+    for eq, qty in pairs:
+        verdicts = {m: by[(eq, qty, m)].get("verdict") for m in models if (eq, qty, m) in by}
+        if all(v == "matches" for v in verdicts.values()):
             continue
-        eq = str(e.get("equation", ""))
-        what = f"{eq} {e.get('quantity', '')}"
-        meas = _ERRATA_MEASURES.get(eq)
-        if meas is None:
-            lines.append(f"{what}: not an input of any simulated controller or plant; not measured by the study.")
-            continue
-        desc, (ca, va), (cb, vb) = meas
-        parts = []
-        for sc in _scenario_order(data.rows):
-            ra, rb = _find(data.rows, sc, ca, va), _find(data.rows, sc, cb, vb)
-            if ra is None or rb is None:
-                continue
-            a, b = _metric(ra, "iae_position"), _metric(rb, "iae_position")
-            if a is not None and b is not None:
-                parts.append(f"{sc}: IAE {format_value(a)} -> {format_value(b)} m s ({_pct(b, a)})")
-            else:
-                parts.append(f"{sc}: `{rb['id']}` {_status_text(rb)}" if b is None else f"{sc}: `{ra['id']}` "
-                             f"{_status_text(ra)}")
-        cmp_ = f"`{ca}`{'' if va == 'baseline' else ' ' + va} against `{cb}`{'' if vb == 'baseline' else ' ' + vb}"
-        lines.append(f"{what} ({desc}): {cmp_} — " + ("; ".join(parts) if parts else "not run in this study") + ".")
-    out.append(Bullets(lines or ["No entry differs."]))
+        if not any(v == "differs" for v in verdicts.values()) and eq not in _ERRATA_MEASURES:
+            continue  # inconsistent / holds-only-if entries are listed when the study measures them
+        vtxt = ", ".join(f"{m}: {v}" for m, v in verdicts.items())
+        lines.append(f"{eq} {qty} ({vtxt}): {_errata_measure_line(data, eq)}")
+    out.append(Bullets(lines or ["Every printed entry matches the derivation."]))
     return out
 
 

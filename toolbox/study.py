@@ -19,7 +19,8 @@ Sections of the plan (``TABLES``):
 ``robust``    (c) robust term sign vs tanh(e / eps) for eps in EPSILONS;
 ``step``      (d) every controller at dt = 1e-2 beside dt = 1e-3, and ``nn`` with zero-order-hold
               control at 100 Hz;
-``model``     (e) d = 0.1 m, and the ``com`` model as the plant with the ``paper`` model in the controller.
+``model``     (e) d = 0.1 m, and the ``com`` model as the plant with the ``paper`` model in the controller
+              (at d = 0, where the two readings coincide, and at d = 0.1 m).
 
 ``quick=True`` runs every scenario at dt = 1e-2 (the scenario override ``dt``)
 with a reduced set of ablations.  Its ``main`` runs have exactly the settings
@@ -273,12 +274,17 @@ def study_plan(scenarios: Sequence[str] | None = None, controllers: Sequence[str
                 b.add("step", f"{c}, dt = 1e-2", sc, c, "dt=0.01", base, overrides={"dt": QUICK_DT})
             b.add("step", "nn, dt = 1e-3, control held at 100 Hz", sc, "nn", "zoh-100Hz", base,
                   control_period=ZOH_PERIOD)
-        # (e) model readings
+        # (e) model readings (at d = 0 the com and paper models coincide: the com plant is
+        # also run with d = 0.1, where they differ)
+        d01 = {"params.d": 0.1}
         for c in (("nn",) if quick else ("nn", "computed-torque")):
             b.add("model", f"{c} (baseline: paper model, d = 0)", sc, c, "baseline", base)
+            b.add("model", f"{c}, d = 0.1 m", sc, c, "d=0.1", base, overrides=d01)
             if not quick:
-                b.add("model", f"{c}, d = 0.1 m", sc, c, "d=0.1", base, overrides={"params.d": 0.1})
-            b.add("model", f"{c}, plant com, controller paper", sc, c, "plant=com", base, plant_model="com")
+                b.add("model", f"{c}, plant com, controller paper, d = 0", sc, c, "plant=com", base,
+                      plant_model="com")
+            b.add("model", f"{c}, plant com, controller paper, d = 0.1 m", sc, c, "plant=com,d=0.1", base,
+                  plant_model="com", overrides=d01)
     return b.plan()
 
 
