@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import itertools
 import random
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -187,10 +187,6 @@ def _reduce(e) -> sp.Expr:
     if _numerically_zero(sp.Matrix([[e]])) and _symbolically_zero(e):
         return sp.Integer(0)
     return _tidy(e)
-
-
-def _reduce_matrix(M: sp.Matrix) -> sp.Matrix:
-    return M.applyfunc(_reduce)
 
 
 def _subs(x, mapping):
@@ -412,6 +408,7 @@ class _Outcome:
     difference: Any = None
     condition: Any = None
     detail: str = ""
+    sentence: str = ""  # replaces the generated first sentence (used by custom judges)
 
 
 def _candidates(ctx: Context, diff: sp.Matrix, extra=()) -> list:
@@ -1005,10 +1002,12 @@ def _judge_condition30(ctx, pair):
     claim = (sy.e_c.T * (sp.Matrix(sy.tau_d_bar) + _robust_part(ctx)))[0, 0]
     viol, point = _search_bound(ctx, claim, sp.Integer(0), require=[pair.printed])
     if viol is None:
-        return _Outcome("matches", sp.zeros(1, 1), detail=f"under it and |tau_bar_d| <= b_d, e_c^T (tau_bar_d + "
-                        f"gamma) <= 0 at all {NUMERIC_SAMPLES} seeded samples (derived gamma, kappa = 0)")
-    return _Outcome("differs", f"counterexample e_c^T (tau_bar_d + gamma) = {viol:.3g} > 0 at {_fmt_point(point)}",
-                    detail="it does not make the derived robust term dominate the disturbance")
+        return _Outcome("matches", sp.zeros(1, 1), sentence=(
+            f"The condition suffices: under it and |tau_bar_d| <= b_d, e_c^T (tau_bar_d + gamma) <= 0 at all"
+            f" {NUMERIC_SAMPLES} seeded samples (derived gamma without the kinematic cancellation, kappa = 0)."))
+    found = f"counterexample e_c^T (tau_bar_d + gamma) = {viol:.3g} > 0 at {_fmt_point(point)}"
+    return _Outcome("differs", found, sentence=f"The condition does not make the derived robust term dominate the"
+                                               f" disturbance: {found}.")
 
 
 @_register("(30)", "k_d > b_d")
@@ -1144,15 +1143,14 @@ def _explain(entry, outcome: _Outcome, how: str) -> str:
             "holds-only-if": f"The printed bound fails in general ({short}); {outcome.detail}.",
             "inconsistent": f"The printed bound cannot be evaluated: {outcome.detail}.",
         }[v]
-    elif entry.kind == "condition" and isinstance(outcome.difference, str):
-        text = {"matches": f"The condition is satisfied{where}.",
-                "differs": f"The condition fails: {diff}."}.get(v, diff)
+    elif outcome.sentence:
+        text = outcome.sentence
     else:
         text = {
             "matches": f"Printed and derived agree{where}.",
             "differs": f"Printed minus derived is {diff}{where}; no admissible value of a parameter removes it.",
             "holds-only-if": f"Printed minus derived is {diff}{where}; it vanishes identically only if {cond}.",
-            "inconsistent": f"The printed formula cannot be evaluated: {outcome.detail}.",
+            "inconsistent": f"The printed formula cannot be evaluated: {outcome.detail.rstrip('.')}.",
         }[v]
     text += f" Compared: {how}."
     if entry.note:

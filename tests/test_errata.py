@@ -269,3 +269,13 @@ def test_stand_in_and_project_derivation_give_the_same_verdicts():
     standin = standin_derive(models.paper())
     mine = [er.compare(e, standin).verdict for e in pr.PRINTED]
     assert mine == [r.verdict for r in entries("paper")]
+
+
+def test_a_weaker_condition_30_is_refuted():
+    """(30) is judged by computation: k_d > b_d / 10 no longer dominates the disturbance."""
+    entry = pr.entry("(30)", "k_d > b_d")
+    weaker = dataclasses.replace(entry, printed=(entry.printed[0], sy.b_d / 10))
+    out = er.compare(weaker, derived("paper"))
+    assert out.verdict == "differs"
+    assert "counterexample" in out.difference
+    assert verdicts("paper")[("(30)", "k_d > b_d")]["verdict"] == "matches"
