@@ -232,18 +232,19 @@ def _stub_result(t, L):
 def test_batches_are_used_and_mapped_back_in_order():
     calls = []
 
-    def batch(*, scenarios, controller, **kw):
-        calls.append((controller, [s.with_overrides({}).gains.Gamma for s in scenarios]))
-        return [fake_simulate(scenario=s, controller=controller, **kw) for s in scenarios]
+    def batch(*, scenario, controller, variations, **kw):
+        calls.append((controller, [dict(v) for v in variations]))
+        return [fake_simulate(scenario=scenario.with_overrides(v), controller=controller, **kw) for v in variations]
 
     plan = study_plan(["circle"], ["nn"], quick=True)
     study = run_study(plan, simulate=fake(), simulate_batch=batch, progress=False)
-    assert calls, "simulate_batch was not used"
+    assert any(len(v) > 1 for _, v in calls), "simulate_batch was not used for a group"
     for r in study.records:
         assert r.status == "ok"
         g = r.spec.overrides_dict().get("gains.Gamma")
-        if g is not None and r.result is not None:
-            assert np.all(r.result.W[-1] == r.result.W[0]) == (g[0] == 0.0)
+        frozen = bool(np.all(r.result.W[-1] == r.result.W[0]))
+        assert frozen == (g is not None and g[0] == 0.0), r.spec.key
+        assert r.result.scenario == "circle"
 
 
 def test_progress_bar_is_one_line_per_update_when_not_a_tty():

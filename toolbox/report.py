@@ -895,8 +895,8 @@ def build_document(data: ReportData) -> list[Block]:
 
 
 _ABLATION_TEXT = {
-    "learning": "`nn` with the robust term of (29) removed (simulator option `robust='none'`), and with the "
-                "learning rate set to zero (the weights stay at W0 = 0).",
+    "learning": "`nn` with the robust term k_d rho(e_c) removed (simulator option `robust='none'`; the derived "
+                "cross-term cancellation stays), and with the learning rate set to zero (the weights stay at W0 = 0).",
     "gamma": "Learning rate Gamma = g I for g = 0, 1, 10, 100 with the derived learning law (`nn`) and the "
              "printed one (38) (`nn-printed`); g = 1 is the scenario's value.",
     "robust": "The robust term with sgn(e_c) (baseline) against the smooth tanh(e_c / eps): tracking error "
@@ -913,7 +913,8 @@ _STUDY_CHOICES = (
     "over the whole run (trapezoid rule)",
     "chattering is measured by the torque variation rate: total variation of both wheel torques per second "
     "over the second half of the run",
-    "'without the robust term' removes gamma of (29) entirely (simulator option robust='none')",
+    "'without the robust term' removes the k_d rho(e_c) part of gamma (simulator option robust='none'); "
+    "the derived kinematic cross-term cancellation of gamma stays",
     "learning frozen: Gamma = 0 (weights stay at W0 = 0)",
     "the Gamma sweep multiplies the identity of the weights' dimension: 0, 1, 10, 100",
     "tanh robust term: tanh(e_c / eps) with eps = 0.01 and 0.05",

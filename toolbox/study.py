@@ -563,10 +563,12 @@ def _jsonable(obj: Any) -> Any:
 
 
 def _batch_groups(plan: Sequence[RunSpec]) -> list[list[RunSpec]]:
-    """Runs that differ only in scenario overrides (same scenario, controller, options)."""
+    """Runs that differ only in scenario overrides other than the step (same scenario,
+    controller, simulator options and dt): one ``simulate_batch`` call each."""
     groups: dict[tuple, list[RunSpec]] = {}
     for spec in plan:
-        groups.setdefault((spec.scenario, spec.controller, spec.options), []).append(spec)
+        dt = spec.overrides_dict().get("dt")
+        groups.setdefault((spec.scenario, spec.controller, spec.options, dt), []).append(spec)
     return list(groups.values())
 
 
@@ -631,8 +633,9 @@ def _run_one(spec: RunSpec, scenarios: Mapping[str, Scenario], simulate: Callabl
 
 def _run_batch(group: Sequence[RunSpec], scenarios: Mapping[str, Scenario],
                simulate_batch: Callable) -> list[RunRecord] | None:
-    """One ``simulate_batch`` call for runs that differ only in overrides (None: not batchable,
-    the caller falls back to single runs)."""
+    """One ``simulate_batch(scenario=, controller=, variations=[overrides...], **options)`` call
+    for runs that differ only in overrides (None: not batchable; the caller then runs them
+    one by one, which also records any error run by run)."""
     spec0 = group[0]
     try:
         scs = [_scenario_for(s, scenarios) for s in group]
@@ -643,8 +646,8 @@ def _run_batch(group: Sequence[RunSpec], scenarios: Mapping[str, Scenario],
     kwargs = {k: v for k, v in spec0.simulate_options().items() if _accepts(simulate_batch, k)}
     t = time.perf_counter()
     try:
-        results = simulate_batch(scenarios=scs, controller=spec0.controller, **kwargs)
-        results = list(results)
+        results = list(simulate_batch(scenario=scenarios[spec0.scenario], controller=spec0.controller,
+                                      variations=[s.overrides_dict() for s in group], **kwargs))
     except Exception:  # noqa: BLE001 - fall back to single runs, which record the error
         return None
     if len(results) != len(group):
