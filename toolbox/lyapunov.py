@@ -37,7 +37,9 @@ robust term; ``kappa`` = 1 the kinematic cross-term cancellation.
 """
 from __future__ import annotations
 
+import os
 import re
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -87,6 +89,14 @@ class Switches:
 
     def to_dict(self) -> dict:
         return {n: float(getattr(self, n)) for n in SWITCH_NAMES}
+
+
+def _temp_path(directory: Path, name: str) -> Path:
+    """A fresh file name in ``directory`` (concurrent writers never share one)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    fd, path = tempfile.mkstemp(prefix=f".tmp-{name}-", dir=directory)
+    os.close(fd)
+    return Path(path)
 
 
 def _sanitize(name: str) -> str:
@@ -270,10 +280,9 @@ class LyapunovFunctions:
             if not built:
                 built.update(_build_all(model))
             self.meta = built["meta"]
-            self.cache.directory.mkdir(parents=True, exist_ok=True)
-            tmp = meta_path.with_suffix(".tmp")
+            tmp = _temp_path(self.cache.directory, meta_path.name)
             tmp.write_text(json.dumps(self.meta, indent=1), encoding="utf-8")
-            tmp.replace(meta_path)
+            os.replace(tmp, meta_path)
         self.n_weights = int(self.meta["n_weights"])
         self.param_names = tuple(self.meta["params"])
         self.gain_names = tuple(self.meta["gains"])
@@ -290,10 +299,9 @@ class LyapunovFunctions:
             except RuntimeError:
                 pass
         fn = build()
-        self.cache.directory.mkdir(parents=True, exist_ok=True)
-        tmp = fn_path.with_name(fn_path.name + ".tmp")
+        tmp = _temp_path(self.cache.directory, fn_path.name)
         fn.save(str(tmp))
-        tmp.replace(fn_path)
+        os.replace(tmp, fn_path)
         return fn
 
     # -- vectors of constants

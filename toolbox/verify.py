@@ -427,14 +427,22 @@ def _taud_along(result, scenario: Scenario) -> tuple[np.ndarray, str]:
         "scenario friction (39): [(f1 + f(t)) sgn(v), (f2 + f(t)) sgn(omega)] at the recorded velocities"
 
 
-def _smooth_intervals(result, e_c: np.ndarray, events: Sequence[float]) -> np.ndarray:
-    """Intervals [t_k, t_k+1] without a sign change of v, omega, e4, e5 and without an event."""
+SMOOTH_GUARD = 10  # intervals kept away from a sign change or an event on either side
+
+
+def _smooth_intervals(result, e_c: np.ndarray, events: Sequence[float], guard: int = SMOOTH_GUARD) -> np.ndarray:
+    """Intervals [t_k, t_k+1] at least ``guard`` intervals away from a sign change of v, omega,
+    e4, e5 (friction and the sign robust term switch there; in a chattering phase the sign may
+    change between RK4 stages while both ends agree) and from an event."""
     s = np.sign(np.column_stack([result.nu, e_c]))
-    same = np.all(s[1:] == s[:-1], axis=1) & np.all(s != 0, axis=1)[1:] & np.all(s != 0, axis=1)[:-1]
+    bad = ~(np.all(s[1:] == s[:-1], axis=1) & np.all(s != 0, axis=1)[1:] & np.all(s != 0, axis=1)[:-1])
     t = result.t
     for t_ev in events:
-        same &= ~((t[:-1] < t_ev + 1e-12) & (t[1:] > t_ev - 1e-12))
-    return same
+        bad |= (t[:-1] < t_ev + 1e-12) & (t[1:] > t_ev - 1e-12)
+    if guard > 0 and bad.any():
+        kernel = np.ones(2 * guard + 1)
+        bad = np.convolve(bad.astype(float), kernel, mode="same") > 0
+    return ~bad
 
 
 def run_trajectory_check(fns: LyapunovFunctions, result, scenario: Scenario, controller: str, *,
@@ -488,10 +496,12 @@ def run_trajectory_check(fns: LyapunovFunctions, result, scenario: Scenario, con
         rel = err / np.maximum(np.abs(trap[smooth]), 1e-3 * ref_scale)
         fd_summary = {"intervals_compared": int(smooth.sum()), "intervals_total": int(smooth.size),
                       "max_abs_error": float(err.max()), "median_abs_error": float(np.median(err)),
+                      "max_abs_error_over_max_abs_L_dot": float(err.max() / ref_scale),
                       "max_rel_error": float(rel.max()), "median_rel_error": float(np.median(rel)),
-                      "rule": "(L[k+1] - L[k]) / dt against (L_dot[k] + L_dot[k+1]) / 2 on intervals without "
-                              "a sign change of v, omega, e4, e5 and without an event (O(dt^2) agreement "
-                              "expected when the simulator applies the control law continuously)"}
+                      "rule": "(L[k+1] - L[k]) / dt against (L_dot[k] + L_dot[k+1]) / 2 on intervals at least "
+                              f"{SMOOTH_GUARD} steps away from a sign change of v, omega, e4, e5 and from an "
+                              "event (O(dt^2) agreement expected when the simulator applies the control law "
+                              "continuously)"}
     else:
         fd_summary = {"intervals_compared": 0, "intervals_total": int(smooth.size)}
     # the flow's share of the change of L: L(T) - L(0) minus the jumps
@@ -520,8 +530,10 @@ def run_trajectory_check(fns: LyapunovFunctions, result, scenario: Scenario, con
         "max_abs_taud": np.max(np.abs(taud), axis=0).tolist(),
         "finite_difference_check": fd_summary,
     }
-    if result.extras.get("L") is not None and np.shape(result.extras["L"]) == L.shape:
-        summary["max_abs_diff_to_simulator_L"] = float(np.nanmax(np.abs(np.asarray(result.extras["L"]) - L)))
+    for key, mine in (("L", L), ("L_dot", Ld)):  # the simulator's own record, if any (a cross-check)
+        theirs = result.extras.get(key)
+        if theirs is not None and np.shape(theirs) == mine.shape and np.isfinite(theirs).any():
+            summary[f"max_abs_diff_to_simulator_{key}"] = float(np.nanmax(np.abs(np.asarray(theirs) - mine)))
     arrays = {"t": t, "L": L, "L_dot": Ld, "fd": fd, "fd_t": 0.5 * (t[1:] + t[:-1]), "smooth": smooth,
               "positive": pos, "jumps": [(j["time"], j["delta_L"]) for j in jumps],
               "events": list(scenario.events)}
@@ -718,21 +730,26 @@ def render_markdown(run: VerifyRun, figures: Sequence[str] = (), command: str = 
                   "friction passed as taud); finite differences of L on smooth intervals as a cross-check. "
                   "A payload drop changes phi, hence phi_tilde and L: a jump, reported separately.", "",
                   "| scenario | controller | fraction L_dot > tol | max L_dot | L(0) | L(T) | jumps of L | "
-                  "L(T) - L(0) - jumps | FD vs exact (median rel) |",
+                  "L(T) - L(0) - jumps | max abs FD - exact / max abs L_dot |",
                   "|---|---|---:|---:|---:|---:|---|---:|---:|"]
         for tr in run.trajectories:
             jumps = ", ".join(f"{_fmt(j['delta_L'])} at t = {_fmt(j['time'])}" for j in tr["jumps"]) or "–"
             fd = tr["finite_difference_check"]
             lines.append(f"| {tr['scenario']} | {tr['controller']} | {_fmt(tr['fraction_L_dot_positive'])} | "
                          f"{_fmt(tr['max_L_dot'])} | {_fmt(tr['L0'])} | {_fmt(tr['L_final'])} | {jumps} | "
-                         f"{_fmt(tr['L_change_by_flow'])} | {_fmt(fd.get('median_rel_error'))} |")
+                         f"{_fmt(tr['L_change_by_flow'])} | {_fmt(fd.get('max_abs_error_over_max_abs_L_dot'))} |")
         lines.append("")
         for tr in run.trajectories:
             fd = tr["finite_difference_check"]
             extra = ""
             if fd.get("intervals_compared"):
                 extra = (f"; FD check on {fd['intervals_compared']} of {fd['intervals_total']} intervals: "
-                         f"max abs error {_fmt(fd['max_abs_error'])}, max rel {_fmt(fd['max_rel_error'])}")
+                         f"max |FD - exact| = {_fmt(fd['max_abs_error'])} "
+                         f"({_fmt(fd['max_abs_error_over_max_abs_L_dot'])} of max |L_dot|), "
+                         f"median {_fmt(fd['median_abs_error'])}")
+            for key in ("L", "L_dot"):
+                if f"max_abs_diff_to_simulator_{key}" in tr:
+                    extra += f"; |{key} - simulator's {key}| <= {_fmt(tr[f'max_abs_diff_to_simulator_{key}'])}"
             lines.append(f"- {tr['scenario']} / {tr['controller']}: taud from {tr['taud_source']}"
                          f" (max |taud| = [{', '.join(_fmt(x) for x in tr['max_abs_taud'])}]); "
                          f"{tr['samples_L_dot_positive']} samples with L_dot > tol{extra}"
@@ -802,6 +819,8 @@ def draw_figures(run: VerifyRun, out: Path) -> list[str]:
         vals = [c["max_L_dot"] for c in run.checks]
         colors = ["tab:green" if c["verdict"] == VERDICT_OK else "tab:red" for c in run.checks]
         ax.barh(range(len(vals)), vals, color=colors)
+        for k, v in enumerate(vals):
+            ax.annotate(f"{v:.3g}", (0, k), xytext=(4, 0), textcoords="offset points", va="center", fontsize=7)
         ax.set_yticks(range(len(vals)), labels, fontsize=8)
         ax.set_xscale("symlog", linthresh=1e-6)
         ax.axvline(0, color="k", lw=0.6)
