@@ -320,3 +320,20 @@ def test_exact_L_dot_matches_finite_differences_on_smooth_segments(fns):
     assert fd["median_rel_error"] < 1e-5 and fd["max_rel_error"] < 1e-2
     assert summary["samples_L_dot_positive"] == 0  # derived law, |friction| < k_d
     assert summary["L_final"] < summary["L0"]
+
+
+def test_agrees_with_the_simulators_lyapunov_function(fns):
+    """toolbox.functions' <model>_lyapunov (the simulator's record of L, L_dot), where available."""
+    F = pytest.importorskip("toolbox.functions")
+    if "lyapunov" not in getattr(F, "PURPOSES", ()):
+        pytest.skip("toolbox.functions has no lyapunov function")
+    theirs = F.compiled("paper", "lyapunov")
+    rng = np.random.default_rng(11)
+    for sw in (Switches(), Switches(sigma_W=-1.0, rho_sign=0.0, rho_tanh=1.0, epsilon=0.05)):
+        for x, ref, taud in random_states(rng, 5):
+            kw = dict(nu=x[3:5], W=x[5:], ref=ref, taud=taud, gains=GAINS, params=params(0.1),
+                      switches=sw.as_array())
+            a = theirs(q=x[:3], **kw)
+            b = fns.state(pose=x[:3], **kw)
+            assert_allclose(float(a["L"]), float(b["L"]), rtol=1e-12)
+            assert_allclose(float(a["L_dot"]), float(b["L_dot"]), rtol=0, atol=1e-11 * float(b["scale"]))

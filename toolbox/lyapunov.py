@@ -307,11 +307,13 @@ class LyapunovFunctions:
     # -- vectors of constants
     def gains_vector(self, gains) -> np.ndarray:
         """``gains`` (a :class:`toolbox.scenario.Gains`) in the order of the input ``gains``."""
-        v = [gains.k1, gains.k2, gains.k3, *gains.K4, *gains.kd, *gains.Gamma]
-        if len(v) != len(self.gain_names):
+        Gamma = tuple(gains.Gamma)
+        if len(Gamma) != self.n_weights and len(set(Gamma)) == 1:
+            Gamma = Gamma[:1] * self.n_weights  # a uniform learning rate, broadcast to this model's weights
+        if len(Gamma) != self.n_weights:
             raise ValueError(f"the model has {self.n_weights} weights; the gains give "
-                             f"{len(gains.Gamma)} learning rates")
-        return np.asarray(v, dtype=float)
+                             f"{len(gains.Gamma)} (non-uniform) learning rates")
+        return np.asarray([gains.k1, gains.k2, gains.k3, *gains.K4, *gains.kd, *Gamma], dtype=float)
 
     def params_vector(self, params) -> np.ndarray:
         """Physical parameters (object with attributes, or mapping) in the model's order."""

@@ -368,6 +368,15 @@ def run_region_check(fns: LyapunovFunctions, cond: Condition, base: Region, scen
     else:
         z_best, val_best, sc_best, where = Z[i_best], best_sample, float(scale[i_best]), "sample"
     verdict = VERDICT_BAD if (viol.any() or search_viol) else VERDICT_OK
+    notes = []
+    if verdict == VERDICT_OK and val_best >= -float(tolerance(sc_best, tol_rel, tol_abs)):
+        zp = dict(zip(names, map(float, z_best)))
+        notes.append(
+            "the largest L_dot found is 0 to within the tolerance, at e1 = {e1:.2g}, e3 = {e3:.2g}, "
+            "e4 = {e4:.2g}, e5 = {e5:.2g} with e2 = {e2:.3g} free: L_dot is only negative SEMI-definite "
+            "(every non-positive term, the robust group and the left-over vanish when e1 = e4 = e5 = 0 and "
+            "sin e3 = 0, whatever e2 and phi_tilde), so the argument gives boundedness; convergence of e2 needs "
+            "LaSalle/Barbalat and phi_tilde need not converge".format(**zp))
     argmax = {
         "found_by": where,
         "point": dict(zip(names, map(float, z_best))),
@@ -401,6 +410,7 @@ def run_region_check(fns: LyapunovFunctions, cond: Condition, base: Region, scen
             "wall_time_s": search.wall_time,
         },
         "backed_by": _backing(fns, cond, region) if verdict == VERDICT_OK else None,
+        "notes": notes,
         "analysis": _layer_analysis(cond, region, scenario.gains, Z, viol, float(val_best)),
         "timings_s": {"sample": t_sample, "build_batch": t_build, "evaluate": t_eval,
                       "search": search.wall_time},
@@ -625,7 +635,9 @@ def run_verify(settings: VerifySettings, *, simulate: Callable | None = None,
             for ctrl in settings.controllers:
                 say(f"trajectory: {name} / {ctrl}")
                 t0 = time.perf_counter()
-                result = sim(scenario=sc, controller=ctrl)
+                models = {} if settings.model == "paper" else {"plant_model": settings.model,
+                                                                 "controller_model": settings.model}
+                result = sim(scenario=sc, controller=ctrl, **models)
                 t_sim = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 summary, arrays = run_trajectory_check(fns, result, sc, ctrl, tol_rel=settings.tol_rel,
@@ -711,6 +723,8 @@ def render_markdown(run: VerifyRun, figures: Sequence[str] = (), command: str = 
                 lines.append(f"- backed by: {b['result']}; {b['why_non_positive']}")
             else:
                 lines.append("- **no symbolic backing** (evidence only): " + "; ".join(b.get("reasons", [])))
+        for note in c.get("notes", []):
+            lines.append(f"- note: {note}")
         an = c.get("analysis")
         if an:
             lines.append(f"- {an['kind']}: {an['layer_rule']}; half-widths "
