@@ -27,7 +27,8 @@ SymPy -> CasADi bridge, this module and the CasADi version, so the warm path
     inputs  ``pose`` (x, y, theta), ``nu`` (v, omega), ``W`` (p), ``ref`` (7:
             x_r, y_r, theta_r, v_r, omega_r, vdot_r, omegadot_r), ``taud``,
             ``gains``, ``params``, ``switches``
-    outputs ``L``, ``L_dot``, ``scale``, ``e`` (5), ``phit`` (p); the errors
+    outputs ``L``, ``L_dot``, ``scale``, ``e`` (5), ``phit`` (p), ``Mbar`` (4: the
+            reduced inertia matrix, column-major); the errors
             are e_M = Rot(theta)(q_r - q), e_c = v_c(e_M) - nu, phit = phi(params) - W.
 
 The controller the L_dot assumes is the derived torque law (25), (26), (29)
@@ -62,6 +63,7 @@ REPO = Path(__file__).resolve().parents[1]
 ERROR_INPUTS = ("e", "phit", "ref", "taud", "gains", "params", "switches")
 ERROR_OUTPUTS = ("L", "L_dot", "scale", "terms", "robust", "leftover", "vc", "phi")
 STATE_INPUTS = ("pose", "nu", "W", "ref", "taud", "gains", "params", "switches")
+STATE_OUTPUTS = ("L", "L_dot", "scale", "e", "phit", "Mbar")
 SWITCH_NAMES = ("sigma_W", "rho_sign", "rho_tanh", "kappa", "epsilon")
 GENERATOR_VERSION = "lyapunov-functions/1"
 
@@ -221,13 +223,13 @@ def _build_all(model_name: str) -> dict:
     phi = to_casadi(q["phi"], base)
     for i, pt in enumerate(ctrl.phi_tilde):
         emap[pt] = phi[i] - W[i]
-    L_s, Ld_s, sc_s = to_casadi([L, L_dot, scale], emap)
+    L_s, Ld_s, sc_s, Mb = to_casadi([L, L_dot, scale, q["Mbar"]], emap)
     e_s = ca.vertcat(eM, vc - nu)
     f_state = ca.Function(
         f"{name}_lyapunov_state",
         [pose, nu, W, ref7, sx["taud"], sx["gains"], sx["params"], sx["switches"]],
-        [L_s, Ld_s, sc_s, e_s, phi - W],
-        list(STATE_INPUTS), ["L", "L_dot", "scale", "e", "phit"],
+        [L_s, Ld_s, sc_s, e_s, phi - W, ca.reshape(Mb, 4, 1)],
+        list(STATE_INPUTS), list(STATE_OUTPUTS),
     )
     meta = {
         "model": model_name,
@@ -427,7 +429,7 @@ def _split_mx(fns: LyapunovFunctions, z, c):
 
 
 def evaluate_state(fns: LyapunovFunctions, *, pose, nu, W, ref, taud, gains, params, switches: Switches) -> dict:
-    """L, L_dot, scale, e, phit along samples of the measured state (rows are samples).
+    """L, L_dot, scale, e, phit, Mbar along samples of the measured state (rows are samples).
 
     ``params`` may be one vector or one row per sample (a payload change);
     ``gains`` is one vector.  One mapped call of ``<model>_lyapunov_state``.
@@ -452,7 +454,7 @@ def evaluate_state(fns: LyapunovFunctions, *, pose, nu, W, ref, taud, gains, par
         keep.append(arr)
         buf.set_arg(i, memoryview(arr))
     outs = {}
-    for j, name in enumerate(("L", "L_dot", "scale", "e", "phit")):
+    for j, name in enumerate(STATE_OUTPUTS):
         rows = f.size1_out(j)
         outs[name] = np.empty((n, rows)) if rows > 1 else np.empty(n)
         buf.set_res(j, memoryview(outs[name]))

@@ -45,8 +45,8 @@ def _interval(x) -> tuple[float, float]:
 class Region:
     """A box in (e, phi_tilde, reference, disturbance); see the module docstring."""
 
-    e1: tuple[float, float] = (-1.0, 1.0)
-    e2: tuple[float, float] = (-1.0, 1.0)
+    e1: tuple[float, float] = (-2.0, 2.0)
+    e2: tuple[float, float] = (-2.0, 2.0)
     e3: tuple[float, float] = (-math.pi, math.pi)
     e4: tuple[float, float] = (-1.0, 1.0)
     e5: tuple[float, float] = (-2.0, 2.0)

@@ -438,17 +438,32 @@ def _taud_along(result, scenario: Scenario) -> tuple[np.ndarray, str]:
 
 
 SMOOTH_GUARD = 10  # intervals kept away from a sign change or an event on either side
+SWITCH_MARGIN = 10.0  # |x| must exceed this many one-step excursions caused by a switching term
 
 
-def _smooth_intervals(result, e_c: np.ndarray, events: Sequence[float], guard: int = SMOOTH_GUARD) -> np.ndarray:
-    """Intervals [t_k, t_k+1] at least ``guard`` intervals away from a sign change of v, omega,
-    e4, e5 (friction and the sign robust term switch there; in a chattering phase the sign may
-    change between RK4 stages while both ends agree) and from an event."""
-    s = np.sign(np.column_stack([result.nu, e_c]))
+def _smooth_intervals(result, e_c: np.ndarray, events: Sequence[float], *, switch_jump: np.ndarray | None = None,
+                      Mbar: np.ndarray | None = None, guard: int = SMOOTH_GUARD) -> np.ndarray:
+    """Intervals [t_k, t_k+1] on which L is smooth, so that finite differences can be compared
+    with the exact L_dot: at least ``guard`` intervals away from a sign change of v, omega, e4, e5
+    (friction and the sign robust term switch there) and from an event, and with
+    ``|v|, |omega|, |e4|, |e5|`` above ``SWITCH_MARGIN * dt * |Mbar^-1 J|`` at both ends, where
+    ``J`` is the jump of the generalized force when the switching terms flip (``2 (k_d rho_sign
+    + |taud|)``): closer to the switching surface a sliding-mode chatter can cross it between
+    the RK4 stages of one step while both samples have the same sign."""
+    X = np.column_stack([result.nu, e_c])
+    s = np.sign(X)
     bad = ~(np.all(s[1:] == s[:-1], axis=1) & np.all(s != 0, axis=1)[1:] & np.all(s != 0, axis=1)[:-1])
     t = result.t
     for t_ev in events:
         bad |= (t[:-1] < t_ev + 1e-12) & (t[1:] > t_ev - 1e-12)
+    if switch_jump is not None and Mbar is not None:
+        dt = np.diff(t)
+        Minv = np.linalg.inv(Mbar.reshape(-1, 2, 2, order="F")) if Mbar.ndim == 2 else None
+        if Minv is not None and np.all(np.isfinite(Minv)):
+            excursion = np.abs(np.einsum("kij,kj->ki", Minv, switch_jump))  # per sample, per velocity
+            thr = SWITCH_MARGIN * np.concatenate([dt[:1], dt])[:, None] * excursion
+            near = np.any(np.abs(X) < np.column_stack([thr, thr]), axis=1)
+            bad |= near[1:] | near[:-1]
     if guard > 0 and bad.any():
         kernel = np.ones(2 * guard + 1)
         bad = np.convolve(bad.astype(float), kernel, mode="same") > 0
@@ -457,8 +472,9 @@ def _smooth_intervals(result, e_c: np.ndarray, events: Sequence[float], guard: i
 
 def run_trajectory_check(fns: LyapunovFunctions, result, scenario: Scenario, controller: str, *,
                          robust: str = "sign", epsilon: float = 0.05, tol_rel: float = 1e-9,
-                         tol_abs: float = 1e-12) -> tuple[dict, dict]:
-    """L(t), exact L_dot(t), finite differences and jumps along ``result``.
+                         tol_abs: float = 1e-12, region: Region | None = None) -> tuple[dict, dict]:
+    """L(t), exact L_dot(t), finite differences and jumps along ``result``; with ``region``,
+    also how much of the run lies inside the region box (e3 taken modulo 2 pi).
 
     Returns (JSON-able summary, arrays for the figures)."""
     cond = Condition("trajectory", controller, d=scenario.params.d, robust=robust, epsilon=epsilon)
@@ -498,8 +514,9 @@ def run_trajectory_check(fns: LyapunovFunctions, result, scenario: Scenario, con
     dt = np.diff(t)
     fd = np.diff(L) / dt
     trap = 0.5 * (Ld[1:] + Ld[:-1])
-    smooth = _smooth_intervals(result, ev["e"][:, 3:5], [te for te, _ in scenario.events]) \
-        & np.isfinite(fd) & np.isfinite(trap)
+    jump = 2.0 * (np.asarray(scenario.gains.kd, float)[None, :] * sw.rho_sign + np.abs(taud))
+    smooth = _smooth_intervals(result, ev["e"][:, 3:5], [te for te, _ in scenario.events],
+                               switch_jump=jump, Mbar=ev["Mbar"]) & np.isfinite(fd) & np.isfinite(trap)
     if smooth.any():
         err = np.abs(fd - trap)[smooth]
         ref_scale = max(float(np.max(np.abs(trap[smooth]))), 1e-300)
@@ -510,8 +527,10 @@ def run_trajectory_check(fns: LyapunovFunctions, result, scenario: Scenario, con
                       "max_rel_error": float(rel.max()), "median_rel_error": float(np.median(rel)),
                       "rule": "(L[k+1] - L[k]) / dt against (L_dot[k] + L_dot[k+1]) / 2 on intervals at least "
                               f"{SMOOTH_GUARD} steps away from a sign change of v, omega, e4, e5 and from an "
-                              "event (O(dt^2) agreement expected when the simulator applies the control law "
-                              "continuously)"}
+                              f"event, with |v|, |omega|, |e4|, |e5| above {SWITCH_MARGIN:g} dt |Mbar^-1 J| "
+                              "(J: the jump of the switching forces), i.e. away from sliding-mode chatter; "
+                              "O(dt^2) agreement expected when the simulator applies the control law "
+                              "continuously"}
     else:
         fd_summary = {"intervals_compared": 0, "intervals_total": int(smooth.size)}
     # the flow's share of the change of L: L(T) - L(0) minus the jumps
@@ -540,6 +559,17 @@ def run_trajectory_check(fns: LyapunovFunctions, result, scenario: Scenario, con
         "max_abs_taud": np.max(np.abs(taud), axis=0).tolist(),
         "finite_difference_check": fd_summary,
     }
+    if region is not None:
+        e = np.array(ev["e"], float)
+        e[:, 2] = np.pi - np.mod(np.pi - e[:, 2], 2 * np.pi)  # L and L_dot are 2 pi-periodic in e3
+        Zt = np.column_stack([e, ev["phit"], result.reference[:, 3:7], taud])
+        lo, hi = region.bounds(fns.n_weights)
+        inside = np.all((Zt >= lo) & (Zt <= hi), axis=1)
+        names = point_names(fns.n_weights)
+        outside_by = {n: float(np.mean((Zt[:, j] < lo[j]) | (Zt[:, j] > hi[j])))
+                      for j, n in enumerate(names) if np.any((Zt[:, j] < lo[j]) | (Zt[:, j] > hi[j]))}
+        summary["fraction_in_region"] = float(inside[finite].mean()) if finite.any() else None
+        summary["outside_region_by_coordinate"] = outside_by
     for key, mine in (("L", L), ("L_dot", Ld)):  # the simulator's own record, if any (a cross-check)
         theirs = result.extras.get(key)
         if theirs is not None and np.shape(theirs) == mine.shape and np.isfinite(theirs).any():
@@ -641,7 +671,7 @@ def run_verify(settings: VerifySettings, *, simulate: Callable | None = None,
                 t_sim = time.perf_counter() - t0
                 t0 = time.perf_counter()
                 summary, arrays = run_trajectory_check(fns, result, sc, ctrl, tol_rel=settings.tol_rel,
-                                                       tol_abs=settings.tol_abs)
+                                                       tol_abs=settings.tol_abs, region=run.region)
                 summary["timings_s"] = {"simulate": t_sim, "evaluate": time.perf_counter() - t0}
                 run.trajectories.append(summary)
                 run.arrays[(name, ctrl)] = arrays
@@ -767,6 +797,11 @@ def render_markdown(run: VerifyRun, figures: Sequence[str] = (), command: str = 
             lines.append(f"- {tr['scenario']} / {tr['controller']}: taud from {tr['taud_source']}"
                          f" (max |taud| = [{', '.join(_fmt(x) for x in tr['max_abs_taud'])}]); "
                          f"{tr['samples_L_dot_positive']} samples with L_dot > tol{extra}"
+                         + (f"; inside the region box: {_fmt(tr['fraction_in_region'])} of the samples"
+                            + (" (outside in " + ", ".join(f"{k}: {_fmt(v)}" for k, v in
+                                                           tr['outside_region_by_coordinate'].items()) + ")"
+                               if tr.get('outside_region_by_coordinate') else "")
+                            if tr.get("fraction_in_region") is not None else "")
                          + ("".join(f"; event at t = {_fmt(e['time'])}: {e['label']} ({e['effect']})"
                                     for e in tr["other_events"])))
         lines.append("")
