@@ -1,0 +1,164 @@
+"""Controllers: one protocol, a registry with descriptions.
+
+A :class:`Controller` is data (name, description, what it needs) plus one
+symbolic method, :meth:`Controller.law`, that maps the *measured* signals of a
+simulation step to a :class:`Command` (wheel torques ``tau = Bbar^-1 tau_bar``,
+or a velocity for the kinematic robot; the weight rate ``Wdot``; the velocity
+command ``v_c`` of (21)).  The law is written over the generated SX functions of
+:mod:`toolbox.functions` and is inlined into the one-step function of the
+simulator (so it costs nothing at run time beyond its arithmetic).
+
+Runtime options never change the generated code: the robust term
+(``'sign'``, ``'tanh'``, ``'none'``), epsilon and the learning-law sign are the
+``switches`` input ``[sigma_W, rho_sign, rho_tanh, kappa, epsilon]``; gains and
+Gamma are the ``gains`` input.  ``nn`` and ``nn-printed`` therefore share one
+compiled step (their ``family`` is ``'nn'``).
+
+=========================  ============================================================
+name                       law
+=========================  ============================================================
+``nn``                     the derived laws: tau_bar = Y(v_c, vdot_c) W + K4 e_c - gamma,
+                           gamma = -k_d rho(e_c) - kappa c_kin (kappa = 1), Wdot derived
+                           (sigma_W = +1); rho = sgn | tanh(./eps) | none
+``nn-printed``             identical except the learning sign of the printed (38) (sigma_W = -1)
+``nn-literal``             (25), (26), (29), (38) exactly as printed (see below)
+``computed-torque``        tau_bar = Mbar_nom vdot_c + Cbar_nom v_c + K4 e_c, the initial
+                           (nominal) model; no friction compensation, no robust term
+``computed-torque-oracle`` the same with the true current model (it sees the payload drop)
+``kinematic``              tau_bar = K4 e_c: no model knowledge
+``ideal-kinematic``        the kinematic robot itself: nu = v_c exactly, qdot = S(q) v_c
+=========================  ============================================================
+
+``nn-literal``: (29) prints ``gamma = -k_d - e'_c`` with ``k_d`` a diagonal
+*matrix* minus a vector, which is undefined; the most literal runnable reading
+takes ``-diag(k_d)`` as the vector ``-[kd_1, kd_2]`` (a constant torque bias of
+``+k_d`` in (25)), with ``e'_c = [e4, k1 e5 / (k3 k3 v_r)]`` and the printed
+learning sign of (38).  The robust option does not apply to it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+from . import functions as F
+
+__all__ = ["ROBUST_CHOICES", "Command", "Signals", "Controller", "CONTROLLERS", "get_controller",
+           "controller_names"]
+
+#: robust term -> (rho_sign, rho_tanh)
+ROBUST_CHOICES = {"sign": (1.0, 0.0), "tanh": (0.0, 1.0), "none": (0.0, 0.0)}
+
+
+@dataclass(frozen=True)
+class Signals:
+    """What a control law sees in one evaluation (all SX).
+
+    ``q``, ``nu``: the measured state (noise included) in the controller model's
+    coordinates; ``params``: the physical parameters the controller assumes (the
+    nominal ones, or the true current ones for an oracle)."""
+
+    q: ca.SX
+    nu: ca.SX
+    W: ca.SX
+    ref: ca.SX
+    gains: ca.SX
+    switches: ca.SX
+    params: ca.SX
+
+
+@dataclass(frozen=True)
+class Command:
+    """``u``: wheel torques (2), or the velocity ``[v, omega]`` for a kinematic robot;
+    ``Wdot``: weight rates (empty without a learning law); ``vc``: the command (21)."""
+
+    u: ca.SX
+    Wdot: ca.SX
+    vc: ca.SX
+
+
+@dataclass(frozen=True)
+class Controller:
+    """A control law (see the module docstring for the registry).
+
+    ``family``       which symbolic law (the compiled step is shared by a family)
+    ``sigma_W``      learning-law sign for the ``nn`` family (+1 derived, -1 printed)
+    ``learns``       has network weights and a learning law
+    ``output``       ``'torque'`` or ``'velocity'`` (ideal-kinematic)
+    ``true_model``   uses the true current physical parameters (oracle)
+    ``lyapunov``     which Lyapunov signals are meaningful: ``('L', 'L_dot')``, ``('L',)`` or ``()``
+    ``robust``       whether the robust option applies
+    """
+
+    name: str
+    description: str
+    family: str
+    sigma_W: float = 1.0
+    learns: bool = False
+    output: str = "torque"
+    true_model: bool = False
+    lyapunov: tuple[str, ...] = ()
+    robust: bool = False
+
+    def switches(self, robust: str = "sign", epsilon: float = 0.05) -> tuple[float, ...]:
+        """The ``switches`` input ``[sigma_W, rho_sign, rho_tanh, kappa, epsilon]``."""
+        if robust not in ROBUST_CHOICES:
+            raise ValueError(f"unknown robust term {robust!r}; valid: {', '.join(ROBUST_CHOICES)}")
+        rho_sign, rho_tanh = ROBUST_CHOICES[robust] if self.robust else (0.0, 0.0)
+        return (float(self.sigma_W), rho_sign, rho_tanh, 1.0, float(epsilon))
+
+    def law(self, model: str, s: Signals, cache=None) -> Command:
+        """The symbolic control law on the controller model ``model``."""
+        empty = ca.SX(0, 1)
+        if self.family == "nn":
+            out = F.symbolic(model, "nn", cache)(q=s.q, nu=s.nu, W=s.W, ref=s.ref, gains=s.gains,
+                                                 switches=s.switches, params=s.params)
+            return Command(out["tau"], out["Wdot"], out["vc"])
+        if self.family == "nn_literal":
+            out = F.symbolic(model, "nn_literal", cache)(q=s.q, nu=s.nu, W=s.W, ref=s.ref, gains=s.gains,
+                                                         params=s.params)
+            return Command(out["tau"], out["Wdot"], out["vc"])
+        trk = F.symbolic(model, "tracking", cache)(q=s.q, nu=s.nu, ref=s.ref, gains=s.gains, params=s.params)
+        vc = trk["vc"]
+        if self.family == "ideal_kinematic":
+            return Command(vc, empty, vc)
+        K4 = s.gains[3:5]
+        taubar = K4 * (vc - s.nu)
+        if self.family == "computed_torque":
+            taubar = taubar + F.symbolic(model, "nominal", cache)(q=s.q, nu=s.nu, vc=vc, vc_dot=trk["vc_dot"],
+                                                                  params=s.params)["taubar"]
+        elif self.family != "kinematic":  # pragma: no cover - the registry is closed
+            raise ValueError(f"unknown controller family {self.family!r}")
+        tau = F.symbolic(model, "wheels", cache)(q=s.q, taubar=taubar, params=s.params)["tau"]
+        return Command(tau, empty, vc)
+
+
+CONTROLLERS: dict[str, Controller] = {c.name: c for c in (
+    Controller("nn", "derived NN law: tau_bar = Y(v_c, vdot_c) W + K4 e_c - gamma with gamma = -k_d rho(e_c) "
+               "- c_kin (kinematic cross-term cancelled), derived learning law Wdot (sigma_W = +1); "
+               "robust term rho = sgn | tanh(e_c/eps) | none", "nn", 1.0, True, lyapunov=("L", "L_dot"),
+               robust=True),
+    Controller("nn-printed", "as nn, but with the learning sign printed in (38) (sigma_W = -1)", "nn", -1.0,
+               True, lyapunov=("L", "L_dot"), robust=True),
+    Controller("nn-literal", "(25), (26), (29), (38) exactly as printed; (29) gamma = -k_d - e'_c read as "
+               "-[kd_1, kd_2] - [e4, k1 e5/(k3 k3 v_r)] (k_d is a matrix in the text), Wdot = -Gamma Y^T e_c",
+               "nn_literal", -1.0, True, lyapunov=("L",)),
+    Controller("computed-torque", "tau_bar = Mbar_nom vdot_c + Cbar_nom v_c + K4 e_c with the nominal (initial) "
+               "model; no friction compensation, no robust term", "computed_torque"),
+    Controller("computed-torque-oracle", "computed torque with the true current model (sees the payload drop)",
+               "computed_torque", true_model=True),
+    Controller("kinematic", "tau_bar = K4 e_c: velocity-error feedback without model knowledge", "kinematic"),
+    Controller("ideal-kinematic", "the kinematic robot itself: nu = v_c exactly, qdot = S(q) v_c (no dynamics, "
+               "torques reported as 0)", "ideal_kinematic", output="velocity"),
+)}
+
+
+def controller_names() -> tuple[str, ...]:
+    return tuple(CONTROLLERS)
+
+
+def get_controller(name: str) -> Controller:
+    try:
+        return CONTROLLERS[name]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLERS)}") from None

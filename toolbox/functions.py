@@ -1,0 +1,491 @@
+"""The generated functions of a robot model: CasADi functions named ``<model>_<purpose>``.
+
+Contract
+--------
+For every model of :func:`derivation.models.registry` (``'paper'``, ``'com'``,
+``'paper-wheels'``; a ``-`` in the name becomes ``_`` in function names) this module
+provides the functions of :data:`PURPOSES`, each with named inputs and outputs.
+Everything numeric that may change between runs -- gains, physical parameters,
+switches of the control law, the boundary layer epsilon -- is an *input*, never
+a constant, so one compiled function serves every scenario.
+
+Sizes: ``nq`` coordinates (3, or 5 with the wheel angles), ``p`` network weights
+(the length of the model's ``phi``), ``npar`` physical parameters
+(:attr:`ModelInfo.parameters`, e.g. ``m, I, d, R, r``), ``k`` constraints.
+Vector layouts shared by all functions:
+
+``ref``       ``[x_r, y_r, theta_r, v_r, omega_r, vdot_r, omegadot_r]`` (7)
+``gains``     ``[k1, k2, k3, k4_1, k4_2, kd_1, kd_2, gamma_1 .. gamma_p]`` (7 + p)
+``switches``  ``[sigma_W, rho_sign, rho_tanh, kappa, epsilon]`` (5)
+``params``    the model's physical parameters in :attr:`ModelInfo.parameters` order
+``taud``      the reduced-space disturbance ``tau_bar_d`` (2), e.g. Coulomb friction (39)
+
+==============  =====================================================  ==========================================
+purpose         inputs                                                 outputs
+==============  =====================================================  ==========================================
+``plant``       q, nu, tau, params, taud                               qdot = S nu, nudot = Mbar^-1 (Bbar tau -
+                                                                       Cbar nu - taud)
+``plant_full``  q, qdot, tau, params, taud                             qddot, lambda: ``M qdd + C qd = B tau -
+                                                                       A^T lambda - tau_d`` with ``A qdd + Adot qd
+                                                                       = 0``; ``tau_d = V^T taud``
+``kinematics``  q, nu, qdot, params                                    S nu, V qdot (= nu), A qdot (constraint)
+``tracking``    q, nu, ref, gains, params                              e (19), vc (21), vc_dot (closed form)
+``nn``          q, nu, W, ref, gains, switches, params                 tau (wheels), Wdot, vc, ec
+``nn_literal``  q, nu, W, ref, gains, params                           tau, Wdot, vc, ec -- (25), (26), (29), (38)
+                                                                       as printed
+``nominal``     q, nu, vc, vc_dot, params                              taubar = Mbar vc_dot + Cbar(q, nu) vc
+``wheels``      q, taubar, params                                      tau = Bbar^-1 taubar
+``lyapunov``    q, nu, W, ref, params, gains, switches, taud           L (31), L_dot (exact, along the closed loop
+                                                                       of the derived law on this model)
+==============  =====================================================  ==========================================
+
+``S, V``: the velocity basis and the velocity definitions of the derivation
+(``V S = 1``, ``A S = 0``); ``tau_d = V^T taud`` is the generalized force whose
+reduced form ``S^T tau_d`` is ``taud``, so the full and the reduced plant see the
+same disturbance.
+
+Access: :func:`compiled` (a compiled ``External``, through the content-hashed
+:class:`~toolbox.codegen.cache.FunctionCache`), :func:`symbolic` (the SX
+Function, for composing larger functions such as the simulation step), and
+:func:`model_info` (sizes and names).  :func:`expressions` gives the SymPy
+expressions the functions are made of (used by the backend tests).
+
+Build path and cache key.  SymPy and :mod:`derivation` are imported only inside
+the build callables.  The key of ``<model>_<purpose>`` is :func:`function_key`:
+``content_hash`` over the text of every file in ``derivation/``, this module, the
+code generation modules, the casadi version, the model name and the purpose.
+Warm path: every file exists in the cache (``.so``, ``.casadi`` and the model's
+``<model>_info_<key>.json``), nothing imports SymPy.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import casadi as ca
+
+from .codegen.cache import FunctionCache, content_hash
+
+__all__ = [
+    "PURPOSES", "EXTRA_PARAM_DEFAULTS", "ModelInfo", "model_names", "function_name", "function_key",
+    "model_info", "compiled", "symbolic", "expressions", "default_cache", "source_digest",
+    "GAIN_NAMES", "SWITCH_NAMES", "REFERENCE_NAMES",
+]
+
+REPO = Path(__file__).resolve().parents[1]
+DERIVATION_DIR = REPO / "derivation"
+CODEGEN_SOURCES = ("toolbox/codegen/sx.py", "toolbox/codegen/cache.py")
+
+PURPOSES = ("plant", "plant_full", "kinematics", "tracking", "nn", "nn_literal", "nominal", "wheels",
+            "lyapunov")
+
+#: Known model names (checked against the derivation's registry by the tests); an
+#: unknown name is looked up in the registry (which imports SymPy) before failing.
+_KNOWN_MODELS = ("paper", "com", "paper-wheels")
+
+REFERENCE_NAMES = ("x_r", "y_r", "theta_r", "v_r", "omega_r", "vdot_r", "omegadot_r")
+SWITCH_NAMES = ("sigma_W", "rho_sign", "rho_tanh", "kappa", "epsilon")
+GAIN_NAMES = ("k1", "k2", "k3", "k4_1", "k4_2", "kd_1", "kd_2")  # then gamma_1 .. gamma_p
+
+#: Values of physical parameters that the scenario files do not give (a model
+#: extension's parameters).  Choice: I_w = 1.25e-3 kg m^2 is a 1 kg uniform disc
+#: of the scenarios' wheel radius r = 0.05 m (1/2 m r^2).
+EXTRA_PARAM_DEFAULTS = {"I_w": 1.25e-3}
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """Sizes and names of a model's generated functions (JSON-able)."""
+
+    model: str
+    coordinates: tuple[str, ...]
+    parameters: tuple[str, ...]
+    weights: tuple[str, ...]
+    phi: tuple[str, ...]  # the parameter combinations the weights estimate
+    n_constraints: int
+    gains: tuple[str, ...]
+
+    @property
+    def nq(self) -> int:
+        return len(self.coordinates)
+
+    @property
+    def n_weights(self) -> int:
+        return len(self.weights)
+
+    @property
+    def n_params(self) -> int:
+        return len(self.parameters)
+
+    @property
+    def n_gains(self) -> int:
+        return len(self.gains)
+
+
+# --------------------------------------------------------------------------- names and keys
+
+
+def model_names() -> tuple[str, ...]:
+    return _KNOWN_MODELS
+
+
+def _ident(model: str) -> str:
+    return model.replace("-", "_")
+
+
+def function_name(model: str, purpose: str) -> str:
+    """``<model>_<purpose>`` with ``-`` replaced by ``_``."""
+    return f"{_ident(model)}_{purpose}"
+
+
+@functools.lru_cache(maxsize=None)
+def _source_parts() -> tuple[bytes, ...]:
+    parts: list[bytes] = []
+    for path in sorted(DERIVATION_DIR.rglob("*")):
+        if path.is_file() and "__pycache__" not in path.parts and path.suffix != ".pyc":
+            parts += [str(path.relative_to(REPO)).encode(), path.read_bytes()]
+    for rel in ("toolbox/functions.py", *CODEGEN_SOURCES):
+        parts += [rel.encode(), (REPO / rel).read_bytes()]
+    return tuple(parts)
+
+
+def source_digest() -> str:
+    """Hash of every source the generated functions depend on (and the casadi version)."""
+    return content_hash(*_source_parts(), ca.__version__)
+
+
+def function_key(model: str, purpose: str) -> str:
+    return content_hash(source_digest(), model, purpose)
+
+
+def _check(model: str, purpose: str | None = None) -> None:
+    problems = []
+    if model not in _KNOWN_MODELS:
+        from derivation.models import registry  # cold path: an unknown or new model
+
+        if model not in registry():
+            problems.append(f"unknown model {model!r}; valid: {', '.join(sorted(registry()))}")
+    if purpose is not None and purpose not in PURPOSES:
+        problems.append(f"unknown purpose {purpose!r}; valid: {', '.join(PURPOSES)}")
+    if problems:
+        raise ValueError("; ".join(problems))
+
+
+@functools.lru_cache(maxsize=None)
+def default_cache() -> FunctionCache:
+    """One cache per process and cache directory (``$NHBOT_CACHE`` or ``.cache/functions``)."""
+    return FunctionCache()
+
+
+def _cache(cache: FunctionCache | None) -> FunctionCache:
+    return default_cache() if cache is None else cache
+
+
+# --------------------------------------------------------------------------- public access
+
+
+def model_info(model: str, cache: FunctionCache | None = None) -> ModelInfo:
+    """Sizes and names for ``model`` (from a JSON file in the cache; derived on a miss)."""
+    _check(model)
+    cache = _cache(cache)
+    key = function_key(model, "info")
+    path = cache.directory / f"{_ident(model)}_info_{key}.json"
+    if path.exists():
+        data = json.loads(path.read_text())
+        return ModelInfo(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    info = _derive_info(model)
+    _write_atomic(path, json.dumps(asdict(info), indent=1))
+    return info
+
+
+def compiled(model: str, purpose: str, cache: FunctionCache | None = None) -> ca.Function:
+    """The compiled function ``<model>_<purpose>`` (the VM Function without a compiler)."""
+    _check(model, purpose)
+    name = function_name(model, purpose)
+    return _cache(cache).get(name, function_key(model, purpose), lambda: _build(model, purpose))
+
+
+def symbolic(model: str, purpose: str, cache: FunctionCache | None = None) -> ca.Function:
+    """The SX Function ``<model>_<purpose>`` (read from the cache's ``.casadi`` file, or built).
+
+    Calling it on SX arguments inlines its expressions (used to compose the
+    simulation step)."""
+    _check(model, purpose)
+    cache = _cache(cache)
+    name = function_name(model, purpose)
+    _, fn_path = cache.paths(name, function_key(model, purpose))
+    if fn_path.exists():
+        try:
+            fn = ca.Function.load(str(fn_path))
+            if fn.name() == name and fn.is_a("SXFunction"):
+                return fn
+        except RuntimeError:
+            pass
+    fn = _build(model, purpose)
+    cache.directory.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=cache.directory, prefix=".tmp-") as tmp:
+        tmp_path = Path(tmp) / fn_path.name
+        fn.save(str(tmp_path))
+        os.replace(tmp_path, fn_path)
+    return fn
+
+
+def expressions(model: str, purpose: str):
+    """``(inputs, outputs)``: lists of ``(name, list of SymPy symbols)`` and
+    ``(name, SymPy Matrix)`` that the function ``<model>_<purpose>`` is made of.
+    Imports SymPy (cold path only)."""
+    _check(model, purpose)
+    inputs, defs, outputs = _expressions(model, purpose)
+    return inputs, [(name, _substitute(defs, expr)) for name, expr in outputs]
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, prefix=".tmp-", suffix=".json", delete=False) as fh:
+        fh.write(text)
+        tmp = fh.name
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------- build path (SymPy)
+
+
+@functools.lru_cache(maxsize=None)
+def _derivation(model: str):
+    from derivation.derive import derive
+    from derivation.models import registry
+
+    return derive(registry()[model]())
+
+
+def _derive_info(model: str) -> ModelInfo:
+    D = _derivation(model)
+    p = D.control.n_weights
+    return ModelInfo(
+        model=model,
+        coordinates=tuple(str(s) for s in D.model.q),
+        parameters=tuple(str(s) for s in D.model.parameters),
+        weights=tuple(str(w) for w in D.control.W),
+        phi=tuple(str(e) for e in D.regressor.phi),
+        n_constraints=D.dynamics.A.rows,
+        gains=(*GAIN_NAMES, *(f"gamma_{i + 1}" for i in range(p))),
+    )
+
+
+def _symbols(D):
+    """The SymPy symbols of the shared vector layouts, for model ``D``."""
+    from derivation import symbols as S
+
+    c = D.control
+    return {
+        "q": list(D.model.q),
+        "qdot": list(D.model.qdot),
+        "nu": list(D.model.nu),
+        "tau": list(S.tau),
+        "params": list(D.model.parameters),
+        "taud": list(S.tau_d_bar),
+        "ref": list(S.REFERENCE),
+        "W": list(c.W),
+        "gains": [S.k1, S.k2, S.k3, S.k4_1, S.k4_2, S.kd_1, S.kd_2, *c.Gamma.diagonal()],
+        "switches": [S.sigma_W, S.rho_sign, S.rho_tanh, S.kappa, S.eps],
+    }
+
+
+def _error_definitions(D, with_velocity=True, with_phitilde=False):
+    """The error coordinates as intermediate definitions, in evaluation order:
+    ``e = e_M(q, q_r)`` (19), then ``e_c = v_c(e) - nu`` (22), then ``phitilde = phi - W``.
+
+    The control-law expressions of the derivation are written in these
+    coordinates; composing them in CasADi (instead of substituting in SymPy and
+    expanding) keeps the generated code small: e, sin e3, v_c ... are computed once."""
+    from derivation import symbols as S
+
+    defs = [(e, D.tracking.errors_from_state[e]) for e in S.e_M]
+    if with_velocity:
+        vc = D.tracking.vc
+        defs += [(S.e4, vc[0] - S.v), (S.e5, vc[1] - S.omega)]
+    if with_phitilde:
+        c = D.control
+        defs += list(zip(c.phi_tilde, [ph - w for ph, w in zip(D.regressor.phi, c.W)]))
+    return defs
+
+
+def _substitute(defs, expr):
+    """``expr`` with the intermediate definitions substituted (last defined first)."""
+    import sympy as sp
+
+    expr = sp.Matrix(expr)
+    for sym, value in reversed(defs):
+        expr = expr.xreplace({sym: value})
+    return expr
+
+
+def _command_definitions(D):
+    """Intermediates of the torque laws: ``v_c`` (21), ``vdot_c`` (closed form) as symbols
+    ``vc_i``, ``vcdot_i``, and ``Y_c = Y(v_c, vdot_c)`` in terms of them (shared by the
+    torque law and the learning law, so it is computed once)."""
+    import sympy as sp
+
+    from derivation import symbols as S
+
+    vc_s = sp.Matrix(sp.symbols("vc_1 vc_2", real=True))
+    vcd_s = sp.Matrix(sp.symbols("vcdot_1 vcdot_2", real=True))
+    defs = [(e, D.tracking.errors_from_state[e]) for e in S.e_M]
+    defs += list(zip(vc_s, D.tracking.vc))
+    defs += [(S.e4, vc_s[0] - S.v), (S.e5, vc_s[1] - S.omega)]
+    defs += list(zip(vcd_s, D.tracking.vc_dot))
+    Y_c = D.regressor.Y.xreplace({S.v: vc_s[0], S.omega: vc_s[1], S.vdot: vcd_s[0], S.omegadot: vcd_s[1]})
+    return defs, Y_c, vc_s
+
+
+def _same(defs, a, b) -> bool:
+    """True when ``a`` (in intermediates) equals ``b`` (in the state) after substitution."""
+    import sympy as sp
+
+    diff = (_substitute(defs, a) - sp.Matrix(b)).applyfunc(sp.expand)
+    return all(entry == 0 for entry in diff)
+
+
+def _nn_law(D):
+    """The derived law in its own structure: ``tau_bar = Y_c W + K4 e_c - gamma``
+    (derivation.control) and ``Wdot = sigma_W Gamma Y_c^T e_c``.  Each is used only
+    if it equals the derivation's expression in the state (``tau_bar_state``,
+    ``learning_law_state``) identically; otherwise the derivation's expanded
+    expression is used as is."""
+    import sympy as sp
+
+    from derivation import symbols as S
+
+    defs, Y_c, _ = _command_definitions(D)
+    c = D.control
+    e_c = sp.Matrix(S.e_c)
+    tau_bar = Y_c * c.W + S.K4 * e_c - D.quantities["gamma"]
+    Wdot = S.sigma_W * c.Gamma * Y_c.T * e_c
+    state_defs = _error_definitions(D)
+    if not _same(defs, tau_bar, _substitute(state_defs, D.quantities["tau_bar"])):
+        tau_bar = D.quantities["tau_bar"]
+    if not _same(defs, Wdot, _substitute(state_defs, D.quantities["learning_law"])):
+        Wdot = D.quantities["learning_law"]
+    return defs, tau_bar, Wdot
+
+
+def _literal_law(D):
+    """(25), (26), (29), (38) exactly as printed, over the derivation's matrices;
+    returns ``(intermediates, tau_bar, Wdot)``.
+
+    * (26) ``tau_NN = Y(v_c, vdot_c) W`` with the model's derived regressor at the
+      command (for the 'paper' model it is the printed Y of (17));
+    * (29) ``gamma = -k_d - e'_c`` with ``k_d`` "a diagonal matrix" minus a vector is
+      not defined; the most literal runnable reading takes ``-diag(k_d)`` as the
+      vector ``-[kd_1, kd_2]`` (a constant torque bias), ``e'_c = [e4, k1 e5 / (k3 k3 v_r)]``;
+    * (25) ``tau_bar = tau_NN + k_4 e_c - gamma``; (38) ``Wdot = -Gamma Y^T e_c``.
+    """
+    import dataclasses
+
+    import sympy as sp
+
+    from derivation import printed
+    from derivation import symbols as S
+
+    c = D.control
+    defs, Y_c, _ = _command_definitions(D)
+    P = dataclasses.replace(printed.PLACEHOLDERS, Yc=Y_c, W=c.W, Gamma=c.Gamma,
+                            e_c=sp.Matrix(S.e_c), k4=sp.Matrix(S.K4), k_d=sp.Matrix([S.kd_1, S.kd_2]))
+    tau_nn = sp.Matrix(printed.entry("(26)", "tau_NN").printed(P))
+    gamma = sp.Matrix(printed.entry("(29)", "gamma").printed(P))
+    P = dataclasses.replace(P, tau_NN=tau_nn, gamma=gamma)
+    tau_bar = sp.Matrix(printed.entry("(25)", "tau_bar").printed(P))
+    Wdot = sp.Matrix(printed.entry("(38)", "Wdot").printed(P))
+    return defs, tau_bar, Wdot
+
+
+def _expressions(model: str, purpose: str):
+    """``(inputs, intermediates, outputs)``: intermediates are ``(symbol, expression)``
+    definitions evaluated in order before the outputs (see :func:`_error_definitions`)."""
+    import sympy as sp
+
+    D = _derivation(model)
+    Q = D.quantities
+    sym = _symbols(D)
+    dyn = D.dynamics
+    nu = sp.Matrix(sym["nu"])
+    tau = sp.Matrix(sym["tau"])
+    taud = sp.Matrix(sym["taud"])
+    qdot = sp.Matrix(sym["qdot"])
+
+    def ins(*names):
+        return [(n, sym[n]) for n in names]
+
+    if purpose == "plant":
+        nudot = dyn.Mbar.LUsolve(dyn.Bbar * tau - dyn.Cbar * nu - taud)
+        return ins("q", "nu", "tau", "params", "taud"), [], [("qdot", dyn.S * nu), ("nudot", nudot)]
+    if purpose == "plant_full":
+        M, C, B, A = dyn.M, dyn.C, dyn.B, dyn.A
+        f = B * tau - C * qdot - dyn.V.T * taud
+        Adot = sp.zeros(*A.shape)
+        for qi, qdi in zip(D.model.q, D.model.qdot):
+            Adot += sp.diff(A, qi) * qdi
+        Minv_f = M.LUsolve(f)
+        Minv_At = M.LUsolve(A.T)
+        lam = (A * Minv_At).LUsolve(A * Minv_f + Adot * qdot)
+        qddot = Minv_f - Minv_At * lam
+        return ins("q", "qdot", "tau", "params", "taud"), [], [("qddot", qddot), ("lambda", lam)]
+    if purpose == "kinematics":
+        return ins("q", "nu", "qdot", "params"), [], [("qdot_of_nu", dyn.S * nu), ("nu_of_qdot", dyn.V * qdot),
+                                                       ("constraint", dyn.A * qdot)]
+    if purpose == "tracking":
+        defs = _error_definitions(D, with_velocity=False)
+        e = sp.Matrix([d[0] for d in defs])
+        return (ins("q", "nu", "ref", "gains", "params"), defs,
+                [("e", e), ("vc", D.tracking.vc), ("vc_dot", D.tracking.vc_dot)])
+    if purpose in ("nn", "nn_literal"):
+        from derivation import symbols as S
+
+        if purpose == "nn":
+            defs, tau_bar, Wdot = _nn_law(D)
+            inputs = ins("q", "nu", "W", "ref", "gains", "switches", "params")
+        else:
+            defs, tau_bar, Wdot = _literal_law(D)
+            inputs = ins("q", "nu", "W", "ref", "gains", "params")
+        tau_w = dyn.Bbar.LUsolve(sp.Matrix(tau_bar))
+        return inputs, defs, [("tau", tau_w), ("Wdot", sp.Matrix(Wdot)), ("vc", D.tracking.vc),
+                              ("ec", sp.Matrix(S.e_c))]
+    if purpose == "nominal":
+        vcs = sp.Matrix(sp.symbols("vc_1 vc_2", real=True))
+        vcd = sp.Matrix(sp.symbols("vcdot_1 vcdot_2", real=True))
+        taubar = dyn.Mbar * vcd + dyn.Cbar * vcs
+        return ([*ins("q", "nu"), ("vc", list(vcs)), ("vc_dot", list(vcd)), *ins("params")], [],
+                [("taubar", taubar)])
+    if purpose == "wheels":
+        tb = sp.Matrix(sp.symbols("taubar_1 taubar_2", real=True))
+        return [*ins("q"), ("taubar", list(tb)), *ins("params")], [], [("tau", dyn.Bbar.LUsolve(tb))]
+    if purpose == "lyapunov":
+        defs = _error_definitions(D, with_phitilde=True)
+        return (ins("q", "nu", "W", "ref", "params", "gains", "switches", "taud"), defs,
+                [("L", sp.Matrix(Q["L"])), ("L_dot", sp.Matrix(Q["L_dot"]))])
+    raise ValueError(f"unknown purpose {purpose!r}")  # pragma: no cover - checked by _check
+
+
+def _build(model: str, purpose: str) -> ca.Function:
+    """SymPy expressions -> SX Function ``<model>_<purpose>`` (cold path)."""
+    from .codegen.sx import sympy_symbols_to_sx, to_casadi
+
+    inputs, defs, outputs = _expressions(model, purpose)
+    symbol_map, in_sx, in_names = {}, [], []
+    for name, symbols in inputs:
+        vec, smap = sympy_symbols_to_sx(symbols)
+        overlap = set(smap) & set(symbol_map)
+        if overlap:  # pragma: no cover - layouts are disjoint by construction
+            raise ValueError(f"{model}_{purpose}: symbols {sorted(map(str, overlap))} in two inputs")
+        symbol_map.update(smap)
+        in_sx.append(vec)
+        in_names.append(name)
+    for sym, expr in defs:  # intermediates, in order: each may use the ones before
+        symbol_map[sym] = to_casadi(expr, symbol_map)
+    out_sx = to_casadi([expr for _, expr in outputs], symbol_map)
+    out_names = [name for name, _ in outputs]
+    return ca.Function(function_name(model, purpose), in_sx, out_sx, in_names, out_names)
