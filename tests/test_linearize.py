@@ -122,7 +122,32 @@ def test_bad_input_lists_every_problem():
 
 
 def test_import_does_not_load_control_or_sympy():
-    code = ("import sys, toolbox, toolbox.linearize, toolbox.gains; "
+    code = ("import sys, toolbox, toolbox.linearize, toolbox.gains, toolbox.iosys, toolbox.cli.linearize; "
             "print(any(m in sys.modules for m in ('control', 'sympy')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_cli_writes_the_report(tmp_path, capsys):
+    from toolbox.__main__ import main
+
+    assert main(["linearize", "--scenario", "circle", "--loop", "kinematic", "--out", str(tmp_path)]) == 0
+    import json
+
+    data = json.loads((tmp_path / "linearization.json").read_text())
+    (sc,) = data["scenarios"]
+    poles = [complex(r["re"], r["im"]) for r in sc["loops"]["kinematic"]["samples"][0]["poles"]]
+    # the paper's gains on the circle: (s + 1)(s^2 + 2 s + 3) + (s + 2) = s^3 + 3 s^2 + 6 s + 5
+    assert_allclose(np.sort_complex(np.roots([1, 3, 6, 5])), np.sort_complex(poles), atol=1e-12)
+    text = (tmp_path / "linearization.md").read_text()
+    assert "## circle" in text and "| 0.000 | 1.0000 | 1.0000 |" in text
+
+
+def test_cli_bad_input_exits_2(capsys):
+    from toolbox.__main__ import main
+
+    assert main(["linearize", "--loop", "open", "--robust", "sign", "--epsilon", "0", "--gains-study"]) == 2
+    err = capsys.readouterr().err
+    for word in ("unknown loop", "not differentiable", "--epsilon", "give --out"):
+        assert word in err
+    assert main(["linearize", "--scenario", "no-such-scenario"]) == 2

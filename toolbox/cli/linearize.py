@@ -128,6 +128,7 @@ def write_atomic(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", dir=path.parent, prefix=".tmp-", delete=False) as fh:
         fh.write(text)
+    os.chmod(fh.name, 0o644)  # a report, readable like the other files of reports/
     os.replace(fh.name, path)
 
 
@@ -184,3 +185,94 @@ def render_linearization(report: dict) -> str:
                           f"{'all frozen-time poles stable' if lap['all_stable'] else 'UNSTABLE frozen-time poles'}.",
                           ""]
     return "\n".join(lines) + "\n"
+
+
+def _num(x, fmt=".4g") -> str:
+    return "n/a" if x is None else format(x, fmt)
+
+
+def render_gains(study: dict) -> str:
+    spec = study["spec"]
+    place = spec["place"]
+    lines = [
+        "# Gain design: the paper's gains against designed ones", "",
+        f"Controller `{study['controller']}` (derived law), simulated with `toolbox.simulate.simulate` "
+        f"on each scenario's full horizon, robust term {', '.join(study['robust'])} "
+        f"(tanh: epsilon = {study['epsilon']:g}).  Gains designed with `toolbox.gains` at each scenario's "
+        "operating point (the reference's mean `(v_r, omega_r)` over the first lap; exact for the line "
+        "and the circle):", "",
+        f"* `place`: k1, k2, k3 of the Kanayama law (21) placing the linearised kinematic loop's poles at "
+        f"`zeta = {place['zeta']:g}, omega_n = {place['omega_n']:g}` rad/s and a real pole at "
+        f"{place['real_pole']:g} (the paper's gains give zeta 0.43-0.58); K4 as in the paper.",
+        "* `lqr`: `control.lqr(A0, B0, I3, I2, method='scipy')` projected on the structure of (21) "
+        "(exact on the line; the dropped share of the gain is given below); K4 as in the paper.",
+        f"* `place+K4`: the `place` gains with {spec['velocity']}.",
+        "* `paper`: k1 = 1, k2 = 3, k3 = 2, K4 = 18 (both wheels' loops: 1.8 and 3.6 rad/s).", "",
+        "Columns: `Re max`: the slowest pole of the linearised closed loop (`closed/none`, e1..e5; for "
+        "the ellipse the maximum over one lap of frozen-time poles); `zeta min` its smallest damping; "
+        "IAE: integral of the position error [m s]; final: position error at the end [m]; after event: "
+        "largest position error after the friction step / payload drop [m]; RMS and max |tau|: wheel "
+        "torque [N m]; chattering: torque variation rate over the second half of the run [N m / s].", "",
+    ]
+    for name, designs in study["designs"].items():
+        v_r, w_r = study["operating_points"][name]
+        lines += [f"## {name}", "", f"Operating point v_r = {v_r:.4g} m/s, omega_r = {w_r:.4g} rad/s.", ""]
+        for label in ("place", "lqr"):
+            d = designs[label]
+            if d is None:
+                continue
+            g = d["gains"]
+            extra = ""
+            if d.get("projection_error") is not None:
+                pe = d["projection_error"]
+                extra = ("; the projection is exact" if pe < 1e-9 else
+                         f"; the projection drops {100 * pe:.3g} % of the LQR gain (Frobenius norm)")
+            poles = ", ".join(f"{re:.3f}{'+' if im >= 0 else '-'}{abs(im):.3f}j" if abs(im) > 1e-12 else f"{re:.3f}"
+                              for re, im in d["poles"])
+            lines.append(f"* `{label}`: k1 = {g['k1']:.4g}, k2 = {g['k2']:.4g}, k3 = {g['k3']:.4g} "
+                         f"(kinematic poles {poles}){extra}.")
+        vel = (designs.get("place+K4") or {}).get("velocity")
+        if vel:
+            lines.append(f"* `place+K4`: K4 = [{vel['K4'][0]:.4g}, {vel['K4'][1]:.4g}] "
+                         f"(bandwidth {vel['bandwidth'][0]:.3g} rad/s, Mbar = diag({vel['Mbar'][0][0]:g}, "
+                         f"{vel['Mbar'][1][1]:g})).")
+        lines += ["", "| gains | robust | k1 | k2 | k3 | K4 | Re max | zeta min | IAE | final | after event "
+                      "| RMS tau | max abs tau | chattering | status |",
+                  "|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+        for r in (r for r in study["rows"] if r["scenario"] == name):
+            m, lin = r["metrics"], r["linearized"]["closed/none"]
+            lines.append(
+                f"| {r['gains']} | {r['robust']} | {r['k'][0]:.3g} | {r['k'][1]:.3g} | {r['k'][2]:.3g} | "
+                f"{r['K4'][0]:.3g}, {r['K4'][1]:.3g} | {lin['max_real']:.3f} | {lin['min_zeta']:.3f} | "
+                f"{_num(m.get('iae_position'))} | {_num(m.get('final_position_error'))} | "
+                f"{_num(m.get('max_position_error_after_event'))} | {_num(m.get('rms_wheel_torque'))} | "
+                f"{_num(m.get('max_abs_torque'))} | {_num(m.get('torque_variation_rate'))} | {r['status']} |")
+        lines += ["", *_findings(study, name), ""]
+    return "\n".join(lines) + "\n"
+
+
+def _findings(study: dict, name: str) -> list[str]:
+    """Sentences computed from the rows (nothing hand-written about the numbers)."""
+    rows = [r for r in study["rows"] if r["scenario"] == name and r["status"] == "ok"]
+    out = []
+    for rb in study["robust"]:
+        sel = {r["gains"]: r for r in rows if r["robust"] == rb}
+        if "paper" not in sel:
+            continue
+        base = sel["paper"]["metrics"]
+        best = min(sel.values(), key=lambda r: r["metrics"]["iae_position"])
+        bm = best["metrics"]
+        out.append(
+            f"* {rb}: lowest IAE with `{best['gains']}`: {bm['iae_position']:.3g} m s against "
+            f"{base['iae_position']:.3g} for the paper's gains ({100 * (bm['iae_position'] / base['iae_position'] - 1):+.0f} %), "
+            f"at {bm['rms_wheel_torque'] / base['rms_wheel_torque']:.2g}x the RMS torque and "
+            f"{bm['max_abs_torque'] / base['max_abs_torque']:.2g}x the peak torque.")
+    chat = {r["robust"]: [] for r in rows}
+    for r in rows:
+        chat[r["robust"]].append(r["metrics"]["torque_variation_rate"])
+    if chat.get("sign") and chat.get("tanh"):
+        sep = ("below sgn's for every gain set" if max(chat["tanh"]) < min(chat["sign"])
+               else "overlapping sgn's range")
+        out.append(f"* chattering (torque variation rate): {min(chat['sign']):.3g} to {max(chat['sign']):.3g} N m/s "
+                   f"with sgn, {min(chat['tanh']):.3g} to {max(chat['tanh']):.3g} with tanh ({sep}).")
+    return out
