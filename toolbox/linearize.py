@@ -238,23 +238,22 @@ def _function_name(model: str, loop: str) -> str:
 
 
 def _derivation_source_hash() -> str:
+    """The generated functions' source digest (every derivation file, the SymPy -> CasADi
+    bridge, casadi's version) plus this module's own text."""
     from .codegen.cache import content_hash
+    from .functions import source_digest
 
-    root = Path(__file__).resolve().parents[1] / "derivation"
-    parts = []
-    for path in sorted(root.glob("*.py")):
-        parts += [path.name, path.read_bytes()]
-    return content_hash(*parts)
+    return content_hash(source_digest(), Path(__file__).read_bytes())
 
 
-_FORMAT = "linearization/1"
+_FORMAT = "linearization/2"
 
 
 @functools.lru_cache(maxsize=None)
 def _function(model: str, loop: str):
     """``(casadi.Function, metadata)``, content-hashed on disk (``FunctionCache``): the key covers
-    the derivation's source, the model, the loop and casadi's version, so a warm process needs
-    neither SymPy nor the derivation."""
+    the derivation's and the code generator's sources, this module, the model, the loop and
+    casadi's version, so a warm process needs neither SymPy nor the derivation."""
     import casadi as ca
 
     from .codegen.cache import FunctionCache, content_hash
