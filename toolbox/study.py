@@ -29,8 +29,8 @@ against a committed full report on those runs (matched by settings).
 
 Running
 -------
-:func:`run_study` simulates the plan (through ``simulate_batch`` when the
-simulator offers it, one call per scenario and option set), computes
+:func:`run_study` simulates the plan (run by run, or with ``batch=True`` through
+``simulate_batch``, one call per scenario, controller and option set), computes
 :func:`toolbox.metrics.compute_metrics` for every run and a learning and a
 Lyapunov summary, and never stops on a bad run: an exception or an unsuccessful
 or diverged result becomes a :class:`RunRecord` with ``status`` ``"failed"`` or
@@ -574,11 +574,18 @@ def _batch_groups(plan: Sequence[RunSpec]) -> list[list[RunSpec]]:
 
 def run_study(plan: Sequence[RunSpec], *, simulate: Callable | None = None,
               simulate_batch: Callable | None = None, progress: ProgressBar | None | bool = True,
-              quick: bool = False, batch: bool = True) -> Study:
+              quick: bool = False, batch: bool = False, workers: int = 1) -> Study:
     """Simulate every run of ``plan`` and compute its numbers (see the module docstring).
 
     ``simulate`` / ``simulate_batch`` default to :mod:`toolbox.simulate`'s (injectable for
-    tests).  ``progress=True`` draws a :class:`ProgressBar` on stderr.
+    tests).  ``batch=True`` sends runs that differ only in scenario overrides to
+    ``simulate_batch`` in one call.  It is off by default: measured on this machine
+    (warm caches, line/nn, 5 variations) five single runs take 0.14 s, a first batch
+    of five 0.8 s, because the simulator builds a batch function per batch size and
+    process while single runs reuse one run function.  ``progress=True`` draws a
+    :class:`ProgressBar` on stderr.  ``workers > 1``
+    runs the work in that many forked processes: the unit of work is every run of one
+    scenario and controller (they share compiled functions), largest first.
     """
     if simulate is None:
         simulate, default_batch = _default_simulators()
@@ -592,24 +599,69 @@ def run_study(plan: Sequence[RunSpec], *, simulate: Callable | None = None,
     records: dict[str, RunRecord] = {}
     t0 = time.perf_counter()
     groups = _batch_groups(plan) if (batch and simulate_batch is not None) else [[s] for s in plan]
-    for group in groups:
-        if len(group) > 1:
-            got = _run_batch(group, scenarios, simulate_batch)
-            if got is not None:
-                for spec, rec in zip(group, got):
-                    records[spec.identity()] = rec
-                    if bar:
-                        bar.update(1, spec.key)
-                continue
-        for spec in group:
-            records[spec.identity()] = _run_one(spec, scenarios, simulate)
+    units: dict[tuple[str, str], list[list[RunSpec]]] = {}
+    for g in groups:
+        units.setdefault((g[0].scenario, g[0].controller), []).append(g)
+    unit_list = sorted(units.values(), key=lambda u: -_unit_cost(u, scenarios))
+
+    def take(recs: list[tuple[str, RunRecord]]) -> None:
+        for ident, rec in recs:
+            records[ident] = rec
             if bar:
-                bar.update(1, spec.key)
-    if bar:
-        bar.close()
+                bar.update(1, rec.spec.key)
+
+    global _UNIT_STATE
+    ctx = None
+    if workers > 1 and len(unit_list) > 1:
+        import multiprocessing as mp  # noqa: PLC0415
+
+        if "fork" in mp.get_all_start_methods():
+            ctx = mp.get_context("fork")
+    try:
+        if ctx is not None:
+            _UNIT_STATE = (unit_list, scenarios, simulate, simulate_batch)
+            with ctx.Pool(min(workers, len(unit_list))) as pool:
+                for recs in pool.imap_unordered(_run_unit_index, range(len(unit_list)), chunksize=1):
+                    take(recs)
+        else:
+            for unit in unit_list:
+                take(_run_unit(unit, scenarios, simulate, simulate_batch))
+    finally:
+        _UNIT_STATE = None
+        if bar:
+            bar.close()
     study = Study([records[s.identity()] for s in plan], scenarios, quick=quick)
     study.timings["simulation"] = time.perf_counter() - t0
     return study
+
+
+_UNIT_STATE: tuple | None = None
+
+
+def _unit_cost(unit: list[list[RunSpec]], scenarios: Mapping[str, Scenario]) -> float:
+    cost = 0.0
+    for g in unit:
+        sc = scenarios[g[0].scenario]
+        dt = g[0].overrides_dict().get("dt", sc.dt)
+        cost += 1.0 + len(g) * sc.T / dt / 20000.0  # a build per group, plus the steps
+    return cost
+
+
+def _run_unit_index(i: int) -> list[tuple[str, RunRecord]]:
+    unit_list, scenarios, simulate, simulate_batch = _UNIT_STATE
+    return _run_unit(unit_list[i], scenarios, simulate, simulate_batch)
+
+
+def _run_unit(unit: list[list[RunSpec]], scenarios, simulate, simulate_batch) -> list[tuple[str, RunRecord]]:
+    out = []
+    for group in unit:
+        if len(group) > 1 and simulate_batch is not None:
+            got = _run_batch(group, scenarios, simulate_batch)
+            if got is not None:
+                out += [(spec.identity(), rec) for spec, rec in zip(group, got)]
+                continue
+        out += [(spec.identity(), _run_one(spec, scenarios, simulate)) for spec in group]
+    return out
 
 
 def _scenario_for(spec: RunSpec, scenarios: Mapping[str, Scenario]) -> Scenario:

@@ -28,7 +28,10 @@ def configure(parser) -> None:
                         help="reduced plan: dt = 1e-2 everywhere and fewer ablations (for tests)")
     parser.add_argument("--animate", action="store_true", help="also write a GIF per scenario")
     parser.add_argument("--workers", type=int, default=2, metavar="N",
-                        help="processes drawing figures (default: 2)")
+                        help="processes for the simulations and the figures (default: 2)")
+    parser.add_argument("--batch", action="store_true",
+                        help="send runs that differ only in scenario overrides to simulate_batch (default: one by one, "
+                             "faster with the current simulator)")
     parser.add_argument("--no-figure-cache", action="store_true",
                         help="draw every figure (default: reuse figures whose inputs are unchanged, .cache/figures)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -43,7 +46,8 @@ def _command(args) -> str:
         parts.append(f"--scenario {shlex.quote(s)}")
     for c in args.controller or []:
         parts.append(f"--controller {shlex.quote(c)}")
-    parts += [flag for flag, on in (("--quick", args.quick), ("--animate", args.animate)) if on]
+    parts += [flag for flag, on in (("--quick", args.quick), ("--animate", args.animate), ("--batch", args.batch))
+              if on]
     return " ".join(parts)
 
 
@@ -58,7 +62,8 @@ def run(args) -> int:
     plan = study_plan(parse_selection(args.scenario), parse_selection(args.controller), quick=args.quick)
     if not args.quiet:
         print(f"study: {len(plan)} runs{' (quick)' if args.quick else ''}", file=sys.stderr)
-    study = run_study(plan, progress=not args.quiet, quick=args.quick)
+    study = run_study(plan, progress=not args.quiet, quick=args.quick, workers=args.workers,
+                      batch=args.batch)
     if not args.quiet:
         print(f"study: simulations done in {study.timings['simulation']:.1f} s; drawing figures", file=sys.stderr)
     data = write_report(study, args.out, command=_command(args), animate=args.animate, workers=args.workers,
