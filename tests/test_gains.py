@@ -139,3 +139,20 @@ def test_velocity_bad_input():
         assert word in str(exc.value)
     with pytest.raises(ValueError, match="below what the tanh robust term"):
         gd.design_velocity_gain(1.0, Mbar=np.diag([10.0, 5.0]), kd=[1.0, 1.0], epsilon=0.01)
+
+
+def test_gains_study_runs_and_renders():
+    pytest.importorskip("toolbox.simulate")
+    from toolbox.cli.linearize import render_gains
+
+    study = gd.run_gains_study(scenarios=("circle",), robust=("tanh",), horizon=1.0)
+    labels = [r["gains"] for r in study["rows"]]
+    assert labels == ["paper", "place", "lqr", "place+K4"]
+    assert all(r["status"] == "ok" for r in study["rows"])
+    by = {r["gains"]: r for r in study["rows"]}
+    assert by["paper"]["k"] == [1.0, 3.0, 2.0]
+    assert_allclose(by["place+K4"]["K4"], [60.0, 30.0], rtol=1e-12)  # 3 x 2 rad/s x diag(10, 5)
+    # the designed kinematic poles are those of the linearised closed loop's posture block
+    assert by["place"]["linearized"]["closed/none"]["max_real"] < by["paper"]["linearized"]["closed/none"]["max_real"]
+    text = render_gains(study)
+    assert "## circle" in text and "| place+K4 | tanh |" in text
