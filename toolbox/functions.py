@@ -68,7 +68,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from .codegen.cache import FunctionCache, content_hash
+from .codegen.cache import FunctionCache, content_hash, default_cache_dir
 
 __all__ = [
     "PURPOSES", "EXTRA_PARAM_DEFAULTS", "ModelInfo", "model_names", "function_name", "function_key",
@@ -175,10 +175,15 @@ def _check(model: str, purpose: str | None = None) -> None:
         raise ValueError("; ".join(problems))
 
 
-@functools.lru_cache(maxsize=None)
+_CACHES: dict[str, FunctionCache] = {}
+
+
 def default_cache() -> FunctionCache:
-    """One cache per process and cache directory (``$NHBOT_CACHE`` or ``.cache/functions``)."""
-    return FunctionCache()
+    """One cache per process and directory: ``$NHBOT_CACHE`` (read at each call) or ``.cache/functions``."""
+    directory = str(default_cache_dir())
+    if directory not in _CACHES:
+        _CACHES[directory] = FunctionCache(directory)
+    return _CACHES[directory]
 
 
 def _cache(cache: FunctionCache | None) -> FunctionCache:

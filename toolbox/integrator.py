@@ -31,17 +31,24 @@ stays NaN), so a blow-up never overflows into slow arithmetic.
 
 Whole runs
 ----------
-Choice (measured on this machine, see the report of the work): the step is
-compiled on its own (C compile time is that of one step, ~1 s) and the run is
-``mapaccum`` over the compiled step, built at run time for any ``N`` (CasADi
-nests it in unrolled blocks of ``base`` steps), and evaluated through CasADi's
-zero-copy buffer interface (``Function.buffer``): numpy arrays in, numpy arrays
-out.  (Marshalling through ``DM`` costs ~100 ns per number -- more than a step
--- and compiling a whole ``mapaccum`` of fixed N was no faster than the External
-inside a runtime mapaccum.)  The per-run constants ``c`` are an accumulator
-(carried, not repeated N times), and the per-step stream ``u`` is shared by the
-runs of a batch (``map`` with ``reduce_in``): a batch is
-``run.map(serial, n/2).map(thread, 2)``.
+Choices, measured on this machine (2 shared cores; nn step of ~860 instructions):
+
+* What is compiled: a *block* of :data:`CHUNK` = 1000 steps (:func:`build_chunk`: a
+  ``mapaccum`` of 100 steps, chained ten times), generated and compiled in one C
+  file with the step (compile ~0.5-1 s, the cost of the step itself).  Compiling
+  only the step and letting a run-time ``mapaccum`` call it costs ~450 ns per step
+  in CasADi's virtual machine (per External call), more than the step's arithmetic
+  (~420 ns in a plain C loop); the compiled block runs at ~+130 ns per step.
+* The run is a ``mapaccum`` over the compiled block, unrolled (``base = -1``) for the
+  few blocks of a run, built at run time for any ``N`` (the stream is padded to a
+  whole number of blocks; padding steps are dropped): one CasADi call per run.
+* Numbers go in and out through CasADi's zero-copy buffer interface
+  (``Function.buffer``): marshalling through ``DM`` costs ~100 ns per number,
+  more than a step.  Arrays are C-ordered ``(columns, rows)``, i.e. one row per step.
+* The per-step stream ``u`` is shared by the runs of a batch (``map`` with
+  ``reduce_in``); a batch is the block mapped over the runs
+  (``map(serial, n/2)`` inside ``map(thread, 2)``), called once per block
+  (:func:`run_batch`).
 """
 from __future__ import annotations
 
@@ -56,7 +63,7 @@ from .controllers import ROBUST_CHOICES, Controller, Signals
 from .plant import Plant
 
 __all__ = ["DIVERGENCE_LIMIT", "CHUNK", "CHUNK_INNER", "StepPlan", "Layout", "layout", "build_step", "build_chunk",
-           "run_function", "batch_function", "call_buffered", "N_STREAM"]
+           "run_function", "batch_function", "run_batch", "call_buffered", "N_STREAM"]
 
 DIVERGENCE_LIMIT = 1e6
 N_REF = 7
@@ -333,17 +340,52 @@ def run_function(chunk: ca.Function, n_chunks: int) -> ca.Function:
 
 
 @functools.lru_cache(maxsize=64)
-def batch_function(chunk: ca.Function, n_chunks: int, n_runs: int, threads: int = 2) -> ca.Function:
-    """``batch(X0[nx x n], C[nc x n], U[nu x k N]) -> Y[ny x k N n]``: ``n`` runs sharing
-    the stream ``U`` (``map`` with ``reduce_in``), in ``threads`` parallel chunks
-    (``n`` must be a multiple of ``threads``)."""
+def batch_function(chunk: ca.Function, n_runs: int, threads: int = 2) -> ca.Function:
+    """``batch(X[nx x n], C[nc x n], U[nu x k]) -> (X_k, C, Y[ny x k n])``: one block of ``k``
+    steps for ``n`` runs sharing the stream block ``U`` (``map`` with ``reduce_in``), in
+    ``threads`` parallel chunks (``n`` must be a multiple of ``threads``).
+
+    A batch is evaluated block after block (:func:`run_batch`): a single CasADi
+    function over the whole horizon would hold sparsity patterns of ``runs x steps``
+    entries at every level of its construction (seconds to build, ~0.1 GB for 64 runs
+    of 20 000 steps) and runs no faster."""
     if n_runs % threads:
         raise ValueError(f"n_runs = {n_runs} must be a multiple of threads = {threads}")
-    run = run_function(chunk, n_chunks)
     if threads == 1:
-        return run.map(f"{run.name()}_serial{n_runs}", "serial", n_runs, [2], [])
-    inner = run.map(f"{run.name()}_serial{n_runs // threads}", "serial", n_runs // threads, [2], [])
-    return inner.map(f"{run.name()}_thread{threads}", "thread", threads, [2], [])
+        return chunk.map(f"{chunk.name()}_serial{n_runs}", "serial", n_runs, [2], [])
+    inner = chunk.map(f"{chunk.name()}_serial{n_runs // threads}", "serial", n_runs // threads, [2], [])
+    return inner.map(f"{chunk.name()}_thread{threads}x{n_runs // threads}", "thread", threads, [2], [])
+
+
+def run_batch(chunk: ca.Function, X0: np.ndarray, C: np.ndarray, U: np.ndarray, threads: int = 2) -> np.ndarray:
+    """Runs ``X0`` (n, nx) with constants ``C`` (n, nc) over the stream ``U`` (k m, nu):
+    returns ``Y`` as an (n, k m, ny) array.  One call of :func:`batch_function` per block,
+    each writing straight into ``Y`` (zero-copy buffers)."""
+    n = X0.shape[0]
+    k = chunk.size2_in(2)
+    m = U.shape[0] // k
+    fn = batch_function(chunk, n, threads)
+    ny = chunk.size1_out(2)
+    Yb = np.empty((m, n, k, ny))
+    X = np.ascontiguousarray(X0, dtype=float).copy()
+    Xn = np.empty_like(X)
+    C = np.ascontiguousarray(C, dtype=float)
+    Cn = np.empty_like(C)
+    U = np.ascontiguousarray(U, dtype=float)
+    buf, trigger = fn.buffer()
+    for j in range(m):
+        block = U[j * k:(j + 1) * k]
+        buf.set_arg(0, X.reshape(-1))
+        buf.set_arg(1, C.reshape(-1))
+        buf.set_arg(2, block.reshape(-1))
+        buf.set_res(0, Xn.reshape(-1))
+        buf.set_res(1, Cn.reshape(-1))
+        buf.set_res(2, Yb[j].reshape(-1))
+        trigger()
+        if buf.ret() != 0:
+            raise RuntimeError(f"{fn.name()} returned status {buf.ret()}")
+        X, Xn = Xn, X
+    return np.ascontiguousarray(Yb.transpose(1, 0, 2, 3)).reshape(n, m * k, ny)
 
 
 def call_buffered(fn: ca.Function, args: list[np.ndarray]) -> list[np.ndarray]:

@@ -43,8 +43,8 @@ from . import functions as F
 from .codegen.cache import CFLAGS, FunctionCache, content_hash, default_cache_dir
 from .controllers import Controller, get_controller
 from .errors import UsageError
-from .integrator import (CHUNK, N_STREAM, StepPlan, batch_function, build_chunk, build_step, call_buffered,
-                         layout, run_function)
+from .integrator import (CHUNK, N_STREAM, StepPlan, build_chunk, build_step, call_buffered, layout, run_batch,
+                         run_function)
 from .plant import PLANT_KINDS, Plant
 from .result import SimulationResult
 from .scenario import Scenario, ScenarioError, load_scenario
@@ -538,11 +538,10 @@ def _run(preps: list[_Prepared], cache, threads: int = 2) -> list[SimulationResu
         consts_p = consts + [consts[-1]] * (n_pad - n)
         X0 = np.stack([x for x, _ in consts_p])
         C = np.stack([c for _, c in consts_p])
-        fn = batch_function(chunk, n_chunks, n_pad, th)
         t_fn = time.perf_counter() - t0
         t0 = time.perf_counter()
-        (Y,) = call_buffered(fn, [X0, C, U_pad])
-        Ys = [y[:n_total] for y in Y.reshape(n_pad, n_chunks * CHUNK, -1)[:n]]
+        Y = run_batch(chunk, X0, C, U_pad, th)
+        Ys = [y[:n_total] for y in Y[:n]]
     t_run = time.perf_counter() - t0
     timing = {"step_function_s": round(t_step, 6), "inputs_s": round(t_inputs, 6),
               "run_function_s": round(t_fn, 6), "run_s": round(t_run, 6), "runs_in_call": n,
