@@ -211,7 +211,7 @@ def test_report_contents(report):
                      r"\(sign of Wdot\)\. Measured: IAE `nn` -> `nn-printed`: line: `line/nn-printed/baseline` "
                      r"diverged at t = [0-9.]+ s; ellipse [0-9.e+-]+ -> [0-9.e+-]+ m s", md)
     assert "- (7) reduced dynamics (paper: differs): no plant or controller of the study uses the printed form" in md
-    assert re.search(r"- \(15\) Mbar \(paper: matches, com: holds-only-if\): which point I refers to .*"
+    assert re.search(r"- \(15\) Mbar \(paper: matches, com: holds-only-if\): the `com` reading .*"
                      r"IAE `nn` \(d=0.1\) -> `nn` \(plant=com,d=0.1\): line [0-9.e+-]+ -> ", md)
     assert re.search(r"- \(36\) L_dot bound \(paper: differs\): a step of the stability argument.*"
                      r"ellipse `nn` [0-9.]+ %", md)
@@ -259,7 +259,7 @@ def test_findings_follow_the_numbers(report):
     assert line_b.startswith("On `line`, `kinematic` has the lowest IAE") and "`nn` ranks 2 of 3" in line_b
     assert a != b
     law = next(s for s in b if "derived learning law" in s and "`line`" in s)
-    assert "lower than the printed" in law and "4x" in law
+    assert "lower than the printed" in law and "4 times" in law
 
 
 def test_findings_on_learning_convergence(report):
@@ -319,8 +319,8 @@ kd = [1.0, 1.0]   # choice: no value for k_d
 """
     got = scenario_choices(text)
     assert got == ["`T = 20.0`: the paper does not state the horizon", "[gains] `kd = [1.0, 1.0]`: no value for k_d",
-                   "[gains] the start is not on the path; we start at the bottom point.",
-                   "[friction] no friction (choice: the paper mentions none)"]
+                   "the start is not on the path; we start at the bottom point.",
+                   "no friction (choice: the paper mentions none)"]
 
 
 def test_markdown_escapes_pipes_in_cells(report):

@@ -237,7 +237,7 @@ def test_batches_are_used_and_mapped_back_in_order():
         return [fake_simulate(scenario=scenario.with_overrides(v), controller=controller, **kw) for v in variations]
 
     plan = study_plan(["circle"], ["nn"], quick=True)
-    study = run_study(plan, simulate=fake(), simulate_batch=batch, progress=False)
+    study = run_study(plan, simulate=fake(), simulate_batch=batch, progress=False, batch=True)
     assert any(len(v) > 1 for _, v in calls), "simulate_batch was not used for a group"
     for r in study.records:
         assert r.status == "ok"

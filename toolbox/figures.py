@@ -177,7 +177,7 @@ def error_overlay(panels: Mapping[str, Sequence[tuple[str, SimulationResult]]] |
     if not isinstance(panels, Mapping):
         panels = {"": list(panels)}
     n = max(len(panels), 1)
-    fig = _figure(8.0 if n == 1 else min(4.2 * n, 12.6), 3.6)
+    fig = _figure(9.0 if n == 1 else min(4.2 * n, 12.6), 3.6)
     axs = np.atleast_1d(fig.subplots(1, n))
     styles = ("-", "--", "-.", ":")
     for ax, (name, items) in zip(axs, panels.items()):
@@ -194,9 +194,12 @@ def error_overlay(panels: Mapping[str, Sequence[tuple[str, SimulationResult]]] |
         ax.set_xlabel("t [s]")
         ax.set_ylabel("position error [m]")
         ax.set_title(name)
-        ax.legend(loc="upper right", ncol=2 if n == 1 else 1)
+        if n == 1:
+            ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+        else:
+            ax.legend(loc="lower left", fontsize=6.5)
     fig.suptitle(title)
-    _layout(fig, top=0.86, bottom=0.14, wspace=0.3)
+    _layout(fig, top=0.86, bottom=0.14, wspace=0.3, right=0.78 if n == 1 else 0.98)
     return fig
 
 
@@ -232,11 +235,11 @@ def learning_figure(items: Sequence[tuple[str, SimulationResult]], scenario, *, 
     for j in range(nb):
         axs[j].set_title(f"{info['estimate_names'][j]} against {info['phi_base'][j]}")
         axs[j].set_xlabel("t [s]")
-        axs[j].legend(loc="upper right")
+        axs[j].legend(loc="best", fontsize=6.5, framealpha=0.7)
         _mark_events(axs[j], scenario.events)
     axs[nb].set_title(f"raw weights W (phi = [{', '.join(info['phi'])}])")
     axs[nb].set_xlabel("t [s]")
-    axs[nb].legend(loc="upper right", ncol=2)
+    axs[nb].legend(loc="center left", bbox_to_anchor=(1.02, 0.5), ncol=2, fontsize=6.5)
     _mark_events(axs[nb], scenario.events)
     for ax in axs[nb + 1:]:
         ax.set_visible(False)
@@ -290,6 +293,8 @@ def metric_bars(panels: Mapping[str, Sequence[tuple[str, Mapping[str, float | No
         good = [v for _, vals in groups for v in vals.values()
                 if v is not None and math.isfinite(v) and (v > 0 or not log)]
         floor = (min(good) / 3 if good else 1.0) if log else 0.0
+        if good and not log:
+            ax.set_ylim(min(0.0, min(good)) * 1.15 - 1e-9, max(0.0, max(good)) * 1.15 + 1e-9)
         width = 0.8 / max(len(series), 1)
         for j, ser in enumerate(series):
             xs, hs, fails = [], [], []
@@ -303,7 +308,9 @@ def metric_bars(panels: Mapping[str, Sequence[tuple[str, Mapping[str, float | No
                 else:
                     xs.append(x)
                     hs.append(v)
-            ax.bar(xs, hs, width=width * 0.95, color=COLORS[j % len(COLORS)], label=ser, alpha=0.9)
+            bars = ax.bar(xs, hs, width=width * 0.95, color=COLORS[j % len(COLORS)], label=ser, alpha=0.9)
+            if not log:
+                ax.bar_label(bars, labels=[f"{h:+.3g}" for h in hs], fontsize=6, padding=1)
             for x in fails:
                 ax.text(x, floor, "failed", rotation=90, ha="center", va="bottom", color="#d62728", fontsize=6.5)
         if log and good:
@@ -312,10 +319,13 @@ def metric_bars(panels: Mapping[str, Sequence[tuple[str, Mapping[str, float | No
         ax.set_xticks(np.arange(len(groups)), [c for c, _ in groups], rotation=35, ha="right", fontsize=7)
         ax.set_title(name)
         ax.set_ylabel(ylabel)
-        if len(series) > 1:
-            ax.legend(loc="upper right", fontsize=6.5)
+        if not log:
+            ax.axhline(0.0, color="0.3", lw=0.8)
+        if len(series) > 1 and ax is axs[0]:
+            fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=min(len(series), 4), fontsize=7,
+                       frameon=False)
     fig.suptitle(title)
-    _layout(fig, top=0.86, bottom=0.28, wspace=0.32)
+    _layout(fig, top=0.86, bottom=0.36, wspace=0.32)
     return fig
 
 
@@ -443,20 +453,28 @@ def study_figure_jobs(study) -> list[FigureJob]:
         jobs.append(FigureJob("ablation/robust", "ablation-robust", tradeoff_figure, (panels,),
                               {"xlabel": "torque variation [N m/s]", "ylabel": "IAE [m s]",
                                "title": "(c) robust term: tracking error against chattering"}))
-    # (d), (e) grouped bars
-    for tname, title in (("step", "(d) integration step and zero-order hold"), ("model", "(e) model readings")):
+    # (d), (e): change of the IAE against each controller's baseline run
+    for tname, title in (("step", "(d) integration step and zero-order hold: IAE change against dt = 1e-3"),
+                         ("model", "(e) model readings: IAE change against the paper model at d = 0")):
         panels = {}
         for sc in scen:
-            groups = {}
+            groups: dict[str, dict[str, float | None]] = {}
+            base: dict[str, float | None] = {}
             for lab, r in study.table(tname, sc):
+                if r.spec.variant == "baseline":
+                    base[r.spec.controller] = _metric(r, "iae_position")
+            for lab, r in study.table(tname, sc):
+                if r.spec.variant == "baseline":
+                    continue
                 series = lab.split(", ", 1)[1] if ", " in lab else lab
-                series = series.replace(" (baseline)", "").replace("(baseline: paper model, d = 0)", "baseline")
-                groups.setdefault(r.spec.controller, {})[series.strip() or "baseline"] = _metric(r, "iae_position")
+                b, v = base.get(r.spec.controller), _metric(r, "iae_position")
+                groups.setdefault(r.spec.controller, {})[series] = \
+                    None if (b is None or v is None or b == 0) else 100.0 * (v / b - 1.0)
             if groups:
                 panels[sc] = list(groups.items())
         if panels:
             jobs.append(FigureJob(f"ablation/{tname}", f"ablation-{tname}", metric_bars, (panels,),
-                                  {"ylabel": "IAE [m s]", "title": title}))
+                                  {"ylabel": "IAE change [%]", "title": title, "log": False}))
     return jobs
 
 

@@ -92,7 +92,7 @@ def _pct(new: float, base: float) -> str:
         return "n/a"
     r = new / base
     if r >= 3 or r <= 1 / 3:
-        return f"{r:.3g}x"
+        return f"{r:.3g} times"
     ch = (r - 1) * 100
     if abs(ch) < 0.05:
         return "unchanged (< 0.05 %)"
@@ -365,7 +365,7 @@ def scenario_choices(toml_text: str) -> list[str]:
             where = f"[{table}] " if table else ""
             if m_tab:
                 code = ""
-            out.append(f"{where}`{code}`: {text}" if code else f"{where}{text}")
+            out.append(f"{where}`{code}`: {text}" if code else text)
             last_was_choice = True
         elif not code and last_was_choice and out:
             out[-1] += " " + comment
@@ -549,9 +549,11 @@ def findings(rows: Sequence[Mapping], scenarios: Mapping[str, Mapping] | None = 
             r = _find(rows, sc, ctrl)
             ly = r.get("lyapunov") if r else None
             if ly:
-                out.append(f"On `{sc}`, L(t) of `{ctrl}` falls from {format_value(ly['L0'])} to "
-                           f"{format_value(ly['L_final'])}; it grows on {ly['increase_fraction'] * 100:.1f} % of "
-                           f"the steps (largest single-step growth {format_value(ly['max_increase'])}).")
+                verb = "falls" if ly["L_final"] < ly["L0"] else ("rises" if ly["L_final"] > ly["L0"] else "stays")
+                out.append(f"On `{sc}`, L(t) of `{ctrl}` {verb} from {format_value(ly['L0'])} to "
+                           f"{format_value(ly['L_final'])} (maximum {format_value(ly['L_max'])}); it grows on "
+                           f"{ly['increase_fraction'] * 100:.1f} % of the steps (largest single-step growth "
+                           f"{format_value(ly['max_increase'])}).")
     out += _ablation_findings(rows)
     return out
 
@@ -677,11 +679,19 @@ def _run_id(row) -> str:
     return _code(row["id"])
 
 
+_TORQUE_METRICS = ("rms_wheel_torque", "torque_variation_rate")
+
+
+def _no_torque(row) -> bool:
+    """A run whose wheel torques are identically zero (the ideal-kinematic robot has none)."""
+    return _metric(row, "rms_wheel_torque") == 0
+
+
 def _metric_cells(rows: Sequence[Mapping], keys: Sequence[str], *, mark_best: bool = True) -> list[list[str]]:
     best = {}
     if mark_best:
         for k in keys:
-            vals = [_metric(r, k) for r in rows]
+            vals = [_metric(r, k) for r in rows if not (k in _TORQUE_METRICS and _no_torque(r))]
             vals = [v for v in vals if v is not None]
             if len(vals) >= 2:
                 best[k] = min(vals) if k in LOWER_IS_BETTER else max(vals)
@@ -761,7 +771,9 @@ def build_document(data: ReportData) -> list[Block]:
                              if dts != [info.get('dt')] else "") + "."))
         B.append(Heading(3, f"{sc}: metrics"))
         B.append(_metrics_table(main, label_col="controller", labels=[r["controller"] for r in main],
-                                caption="Best value per column in bold (lower is better for every column)."))
+                                caption="Best value per column in bold (lower is better for every column; a run "
+                                        "with identically zero torques, the ideal-kinematic robot, is not ranked on "
+                                        "torque)."))
         B += _fig(data, f"{sc}/overlay", f"{sc}: position error of every controller (log scale), event marked")
         if sc in data.animations:
             anim = data.animations[sc]
@@ -812,7 +824,8 @@ def build_document(data: ReportData) -> list[Block]:
         lys = [r for r in main if r.get("lyapunov") and r["controller"] in ("nn", "nn-printed")]
         B.append(Heading(3, f"{sc}: Lyapunov function L(t)"))
         if lys:
-            header = ["run", "L(0)", "L(end)", "max L", "share of steps with L growing", "largest growth"]
+            header = ["run", "L(0)", "L(end)", "max L", "share of steps with L growing (by > 1e-6 max L)",
+                      "largest growth"]
             cols = ["id", "lyapunov.L0", "lyapunov.L_final", "lyapunov.L_max", "lyapunov.increase_fraction",
                     "lyapunov.max_increase"]
             body = [[_run_id(r), *[format_value(r["lyapunov"][k]) for k in
@@ -924,23 +937,23 @@ _STUDY_CHOICES = (
 )
 
 # What a non-matching printed entry would change in a simulation, and which runs of the
-# study measure it: equation -> (what, [(run A, run B) pairs as (controller, variant)]).
+# study measure it: (equation, quantity) -> (what, [(run A, run B) pairs as (controller, variant)]).
 # The numbers in the report's lines come from the runs; this table only says which runs.
-_LAW = "the printed learning law (38) (sign of Wdot)"
-_ERRATA_MEASURES: dict[str, tuple[str, tuple[tuple[tuple[str, str], tuple[str, str]], ...]]] = {
-    "(38)": (_LAW, ((("nn", "baseline"), ("nn-printed", "baseline")),)),
-    "(29)": ("the robust term as printed (k_1 e_5 / (k_3 k_3 v_r), k_d added to a vector)",
-             ((("nn-printed", "baseline"), ("nn-literal", "baseline")),)),
-    "(17)": ("phi as printed (agrees with the derivation only at d = 0)",
-             ((("nn", "baseline"), ("nn", "d=0.1")),)),
-    "(20)": ("the printed error dynamics (agree with the derivation only at d = 0)",
-             ((("nn", "baseline"), ("nn", "d=0.1")),)),
+_Pair = tuple[tuple[str, str], tuple[str, str]]
+_ERRATA_MEASURES: dict[tuple[str, str], tuple[str, tuple[_Pair, ...]]] = {
+    ("(38)", "Wdot"): ("the printed learning law (38) (sign of Wdot)",
+                       ((("nn", "baseline"), ("nn-printed", "baseline")),)),
+    ("(29)", "gamma"): ("the robust term as printed (k_1 e_5 / (k_3 k_3 v_r), k_d added to a vector)",
+                        ((("nn-printed", "baseline"), ("nn-literal", "baseline")),)),
+    ("(17)", "phi"): ("agrees with the derivation only at d = 0",
+                      ((("nn", "baseline"), ("nn", "d=0.1")),)),
+    ("(20)", "error dynamics"): ("agrees with the derivation only at d = 0",
+                                 ((("nn", "baseline"), ("nn", "d=0.1")),)),
 }
-_COM_READING = ("which point I refers to (the `com` reading differs from `paper` only at d != 0)",
+# an entry that matches for `paper` but not for `com` is the reading of I (which point it refers to)
+_COM_READING = ("the `com` reading (I about the mass centre) differs from `paper` only at d != 0",
                 ((("nn", "baseline"), ("nn", "plant=com")), (("nn", "d=0.1"), ("nn", "plant=com,d=0.1")),
                  (("computed-torque", "d=0.1"), ("computed-torque", "plant=com,d=0.1"))))
-for _eq in ("(8)", "(14)", "(15)", "(24)", "(27)"):
-    _ERRATA_MEASURES.setdefault(_eq, _COM_READING)
 _PROOF_EQUATIONS = ("(31)", "(32)", "(33)", "(34)", "(35)", "(36)", "(37)")
 
 
@@ -948,33 +961,38 @@ def _run_label(controller: str, variant: str) -> str:
     return f"`{controller}`" + ("" if variant == "baseline" else f" ({variant})")
 
 
-def _errata_measure_line(data: ReportData, eq: str) -> str:
+def _measured(data: ReportData, what: str, pairs) -> str:
     rows = data.rows
-    if eq in _ERRATA_MEASURES:
-        what, pairs = _ERRATA_MEASURES[eq]
-        parts = []
-        for (ca, va), (cb, vb) in pairs:
-            per = []
-            for sc in _scenario_order(rows):
-                ra, rb = _find(rows, sc, ca, va), _find(rows, sc, cb, vb)
-                if ra is None or rb is None:
-                    continue
-                a, b = _metric(ra, "iae_position"), _metric(rb, "iae_position")
-                if a is not None and b is not None:
-                    per.append(f"{sc} {format_value(a)} -> {format_value(b)} m s ({_pct(b, a)})")
-                else:
-                    bad = ra if a is None else rb
-                    per.append(f"{sc}: `{bad['id']}` {_status_text(bad)}")
-            if per:
-                parts.append(f"IAE {_run_label(ca, va)} -> {_run_label(cb, vb)}: " + "; ".join(per))
-        if parts:
-            return f"{what}. Measured: " + ". ".join(parts) + "."
-        return f"{what}. The runs that measure it are not part of this study's plan."
-    if eq in _PROOF_EQUATIONS:
+    parts = []
+    for (ca, va), (cb, vb) in pairs:
         per = []
         for sc in _scenario_order(rows):
+            ra, rb = _find(rows, sc, ca, va), _find(rows, sc, cb, vb)
+            if ra is None or rb is None:
+                continue
+            a, b = _metric(ra, "iae_position"), _metric(rb, "iae_position")
+            if a is not None and b is not None:
+                per.append(f"{sc} {format_value(a)} -> {format_value(b)} m s ({_pct(b, a)})")
+            else:
+                bad = ra if a is None else rb
+                per.append(f"{sc}: `{bad['id']}` {_status_text(bad)}")
+        if per:
+            parts.append(f"IAE {_run_label(ca, va)} -> {_run_label(cb, vb)}: " + "; ".join(per))
+    if parts:
+        return f"{what}. Measured: " + ". ".join(parts) + "."
+    return f"{what}. The runs that measure it are not part of this study's plan."
+
+
+def _errata_measure_line(data: ReportData, eq: str, qty: str, verdicts: Mapping[str, str]) -> str:
+    if (eq, qty) in _ERRATA_MEASURES:
+        return _measured(data, *_ERRATA_MEASURES[(eq, qty)])
+    if verdicts.get("paper") == "matches" and verdicts.get("com", "matches") != "matches":
+        return _measured(data, *_COM_READING)
+    if eq in _PROOF_EQUATIONS:
+        per = []
+        for sc in _scenario_order(data.rows):
             for ctrl in ("nn", "nn-printed"):
-                r = _find(rows, sc, ctrl)
+                r = _find(data.rows, sc, ctrl)
                 ly = r.get("lyapunov") if r else None
                 if ly:
                     per.append(f"{sc} `{ctrl}` {ly['increase_fraction'] * 100:.1f} %")
@@ -1017,15 +1035,18 @@ def _errata_blocks(data: ReportData) -> list[Block]:
         body.append(cells)
     out.append(Table(header, body, "errata", cols))
     out.append(Heading(3, "What the non-matching entries change in simulation"))
-    lines = []
+    grouped: dict[str, list[str]] = {}
     for eq, qty in pairs:
-        verdicts = {m: by[(eq, qty, m)].get("verdict") for m in models if (eq, qty, m) in by}
+        verdicts = {m: str(by[(eq, qty, m)].get("verdict")) for m in models if (eq, qty, m) in by}
         if all(v == "matches" for v in verdicts.values()):
             continue
-        if not any(v == "differs" for v in verdicts.values()) and eq not in _ERRATA_MEASURES:
+        measured = (eq, qty) in _ERRATA_MEASURES or (verdicts.get("paper") == "matches"
+                                                     and verdicts.get("com", "matches") != "matches")
+        if not any(v == "differs" for v in verdicts.values()) and not measured:
             continue  # inconsistent / holds-only-if entries are listed when the study measures them
         vtxt = ", ".join(f"{m}: {v}" for m, v in verdicts.items())
-        lines.append(f"{eq} {qty} ({vtxt}): {_errata_measure_line(data, eq)}")
+        grouped.setdefault(_errata_measure_line(data, eq, qty, verdicts), []).append(f"{eq} {qty} ({vtxt})")
+    lines = [("; ".join(entries) + ": " + text) for text, entries in grouped.items()]
     out.append(Bullets(lines or ["Every printed entry matches the derivation."]))
     return out
 

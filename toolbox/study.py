@@ -89,6 +89,7 @@ SIMULATE_DEFAULTS: dict[str, Any] = {
 }
 
 GAMMA_SWEEP = (0.0, 1.0, 10.0, 100.0)
+L_GROWTH_TOL = 1e-6  # relative to max |L|: a step on which L grows by less is not counted
 EPSILONS = (0.01, 0.05)
 QUICK_DT = 1e-2
 ZOH_PERIOD = 1e-2
@@ -386,7 +387,8 @@ def learning_summary(result: SimulationResult, scenario: Scenario, controller_mo
 
 def lyapunov_summary(result: SimulationResult) -> dict | None:
     """Summary of ``result.extras["L"]``: start and end values, the share of steps on which
-    L grew (by more than 1e-9 relative), the largest growth, and L at the event."""
+    L grew (by more than :data:`L_GROWTH_TOL` times max |L|: below that, growth is the
+    integrator's round-off), the largest growth, and L's maximum after the event."""
     L = result.extras.get("L")
     if L is None or np.ndim(L) != 1 or L.size < 2 or not is_complete(result):
         return None
@@ -394,7 +396,7 @@ def lyapunov_summary(result: SimulationResult) -> dict | None:
     if not np.all(np.isfinite(L)):
         return None
     dL = np.diff(L)
-    tol = 1e-9 * max(float(np.max(np.abs(L))), 1e-12)
+    tol = L_GROWTH_TOL * max(float(np.max(np.abs(L))), 1e-12)
     up = dL > tol
     out = {"L0": float(L[0]), "L_final": float(L[-1]), "L_max": float(L.max()),
            "increase_fraction": float(up.mean()), "max_increase": float(max(dL.max(), 0.0))}
