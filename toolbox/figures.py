@@ -43,7 +43,7 @@ __all__ = [
     "tradeoff_figure",
 ]
 
-MAX_POINTS = 1500  # samples per drawn line (min/max envelope, so chattering stays visible)
+MAX_POINTS = 1000  # samples per drawn line (min/max envelope, so chattering stays visible)
 STYLE = {
     "font.size": 8.0, "axes.titlesize": 9.0, "axes.labelsize": 8.0, "legend.fontsize": 7.0,
     "xtick.labelsize": 7.0, "ytick.labelsize": 7.0, "lines.linewidth": 1.1, "axes.grid": True,
@@ -163,6 +163,8 @@ def paper_figure(result: SimulationResult, *, title: str | None = None) -> Figur
     ax.set_xlabel("t [s]")
     ax.set_title("D: wheel torques")
     ax.legend(loc="upper right")
+    for ax in axs.ravel():
+        ax.locator_params(nbins=5)  # fewer ticks: tick creation is most of the drawing time
     fig.suptitle(title or f"{result.scenario}: {result.controller}")
     _layout(fig, top=0.91, bottom=0.08, left=0.07)
     return fig
@@ -191,6 +193,7 @@ def error_overlay(panels: Mapping[str, Sequence[tuple[str, SimulationResult]]] |
             ax.annotate(text, (te, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -10),
                         textcoords="offset points", fontsize=7, color="0.2", va="top")
         ax.set_yscale("log")
+        ax.locator_params(axis="x", nbins=6)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("position error [m]")
         ax.set_title(name)
@@ -241,6 +244,8 @@ def learning_figure(items: Sequence[tuple[str, SimulationResult]], scenario, *, 
     axs[nb].set_xlabel("t [s]")
     axs[nb].legend(loc="center left", bbox_to_anchor=(1.02, 0.5), ncol=2, fontsize=6.5)
     _mark_events(axs[nb], scenario.events)
+    for ax in axs[: nb + 1]:
+        ax.locator_params(nbins=5)
     for ax in axs[nb + 1:]:
         ax.set_visible(False)
     fig.suptitle(title)

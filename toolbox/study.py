@@ -29,8 +29,8 @@ against a committed full report on those runs (matched by settings).
 
 Running
 -------
-:func:`run_study` simulates the plan (run by run, or with ``batch=True`` through
-``simulate_batch``, one call per scenario, controller and option set), computes
+:func:`run_study` simulates the plan (through ``simulate_batch``, one call per
+scenario, controller, option set and step; ``batch=False``: run by run), computes
 :func:`toolbox.metrics.compute_metrics` for every run and a learning and a
 Lyapunov summary, and never stops on a bad run: an exception or an unsuccessful
 or diverged result becomes a :class:`RunRecord` with ``status`` ``"failed"`` or
@@ -576,15 +576,13 @@ def _batch_groups(plan: Sequence[RunSpec]) -> list[list[RunSpec]]:
 
 def run_study(plan: Sequence[RunSpec], *, simulate: Callable | None = None,
               simulate_batch: Callable | None = None, progress: ProgressBar | None | bool = True,
-              quick: bool = False, batch: bool = False, workers: int = 1) -> Study:
+              quick: bool = False, batch: bool = True, workers: int = 1) -> Study:
     """Simulate every run of ``plan`` and compute its numbers (see the module docstring).
 
     ``simulate`` / ``simulate_batch`` default to :mod:`toolbox.simulate`'s (injectable for
-    tests).  ``batch=True`` sends runs that differ only in scenario overrides to
-    ``simulate_batch`` in one call.  It is off by default: measured on this machine
-    (warm caches, line/nn, 5 variations) five single runs take 0.14 s, a first batch
-    of five 0.8 s, because the simulator builds a batch function per batch size and
-    process while single runs reuse one run function.  ``progress=True`` draws a
+    tests).  ``batch=True`` (default) sends runs that differ only in scenario overrides
+    to ``simulate_batch`` in one call (measured, warm caches, full plan: 4.2-4.7 s of
+    simulation against 7.3 s run by run).  ``progress=True`` draws a
     :class:`ProgressBar` on stderr.  ``workers > 1``
     runs the work in that many forked processes: the unit of work is every run of one
     scenario and controller (they share compiled functions), largest first.

@@ -28,10 +28,12 @@ def configure(parser) -> None:
                         help="reduced plan: dt = 1e-2 everywhere and fewer ablations (for tests)")
     parser.add_argument("--animate", action="store_true", help="also write a GIF per scenario")
     parser.add_argument("--workers", type=int, default=2, metavar="N",
-                        help="processes for the simulations and the figures (default: 2)")
-    parser.add_argument("--batch", action="store_true",
-                        help="send runs that differ only in scenario overrides to simulate_batch (default: one by one, "
-                             "faster with the current simulator)")
+                        help="processes drawing figures (default: 2)")
+    parser.add_argument("--sim-workers", type=int, default=1, metavar="N",
+                        help="processes running simulations (default: 1; simulate_batch already uses 2 threads)")
+    parser.add_argument("--no-batch", action="store_true",
+                        help="run every simulation on its own (default: runs that differ only in scenario overrides "
+                             "go to simulate_batch together)")
     parser.add_argument("--no-figure-cache", action="store_true",
                         help="draw every figure (default: reuse figures whose inputs are unchanged, .cache/figures)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -46,7 +48,7 @@ def _command(args) -> str:
         parts.append(f"--scenario {shlex.quote(s)}")
     for c in args.controller or []:
         parts.append(f"--controller {shlex.quote(c)}")
-    parts += [flag for flag, on in (("--quick", args.quick), ("--animate", args.animate), ("--batch", args.batch))
+    parts += [flag for flag, on in (("--quick", args.quick), ("--animate", args.animate), ("--no-batch", args.no_batch))
               if on]
     return " ".join(parts)
 
@@ -56,14 +58,16 @@ def run(args) -> int:
     from ..report import write_report
     from ..study import parse_selection, run_study, study_plan
 
-    if args.workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    bad = [f"{flag} must be >= 1, got {val}" for flag, val in (("--workers", args.workers),
+                                                                ("--sim-workers", args.sim_workers)) if val < 1]
+    if bad:
+        raise UsageError(bad)
     t0 = time.perf_counter()
     plan = study_plan(parse_selection(args.scenario), parse_selection(args.controller), quick=args.quick)
     if not args.quiet:
         print(f"study: {len(plan)} runs{' (quick)' if args.quick else ''}", file=sys.stderr)
-    study = run_study(plan, progress=not args.quiet, quick=args.quick, workers=args.workers,
-                      batch=args.batch)
+    study = run_study(plan, progress=not args.quiet, quick=args.quick, workers=args.sim_workers,
+                      batch=not args.no_batch)
     if not args.quiet:
         print(f"study: simulations done in {study.timings['simulation']:.1f} s; drawing figures", file=sys.stderr)
     data = write_report(study, args.out, command=_command(args), animate=args.animate, workers=args.workers,
