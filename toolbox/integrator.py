@@ -359,8 +359,9 @@ def batch_function(chunk: ca.Function, n_runs: int, threads: int = 2) -> ca.Func
 
 def run_batch(chunk: ca.Function, X0: np.ndarray, C: np.ndarray, U: np.ndarray, threads: int = 2) -> np.ndarray:
     """Runs ``X0`` (n, nx) with constants ``C`` (n, nc) over the stream ``U`` (k m, nu):
-    returns ``Y`` as an (n, k m, ny) array.  One call of :func:`batch_function` per block,
-    each writing straight into ``Y`` (zero-copy buffers)."""
+    returns ``Y`` as an (m, n, k, ny) array (block, run, step in block, output): one call
+    of :func:`batch_function` per block, each writing straight into ``Y`` (zero-copy
+    buffers); run ``i`` is ``Y[:, i].reshape(m k, ny)``."""
     n = X0.shape[0]
     k = chunk.size2_in(2)
     m = U.shape[0] // k
@@ -385,7 +386,7 @@ def run_batch(chunk: ca.Function, X0: np.ndarray, C: np.ndarray, U: np.ndarray, 
         if buf.ret() != 0:
             raise RuntimeError(f"{fn.name()} returned status {buf.ret()}")
         X, Xn = Xn, X
-    return np.ascontiguousarray(Yb.transpose(1, 0, 2, 3)).reshape(n, m * k, ny)
+    return Yb
 
 
 def call_buffered(fn: ca.Function, args: list[np.ndarray]) -> list[np.ndarray]:

@@ -55,9 +55,9 @@ __all__ = ["SimulationSettings", "simulate", "simulate_batch", "step_function", 
 REPO = Path(__file__).resolve().parents[1]
 _STEP_SOURCES = ("toolbox/controllers.py", "toolbox/plant.py", "toolbox/integrator.py")
 
-#: Compile flags of the step function.  Measured on the nn step (paper model,
-#: ~1.2k instructions): see the report of the work; -O2 runs ~15 % faster than
-#: -O1 for a compile time of ~1 s.
+#: Compile flags of the compiled block.  Measured on the nn step (paper model, ~900
+#: instructions, plain C loop): -O1 437 ns/step, -O2 413, -O3 412, -O2 -fno-math-errno
+#: 421; compile 0.3-0.5 s each.  -O2: the run-time gain of -O3 at -O1's compile time.
 STEP_CFLAGS: tuple[str, ...] = ("-O2", "-fPIC", "-shared")
 
 #: keyword options of :func:`simulate` that ``--set`` may address (the CLI's list)
@@ -531,6 +531,7 @@ def _run(preps: list[_Prepared], cache, threads: int = 2) -> list[SimulationResu
         t_fn = time.perf_counter() - t0
         t0 = time.perf_counter()
         (Y,) = call_buffered(fn, [consts[0][0], consts[0][1], U_pad])
+        t_run = time.perf_counter() - t0
         Ys = [Y[:n_total]]
     else:
         th = min(threads, n)
@@ -540,9 +541,9 @@ def _run(preps: list[_Prepared], cache, threads: int = 2) -> list[SimulationResu
         C = np.stack([c for _, c in consts_p])
         t_fn = time.perf_counter() - t0
         t0 = time.perf_counter()
-        Y = run_batch(chunk, X0, C, U_pad, th)
-        Ys = [y[:n_total] for y in Y[:n]]
-    t_run = time.perf_counter() - t0
+        Yb = run_batch(chunk, X0, C, U_pad, th)
+        t_run = time.perf_counter() - t0
+        Ys = [Yb[:, i].reshape(-1, Yb.shape[-1])[:n_total] for i in range(n)]
     timing = {"step_function_s": round(t_step, 6), "inputs_s": round(t_inputs, 6),
               "run_function_s": round(t_fn, 6), "run_s": round(t_run, 6), "runs_in_call": n,
               "steps_per_run": n_total, "cache": meta.get("stats", {})}
