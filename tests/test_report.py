@@ -42,12 +42,26 @@ def small_study(**fake_kw):
     return run_study(plan, simulate=fake(**fake_kw), progress=False, quick=True)
 
 
+LINEARIZATION = {"format": "nhbot-linearization/1", "scenarios": [
+    {"scenario": "line", "loops": {"kinematic": {"samples": [
+        {"max_real": -0.5, "min_zeta": 0.577, "wn_range": [0.866, 1.0], "stable": True}]}}},
+    {"scenario": "ellipse", "loops": {"closed/none": {"samples": [
+        {"max_real": -0.4, "min_zeta": 0.5, "wn_range": [0.8, 3.0], "stable": True},
+        {"max_real": -0.2, "min_zeta": 0.3, "wn_range": [0.7, 3.5], "stable": True}]}}},
+]}
+
+
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    """A report with one failed and one diverged run (written once for the module)."""
+    """A report with one failed and one diverged run (written once for the module), next to
+    the other commands' outputs (verify.md, errata.md, linearization.json)."""
     tmp = tmp_path_factory.mktemp("study")
     errata = tmp / "errata.json"
     errata.write_text(json.dumps(ERRATA))
+    for rel, text in (("lyapunov/verify.md", "# verify"), ("derivation/errata.md", "# errata"),
+                      ("control/linearization.json", json.dumps(LINEARIZATION))):
+        (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp / rel).write_text(text)
     study = small_study(fail_on=[("ellipse", "kinematic")], diverge_on=[("line", "nn-printed")])
     out = tmp / "paper-study"
     data = write_report(study, out, command="python -m toolbox study --quick", errata_path=errata, progress=False,
@@ -97,6 +111,18 @@ def _get(row, path):
     return node
 
 
+def _lin_rows():
+    out = []
+    for sc in LINEARIZATION["scenarios"]:
+        for name, loop in sc["loops"].items():
+            smp = loop["samples"]
+            out.append({"id": f"{sc['scenario']}/{name}", "samples": len(smp),
+                        "max_real": max(x["max_real"] for x in smp), "min_zeta": min(x["min_zeta"] for x in smp),
+                        "wn_min": min(x["wn_range"][0] for x in smp), "wn_max": max(x["wn_range"][1] for x in smp),
+                        "stable": all(x["stable"] for x in smp)})
+    return out
+
+
 def _check_cell(cell: str, value, row, path):
     cell = cell.replace("**", "")
     if path == "status":
@@ -134,6 +160,12 @@ def test_every_table_value_is_traceable_to_metrics_json(report):
             assert len(cells) == len(header), cells
             if meta["source"] == "runs":
                 row = runs[cells[0].strip("`")]
+            elif meta["source"] == "linearization":
+                row = next(r for r in _lin_rows() if r["id"] == cells[0].strip("`"))
+                for cell, path in zip(cells[1:], cols[1:]):
+                    _check_cell(cell, row[path], {"id": row["id"], "status": "ok"}, path)
+                    checked += 1
+                continue
             else:
                 assert meta["source"] == "errata"
                 entries = {e["model"]: e for e in ERRATA if (e["equation"], e["quantity"]) == (cells[0], cells[1])}
@@ -201,7 +233,8 @@ def test_metrics_files(report):
 def test_report_contents(report):
     out, _, _ = report
     md = (out / "report.md").read_text()
-    for needle in ("## Findings", "## Scenario line", "## Scenario ellipse", "line: learning", "Lyapunov function L(t)",
+    for needle in ("## Stability checks", "[../lyapunov/verify.md](../lyapunov/verify.md)",
+                   "[../derivation/errata.md](../derivation/errata.md)", "Poles and damping", "## Findings", "## Scenario line", "## Scenario ellipse", "line: learning", "Lyapunov function L(t)",
                    "(a) Robust term", "(b) Learning rate", "(c) Robust term", "(e) Model readings", "## Errata",
                    "## Reproducibility", "python -m toolbox study --quick", "```toml", "[gains] `kd = [1.0, 1.0]`",
                    "figures/line-error-overlay.png", "figures/ellipse-learning.png", "figures/ablation-robust.png"):

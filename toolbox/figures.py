@@ -336,7 +336,7 @@ def metric_bars(panels: Mapping[str, Sequence[tuple[str, Mapping[str, float | No
 
 def tradeoff_figure(panels: Mapping[str, Sequence[tuple[str, float | None, float | None]]], *, xlabel: str,
                     ylabel: str, title: str = "") -> Figure:
-    """One panel per scenario: a point ``(x, y)`` per labelled run (log axes); runs with a
+    """One panel per scenario: a point ``(x, y)`` per labelled run (log x axis); runs with a
     missing value are listed as failed."""
     n = max(len(panels), 1)
     fig = _figure(min(4.0 * n, 12.0), 3.4)
@@ -348,13 +348,13 @@ def tradeoff_figure(panels: Mapping[str, Sequence[tuple[str, float | None, float
                 failed.append(label)
                 continue
             ax.plot([xv], [yv], "o", color=COLORS[i % len(COLORS)], ms=6, label=label)
+            ax.annotate(label, (xv, yv), xytext=(4, 4), textcoords="offset points", fontsize=6.5)
         if failed:
             ax.text(0.02, 0.02, "failed: " + ", ".join(failed), transform=ax.transAxes, fontsize=7,
                     color="#d62728")
         if len(ax.lines):
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.legend(loc="upper right")
+            ax.set_xscale("log")  # chattering spans decades; the tracking error does not
+            ax.margins(x=0.25, y=0.15)
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
         ax.set_title(name)

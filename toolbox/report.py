@@ -405,6 +405,8 @@ class ReportData:
     animations: dict[str, str] = field(default_factory=dict)  # scenario -> relative GIF path
     notes: list[str] = field(default_factory=list)  # e.g. "Pillow missing: ..."
     figure_stats: dict = field(default_factory=dict)  # {"drawn": n, "cached": n}
+    linearization: list[dict] | None = None  # summary rows of `linearize`'s linearization.json
+    linearization_source: str | None = None
 
     def metrics_json(self) -> dict:
         return {"runs": self.rows, "versions": self.versions, "source_hash": self.source_hash,
@@ -414,8 +416,11 @@ class ReportData:
 
 
 def report_data(study, *, command: str = "", errata_path: Path | None = None,
-                links: Mapping[str, str] | None = None) -> ReportData:
-    """Rows and context of a :class:`~toolbox.study.Study` (no figures yet)."""
+                links: Mapping[str, str] | None = None, linearization_path: Path | None = None) -> ReportData:
+    """Rows and context of a :class:`~toolbox.study.Study` (no figures yet).
+
+    ``errata_path``: the derivation's errata.json (default ``reports/derivation/``);
+    ``linearization_path``: ``python -m toolbox linearize``'s linearization.json (optional)."""
     from .scenario import scenario_toml_text  # noqa: PLC0415
     from .study import controller_descriptions  # noqa: PLC0415
 
@@ -443,11 +448,40 @@ def report_data(study, *, command: str = "", errata_path: Path | None = None,
             errata_src = str(path)
         except (OSError, ValueError):
             errata = None
+    lin = None
+    if linearization_path is not None and Path(linearization_path).is_file():
+        try:
+            lin = linearization_summary(json.loads(Path(linearization_path).read_text(encoding="utf-8")))
+        except (OSError, ValueError, KeyError, TypeError):
+            lin = None
     return ReportData(
         rows=study.rows(), scenarios=scen, controllers=controller_descriptions(), errata=errata,
         errata_source=errata_src, versions=versions(), source_hash=source_hash(), git_commit=_git_describe(),
         command=command, quick=study.quick, timings=dict(study.timings), links=dict(links or {}),
+        linearization=lin, linearization_source=str(linearization_path) if lin else None,
     )
+
+
+def linearization_summary(raw: Mapping) -> list[dict]:
+    """One row per scenario and loop of linearization.json: the slowest pole's real part,
+    the smallest damping and the natural-frequency range over the sample times, and
+    whether every sample is stable."""
+    rows = []
+    for sc in raw["scenarios"]:
+        for name, loop in sc["loops"].items():
+            samples = loop["samples"]
+            if not samples:
+                continue
+            rows.append({
+                "id": f"{sc['scenario']}/{name}", "scenario": sc["scenario"], "loop": name,
+                "samples": len(samples),
+                "max_real": max(float(x["max_real"]) for x in samples),
+                "min_zeta": min(float(x["min_zeta"]) for x in samples),
+                "wn_min": min(float(x["wn_range"][0]) for x in samples),
+                "wn_max": max(float(x["wn_range"][1]) for x in samples),
+                "stable": all(bool(x["stable"]) for x in samples),
+            })
+    return rows
 
 
 # =========================================================================== findings
@@ -745,7 +779,7 @@ def build_document(data: ReportData) -> list[Block]:
         B.append(Para("**Quick run**: every scenario at dt = 1e-2 s with a reduced set of ablations. The full "
                       "study is `python -m toolbox study`."))
     sections = ["Findings", "Controllers", *[f"Scenario {s}" for s in scen_names], "Ablations", "Errata",
-                "Lyapunov verification", "Reproducibility", "Performance"]
+                "Stability checks", "Reproducibility", "Performance"]
     B.append(Para("Contents: " + " · ".join(f"[{s}](#{_slug(s)})" for s in sections)))
 
     # findings
@@ -858,14 +892,28 @@ def build_document(data: ReportData) -> list[Block]:
     B += _errata_blocks(data)
 
     # Lyapunov verification and linearisation (other commands' reports)
-    B.append(Heading(2, "Lyapunov verification"))
+    B.append(Heading(2, "Stability checks"))
     if "lyapunov" in data.links:
         B.append(Para(f"The numerical verification of L and L-dot along the closed loop (`python -m toolbox "
                       f"verify`) is in [{data.links['lyapunov']}]({data.links['lyapunov']})."))
     else:
         B.append(Para("No verification report found (`python -m toolbox verify --out reports/lyapunov` writes it; "
                       "`make study` runs both)."))
-    if "linearize" in data.links:
+    if data.linearization:
+        B.append(Heading(3, "Poles and damping of the linearised loops"))
+        src = data.links.get("linearize")
+        B.append(Para("From `python -m toolbox linearize` (exact Jacobians about the reference, damping by "
+                      "`control.damp`)" + (f", full tables in [{src}]({src})" if src else "") +
+                      ": per scenario and loop, over its sample times, the slowest pole's real part, the smallest "
+                      "damping ratio and the range of natural frequencies."))
+        header = ["loop", "samples", "slowest pole Re", "min damping", "wn min [rad/s]", "wn max [rad/s]",
+                  "all stable"]
+        cols = ["id", "samples", "max_real", "min_zeta", "wn_min", "wn_max", "stable"]
+        body = [[_code(r["id"]), str(r["samples"]), format_value(r["max_real"]), format_value(r["min_zeta"]),
+                 format_value(r["wn_min"]), format_value(r["wn_max"]), format_value(r["stable"])]
+                for r in data.linearization]
+        B.append(Table(header, body, "linearization", cols))
+    elif "linearize" in data.links:
         B.append(Para(f"Poles and damping of the exactly linearised loops (`python -m toolbox linearize`): "
                       f"[{data.links['linearize']}]({data.links['linearize']})."))
     if "gains" in data.links:
@@ -1015,11 +1063,12 @@ def _errata_blocks(data: ReportData) -> list[Block]:
     models = list(dict.fromkeys(str(e.get("model", "")) for e in entries))
     pairs = list(dict.fromkeys((str(e.get("equation", "")), str(e.get("quantity", ""))) for e in entries))
     by = {(str(e.get("equation", "")), str(e.get("quantity", "")), str(e.get("model", ""))): e for e in entries}
-    link = data.links.get("errata", "../derivation/errata.md")
+    link = data.links.get("errata")
     n_diff = sum(e.get("verdict") == "differs" for e in entries)
+    where = f"[{link}]({link})" if link else "the derivation's `errata.json`"
     out.append(Para(f"Verdicts of the derivation (`python -m derivation`), computed, not typed in: "
                     f"{len(pairs)} printed entries, {n_diff} (entry, model) pairs `differs`; the printed and "
-                    f"derived forms are in [{link}]({link}). Explanations below are the `{models[0]}` model's "
+                    f"derived forms are in {where}. Explanations below are the `{models[0]}` model's "
                     "(shortened)."))
     header = ["eq.", "quantity", *[f"verdict `{m}`" if m else "verdict" for m in models], "explanation"]
     cols = ["equation", "quantity", *[f"verdict@{m}" for m in models], ""]
@@ -1130,7 +1179,7 @@ def _relative_links(out: Path) -> dict[str, str]:
 
 def write_report(study, out: str | Path, *, command: str = "", animate: bool = False, workers: int = 2,
                  errata_path: Path | None = None, progress: bool = True, started: float | None = None,
-                 figure_cache: str | Path | bool | None = True,
+                 figure_cache: str | Path | bool | None = True, linearization_path: Path | None = None,
                  _fail_after: str | None = None) -> ReportData:
     """Figures, report.md, report.html, metrics.json, metrics.csv (and GIFs with
     ``animate``) for ``study``, written atomically to ``out``.  ``started``: the
@@ -1142,7 +1191,12 @@ def write_report(study, out: str | Path, *, command: str = "", animate: bool = F
     from . import figures  # noqa: PLC0415 - matplotlib is imported only when writing
 
     out = Path(out)
-    data = report_data(study, command=command, errata_path=errata_path, links=_relative_links(out.resolve()))
+    if linearization_path is None:
+        found = sorted(p for p in out.resolve().parent.glob("*/linearization.json")
+                       if p.parent.resolve() != out.resolve())
+        linearization_path = found[0] if found else None
+    data = report_data(study, command=command, errata_path=errata_path, links=_relative_links(out.resolve()),
+                       linearization_path=linearization_path)
 
     def build(tmp: Path) -> None:
         t0 = time.perf_counter()
