@@ -65,7 +65,7 @@ def report(tmp_path_factory):
     study = small_study(fail_on=[("ellipse", "kinematic")], diverge_on=[("line", "nn-printed")])
     out = tmp / "paper-study"
     data = write_report(study, out, command="python -m toolbox study --quick", errata_path=errata, progress=False,
-                        figure_cache=tmp / "cache")
+                        figure_cache=tmp / "cache", workers=1)
     return out, data, study
 
 
@@ -360,3 +360,19 @@ def test_markdown_escapes_pipes_in_cells(report):
     _, data, _ = report
     md = render_markdown(build_document(data))
     assert "as printed \\| with a pipe" in md
+
+
+def test_animation_gif_has_every_controller_and_the_requested_frames(tmp_path):
+    from PIL import Image
+
+    from toolbox.animate import animate_scenario, has_pillow, render_animations
+
+    assert has_pillow()
+    study = run_study(study_plan(["circle"], ["nn", "kinematic"], quick=True), simulate=fake(), progress=False)
+    items = [(r.spec.controller, r.result) for _, r in study.table("main", "circle")] + [("failed-one", None)]
+    path, note = animate_scenario(items, tmp_path / "circle.gif", frames=6)
+    assert note is None and path.suffix == ".gif"
+    with Image.open(path) as im:
+        assert im.n_frames == 6 and im.size[0] > 3 * im.size[1] / 2  # three panels side by side
+    anims, notes = render_animations(study, tmp_path / "animations", frames=4)
+    assert anims == {"circle": "animations/circle.gif"} and notes == []

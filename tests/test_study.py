@@ -11,8 +11,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import subprocess
-import sys
 from functools import partial
 from pathlib import Path
 
@@ -159,17 +157,31 @@ def test_plan_selection_and_bad_names():
     assert "square" in msg and "pid" in msg and "line" in msg and "computed-torque" in msg
 
 
+def _derived_phi(name):
+    """phi and phi_base of a model: from the derivation's export (reports/derivation/derived.json)
+    when present, else derived afresh."""
+    import sympy as sp
+
+    path = ROOT / "reports" / "derivation" / "derived.json"
+    if path.is_file():
+        q = json.loads(path.read_text())["models"][name]["quantities"]
+        return sp.sympify(q["phi"]["srepr"]), sp.sympify(q["phi_base"]["srepr"])
+    from derivation import models
+    from derivation.derive import derive
+
+    d = derive(getattr(models, name)())
+    return d["phi"], d["phi_base"]
+
+
 def test_true_parameters_match_the_derivation():
     """MODEL_PARAMETERS (phi and its identifiable combinations) against the derivation."""
     pytest.importorskip("sympy")
-    from derivation import models, symbols as S
-    from derivation.derive import derive
-
-    vals = {S.m: 10.0, S.I: 5.0, S.d: 0.1, S.R: 0.5, S.r: 0.05}
     for name in ("paper", "com"):
-        d = derive(getattr(models, name)())
-        phi = np.array([float(x.subs(vals)) for x in d["phi"]])
-        phi_base = np.array([float(x.subs(vals)) for x in d["phi_base"]])
+        phi_s, base_s = _derived_phi(name)
+        vals = {str(s): v for s, v in (("m", 10.0), ("I", 5.0), ("d", 0.1))}
+        sub = {s: vals[str(s)] for s in phi_s.free_symbols | base_s.free_symbols}
+        phi = np.array([float(x.subs(sub)) for x in phi_s])
+        phi_base = np.array([float(x.subs(sub)) for x in base_s])
         np.testing.assert_allclose(true_parameters(name, 10.0, 5.0, 0.1), phi, rtol=1e-12)
         B = np.array(MODEL_PARAMETERS[name]["base_matrix"])
         np.testing.assert_allclose(B @ phi, phi_base, rtol=1e-12)
@@ -276,24 +288,22 @@ def _simulator_available() -> bool:
 
 
 @pytest.mark.slow
-def test_fresh_quick_run_reproduces_the_committed_report(tmp_path):
+def test_fresh_quick_run_reproduces_the_committed_report():
     """Decision: the committed full report contains every controller at dt = 1e-2 (ablation (d));
-    the quick plan's main runs have exactly those settings.  A fresh ``--quick`` run must
-    reproduce the committed metrics of every run whose settings coincide."""
+    the quick plan's main runs have exactly those settings (test above).  A fresh quick run
+    (the plan of ``python -m toolbox study --quick``, through the same runner, without
+    drawing the report) must reproduce the committed metrics of every run whose settings
+    coincide.  Four controllers keep the test short."""
     if not COMMITTED.is_file():
         pytest.skip("no committed reports/paper-study/metrics.json")
     if not _simulator_available():
         pytest.skip("toolbox.simulate is not available")
     committed = json.loads(COMMITTED.read_text())
-    out = tmp_path / "quick"
-    proc = subprocess.run([sys.executable, "-m", "toolbox", "study", "--quick", "--quiet", "--out", str(out),
-                           "--controller", "nn,nn-printed,computed-torque,kinematic"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    fresh = json.loads((out / "metrics.json").read_text())
+    plan = study_plan(quick=True, controllers=["nn", "nn-printed", "computed-torque", "kinematic"])
+    fresh = run_study(plan, progress=False, quick=True).rows()
     by_settings = {json.dumps(r["settings"], sort_keys=True): r for r in committed["runs"]}
     matched = 0
-    for r in fresh["runs"]:
+    for r in fresh:
         old = by_settings.get(json.dumps(r["settings"], sort_keys=True))
         if old is None:
             continue
@@ -308,3 +318,15 @@ def test_fresh_quick_run_reproduces_the_committed_report(tmp_path):
             else:
                 assert v == w, (r["id"], k)
     assert matched >= 3 * 4, f"only {matched} runs of the quick plan found in the committed report"
+
+
+def test_cli_rejects_bad_input_with_exit_code_2(capsys):
+    from toolbox.__main__ import main
+
+    assert main(["study", "--scenario", "square", "--out", "/nonexistent/never-written"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown scenario 'square'" in err and "valid: circle, ellipse, line" in err
+    with pytest.raises(SystemExit) as exc:
+        main(["study", "--help"])
+    assert exc.value.code == 0
+    assert "--quick" in capsys.readouterr().out

@@ -604,6 +604,7 @@ def render_jobs(jobs: Sequence[FigureJob], directory: str | Path, *, workers: in
             if "fork" in mp.get_all_start_methods():
                 ctx = mp.get_context("fork")
         if ctx is not None:
+            _warm_up()  # fonts and caches loaded once, inherited by the forked workers
             with ctx.Pool(min(workers, len(order))) as pool:
                 for i, err in pool.imap_unordered(_render, order, chunksize=1):
                     finish(i, err)
@@ -617,6 +618,19 @@ def render_jobs(jobs: Sequence[FigureJob], directory: str | Path, *, workers: in
     if cache_dir is not None and cache_dir.is_dir():
         _prune(cache_dir)
     return {j.key: done[j.key] for j in jobs if j.key in done}, errors
+
+
+def _warm_up() -> None:
+    fig = _figure(2.0, 1.5)
+    ax = fig.subplots()
+    ax.plot([0, 1], [1, 2], label="warm-up")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title("warm-up")
+    import io  # noqa: PLC0415
+
+    fig.savefig(io.BytesIO(), format="png", dpi=50)
+    fig.savefig(io.BytesIO(), format="svg")
 
 
 def _prune(cache_dir: Path, keep: int = 600) -> None:
