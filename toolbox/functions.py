@@ -39,6 +39,17 @@ purpose         inputs                                                 outputs
                                                                        of the derived law on this model)
 ==============  =====================================================  ==========================================
 
+How the expressions are composed.  The control laws of the derivation are written
+in error coordinates; the functions evaluate the intermediates ``e = e_M(q, q_r)``,
+``v_c(e)``, ``e_c = v_c - nu``, ``vdot_c`` and ``Y_c = Y(v_c, vdot_c)`` once and build
+the outputs on them (CasADi composition instead of SymPy substitution and expansion:
+the ``nn`` law is 187 instead of 345 instructions).  The ``nn`` law is taken in its
+structure ``tau_bar = Y_c W + K4 e_c - gamma``, ``Wdot = sigma_W Gamma Y_c^T e_c`` only
+after SymPy proves it identical to the derivation's ``tau_bar`` and ``learning_law``
+(expanded difference zero); otherwise the derivation's expressions are used as they
+are.  The tests compare every function with the derivation's own expressions in the
+state, through SymPy's ``lambdify``.
+
 ``S, V``: the velocity basis and the velocity definitions of the derivation
 (``V S = 1``, ``A S = 0``); ``tau_d = V^T taud`` is the generalized force whose
 reduced form ``S^T tau_d`` is ``taud``, so the full and the reduced plant see the

@@ -29,6 +29,16 @@ continuous control evaluates it at every RK4 stage.  A next state with a
 non-finite entry or an entry above :data:`DIVERGENCE_LIMIT` becomes NaN (and
 stays NaN), so a blow-up never overflows into slow arithmetic.
 
+Two structural choices are part of the :class:`StepPlan` (and of the compiled
+step), everything else is a run-time input: the robust variant of the ``nn`` laws
+(``rho_sign, rho_tanh`` fixed, so the unused ``tanh`` or ``sgn`` term is dropped:
+the four stages' tanh cost ~40 % of a step), and whether the controller sees
+noise (without it the controller's and the plant's ``cos(theta)``... are shared).
+``sigma_W``, ``kappa``, epsilon, gains and parameters stay inputs (``nn`` and
+``nn-printed`` share one step).  Instructions per step (paper model, continuous,
+with ``L``): nn 861, nn + L_dot 1302, nn-literal 810, computed-torque 654,
+kinematic 479, ideal-kinematic 279.
+
 Whole runs
 ----------
 Choices, measured on this machine (2 shared cores; nn step of ~860 instructions):

@@ -20,7 +20,9 @@ samples from there on are NaN.
 
 ``simulate_batch`` runs several variations of one scenario (initial states,
 parameters, gains, ...: anything but the time grid, the reference, the event
-times and the noise, which the runs share) in one call, in two threads.
+times and the noise, which the runs share) together: one CasADi call per block of
+1000 steps evaluates the block for every run, in two threads
+(:func:`toolbox.integrator.run_batch`).
 
 Settings: :class:`SimulationSettings` (frozen, JSON-able through ``to_dict``) is
 recorded in ``result.settings``, plus ``timing`` (wall-clock seconds of the
