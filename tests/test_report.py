@@ -289,7 +289,7 @@ def test_findings_follow_the_numbers(report):
     set_iae("kinematic", "line", 0.5)
     b = findings(rows, scen)
     line_b = next(s for s in b if s.startswith("On `line`, `"))
-    assert line_b.startswith("On `line`, `kinematic` has the lowest IAE") and "`nn` ranks 2 of 3" in line_b
+    assert line_b.startswith("On `line`, `kinematic` has the lowest IAE") and "derived laws) ranks 2 of 3" in line_b
     assert a != b
     law = next(s for s in b if "derived learning law" in s and "`line`" in s)
     assert "lower than the printed" in law and "4 times" in law

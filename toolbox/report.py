@@ -542,7 +542,7 @@ def findings(rows: Sequence[Mapping], scenarios: Mapping[str, Mapping] | None = 
             nn = next((r for r in ok if r["controller"] == "nn"), None)
             if nn is not None and nn is not best:
                 rank = ok.index(nn) + 1
-                s += (f"; the paper's controller `nn` ranks {rank} of {len(ok)} "
+                s += (f"; `nn` (the paper's controller, derived laws) ranks {rank} of {len(ok)} "
                       f"({format_value(_metric(nn, 'iae_position'))} m s, "
                       f"{_metric(nn, 'iae_position') / _metric(best, 'iae_position'):.3g} times the best)")
             out.append(s + ".")
@@ -646,9 +646,9 @@ def _ablation_findings(rows) -> list[str]:
                 s = (f"(b) On `{sc}`, the IAE of `{ctrl}` over Gamma = "
                      f"{', '.join(format_value(g) for g, _ in good)} I {trend} in Gamma; the lowest is "
                      f"{format_value(vbest)} m s at Gamma = {format_value(gbest)} I")
-                failed = [format_value(g) for g, v, _ in pts if v is None]
+                failed = [f"Gamma = {format_value(g)} I {_status_text(r)}" for g, v, r in pts if v is None]
                 if failed:
-                    s += f"; Gamma = {', '.join(failed)} I did not complete"
+                    s += "; " + ", ".join(failed)
                 out.append(s + ".")
         # (c)
         b_tv = _metric(base, "torque_variation_rate")
@@ -784,7 +784,14 @@ def build_document(data: ReportData) -> list[Block]:
 
     # findings
     B.append(Heading(2, "Findings"))
-    B.append(Bullets(findings(rows, data.scenarios) or ["No run completed: no findings."]))
+    found = findings(rows, data.scenarios)
+    main_f = [f for f in found if not f.startswith("(")]
+    abl_f = sorted((f for f in found if f.startswith("(")), key=lambda f: f[:3])  # stable: scenarios stay in order
+    B.append(Heading(3, "Controllers compared"))
+    B.append(Bullets(main_f or ["No run completed: no findings."]))
+    if abl_f:
+        B.append(Heading(3, "Ablations (a)-(e)"))
+        B.append(Bullets(abl_f))
 
     # controllers
     B.append(Heading(2, "Controllers"))
