@@ -88,6 +88,7 @@ class Controller:
     ``true_model``   uses the true current physical parameters (oracle)
     ``lyapunov``     which Lyapunov signals are meaningful: ``('L', 'L_dot')``, ``('L',)`` or ``()``
     ``robust``       whether the robust option applies
+    ``gain_design``  ``'lqr'``: k1..k3 are designed per scenario (toolbox.gains) instead of read
     """
 
     name: str
@@ -99,6 +100,7 @@ class Controller:
     true_model: bool = False
     lyapunov: tuple[str, ...] = ()
     robust: bool = False
+    gain_design: str | None = None
 
     def switches(self, robust: str = "sign", epsilon: float = 0.05) -> tuple[float, ...]:
         """The ``switches`` input ``[sigma_W, rho_sign, rho_tanh, kappa, epsilon]``."""
@@ -148,6 +150,10 @@ CONTROLLERS: dict[str, Controller] = {c.name: c for c in (
     Controller("computed-torque-oracle", "computed torque with the true current model (sees the payload drop)",
                "computed_torque", true_model=True),
     Controller("kinematic", "tau_bar = K4 e_c: velocity-error feedback without model knowledge", "kinematic"),
+    Controller("lqr-kinematic", "kinematic baseline (tau_bar = K4 e_c, no model knowledge) with k1, k2, k3 from "
+               "LQR (Q = I, R = I, control.lqr method='scipy') on the linearised error dynamics at the scenario's "
+               "operating point, projected on the Kanayama structure (toolbox.gains)", "kinematic",
+               gain_design="lqr"),
     Controller("ideal-kinematic", "the kinematic robot itself: nu = v_c exactly, qdot = S(q) v_c (no dynamics, "
                "torques reported as 0)", "ideal_kinematic", output="velocity"),
 )}

@@ -276,6 +276,12 @@ def _prepare(scenario, controller, *, plant_model, controller_model, robust, eps
     if problems:
         raise UsageError(problems)
 
+    if ctrl.gain_design == "lqr":
+        # designed gains replace the scenario's k1..k3, unless the user set them explicitly
+        from .gains import lqr_kinematic_overrides
+
+        mine = {k: v for k, v in lqr_kinematic_overrides(scn).items() if k not in (overrides or {})}
+        scn = scn.with_overrides(mine) if mine else scn
     plant_kind = "kinematic" if ctrl.output == "velocity" else plant
     cinfo = F.model_info(controller_model, cache)
     pinfo = F.model_info(plant_model, cache)
@@ -416,6 +422,8 @@ def _result(prep: _Prepared, lay, Y: np.ndarray, U: np.ndarray, meta: dict, timi
     if lay.nq > 3:
         extras["wheel_angles"] = col("q")[:, 3:]
     settings = st.to_dict()
+    g = scn.gains
+    settings["gains"] = {"k1": g.k1, "k2": g.k2, "k3": g.k3, "K4": list(g.K4), "kd": list(g.kd)}
     settings["step_key"] = meta.get("key", "")
     settings["n_instructions"] = meta.get("n_instructions")
     settings["timing"] = timing
