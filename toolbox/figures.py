@@ -317,11 +317,14 @@ def metric_bars(panels: Mapping[str, Sequence[tuple[str, Mapping[str, float | No
             if not log:
                 ax.bar_label(bars, labels=[f"{h:+.3g}" for h in hs], fontsize=6, padding=1)
             for x in fails:
-                ax.text(x, floor, "failed", rotation=90, ha="center", va="bottom", color="#d62728", fontsize=6.5)
+                ax.text(x, 0.03, "failed", rotation=90, ha="center", va="bottom", color="#d62728", fontsize=6.5,
+                        transform=ax.get_xaxis_transform())
+                ax.plot([x], [0.015], "x", color="#d62728", ms=5, transform=ax.get_xaxis_transform())
         if log and good:
             ax.set_yscale("log")
             ax.set_ylim(bottom=floor)
         ax.set_xticks(np.arange(len(groups)), [c for c, _ in groups], rotation=35, ha="right", fontsize=7)
+        ax.set_xlim(-0.6, len(groups) - 0.4)
         ax.set_title(name)
         ax.set_ylabel(ylabel)
         if not log:
@@ -330,7 +333,7 @@ def metric_bars(panels: Mapping[str, Sequence[tuple[str, Mapping[str, float | No
             fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=min(len(series), 4), fontsize=7,
                        frameon=False)
     fig.suptitle(title)
-    _layout(fig, top=0.86, bottom=0.36, wspace=0.32)
+    _layout(fig, top=0.86, bottom=0.3, wspace=0.32)
     return fig
 
 
