@@ -78,26 +78,18 @@ def extract_regressor(lhs: sp.Matrix, parameters: tuple, signals: tuple) -> Regr
 
 def base_parameters(Y: sp.Matrix, phi: sp.Matrix, signals: tuple):
     """Merge parameters whose regressor columns are linearly dependent."""
-    # signal monomials of every entry
-    rows = []
-    keys: list = []
-    expanded = [[sp.Add.make_args(sp.expand(Y[i, j])) for j in range(Y.cols)] for i in range(Y.rows)]
+    # every entry of Y as a list of (row, signal monomial, numeric coefficient, column)
+    pieces = []
     for i in range(Y.rows):
         for j in range(Y.cols):
-            for term in expanded[i][j]:
-                if term == 0:
-                    continue
-                c, rest = term.as_coeff_Mul()
-                if (i, rest) not in keys:
-                    keys.append((i, rest))
+            for term in sp.Add.make_args(sp.expand(Y[i, j])):
+                if term != 0:
+                    c, rest = term.as_coeff_Mul()
+                    pieces.append(((i, rest), c, j))
+    keys = list(dict.fromkeys(key for key, _, _ in pieces))
     K = sp.zeros(len(keys), Y.cols)
-    for i in range(Y.rows):
-        for j in range(Y.cols):
-            for term in expanded[i][j]:
-                if term == 0:
-                    continue
-                c, rest = term.as_coeff_Mul()
-                K[keys.index((i, rest)), j] += c
+    for key, c, j in pieces:
+        K[keys.index(key), j] += c
     rref, pivots = K.rref()
     phi_base = []
     merged = []
