@@ -20,7 +20,6 @@ import pytest
 from toolbox.errors import UsageError
 from toolbox.result import SimulationResult
 from toolbox.study import (
-    CONTROLLERS,
     MODEL_PARAMETERS,
     ProgressBar,
     RunSpec,
@@ -28,6 +27,7 @@ from toolbox.study import (
     lyapunov_summary,
     run_study,
     study_plan,
+    available_controllers,
     true_parameters,
 )
 
@@ -115,7 +115,7 @@ def test_full_plan_covers_every_scenario_controller_and_ablation():
     plan = study_plan()
     keys = {s.key for s in plan}
     for sc in ("line", "circle", "ellipse"):
-        for c in CONTROLLERS:
+        for c in available_controllers():
             assert f"{sc}/{c}/baseline" in keys
             assert f"{sc}/{c}/dt=0.01" in keys  # (d) every controller at the coarse step
         for v in ("no-robust", "Gamma=0", "Gamma=10", "Gamma=100", "tanh-eps=0.01", "tanh-eps=0.05",
@@ -140,7 +140,7 @@ def test_quick_plan_is_smaller_and_its_main_runs_are_the_full_plans_coarse_runs(
     quick = study_plan(quick=True)
     assert len(quick) < len(full) / 1.5
     main = [s for s in quick if any(t == "main" for t, _ in s.tables)]
-    assert len(main) == 3 * len(CONTROLLERS)
+    assert len(main) == 3 * len(available_controllers())
     for s in main:
         assert s.settings()["overrides"]["dt"] == 0.01
         assert s.identity() in full, s.key  # same simulation as the full plan's (d) run

@@ -957,7 +957,7 @@ def build_document(data: ReportData) -> list[Block]:
                      "(`.cache/figures`, keyed by a hash of the results drawn and of `toolbox/figures.py`)."
                      if fs else "")))
     slow = sorted(rows, key=lambda r: -r.get("wall_time", 0))[:8]
-    B.append(Table(["run", "wall time [s]"], [[_run_id(r), format_value(r.get("wall_time"), 3)] for r in slow],
+    B.append(Table(["run", "wall time [s]"], [[_run_id(r), format_value(r.get("wall_time"))] for r in slow],
                    "runs", ["id", "wall_time"], caption="Slowest runs (batched runs share their batch's time equally)."))
     return B
 

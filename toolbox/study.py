@@ -75,7 +75,7 @@ __all__ = [
 # The controllers of toolbox.controllers, in the order of the report (used when the
 # registry cannot be imported, e.g. in tests with a synthetic simulator).
 CONTROLLERS = ("nn", "nn-printed", "nn-literal", "computed-torque", "computed-torque-oracle",
-               "kinematic", "ideal-kinematic")
+               "kinematic", "ideal-kinematic", "lqr-kinematic")
 
 # Keyword options of toolbox.simulate.simulate that a spec may set, with their defaults.
 SIMULATE_DEFAULTS: dict[str, Any] = {
