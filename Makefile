@@ -1,7 +1,9 @@
 # The two entry points of the project (see README):
 #   make study   regenerate the derivation and the comparative study into reports/
 #   make test    run the test suite
-# Both create .venv/ and install the pinned dependencies on first use.
+# Both create .venv/ and install the pinned dependencies on first use; the commands run
+# from the repository root (no install of the project itself is needed; `pip install .`
+# works too and provides the nhbot / nhbot-derive entry points).
 PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
@@ -13,7 +15,6 @@ $(STAMP): pyproject.toml requirements.lock
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or run: make PYTHON=python3 ...)"; exit 2; }
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q -r requirements.lock
-	$(PY) -m pip install -q --no-build-isolation --no-deps -e .
 	@touch $(STAMP)
 
 derivation: $(STAMP)
