@@ -1,0 +1,980 @@
+"""Speed of the closed loop, measured side by side in one run (``python -m toolbox bench``).
+
+One scenario (default ``line``: dt = 1e-3, 20 000 steps), one controller (``nn``), one
+robust term (default ``tanh``), through four routes that must agree on the trajectory:
+
+``compiled``         :func:`toolbox.simulate.simulate`: the whole run is one call of the
+                     compiled RK4 blocks (:mod:`toolbox.integrator`).
+``compiled_batch``   :func:`toolbox.simulate.simulate_batch` with ``batch_runs`` (64)
+                     variations of the initial pose (variation 0 is the scenario as is).
+``numpy``            a plain Python loop over the steps, the right-hand side evaluated with
+                     NumPy: ``sympy.lambdify(..., 'numpy', cse=True)`` of the derivation's
+                     expressions ``<model>_nn`` and ``<model>_plant``
+                     (:func:`toolbox.functions.expressions`), made at set-up time (not
+                     timed).  The same closed loop as the simulator's step
+                     (:func:`toolbox.integrator.build_step`, continuous control): the nn law
+                     evaluated at each of the four RK4 stages on the stage state (plant
+                     *and* weights), references at ``t``, ``t + dt/2``, ``t + dt/2``,
+                     ``t + dt``, Coulomb friction (39) ``levels * sign(nu)`` of the stage,
+                     the friction step / payload change at a step boundary, the torque
+                     limit as a clip, the weights integrated by the same RK4 weights.
+``python_control``   :func:`toolbox.iosys.closed_loop` (Fig. 2 as ``control.nlsys`` blocks)
+                     through ``control.input_output_response`` with ``solve_ivp`` RK45.
+
+The agreement check compares the states ``[x, y, theta, v, omega, W]`` of every route on its
+timed horizon with the ``compiled`` run (max absolute difference, tolerances in
+:data:`TOLERANCES`).  All routes use the same robust term; the default is the smooth
+``tanh`` (a variable-step solver and a discontinuous robust term ``sign`` do not mix).  The
+Coulomb friction is part of the plant and stays a ``sign`` in every route.
+
+Timing: wall clock (``time.perf_counter``), medians over repeats; set-up and the first
+(warm-up) call -- compilation, library loading, building the python-control blocks,
+lambdify -- are excluded and reported separately.  Nothing here asserts a speed.
+
+:func:`profile_compiled` breaks the compiled route down (Python around the call, the
+CasADi call, one compiled 1000-step block, and the generated step function in a plain C
+loop -- one and two OS threads -- compiled with the simulator's flags), to show where the
+time goes.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .errors import UsageError
+
+__all__ = ["BenchSettings", "TOLERANCES", "TARGETS", "STATE_NAMES", "NumpyLoop", "PythonControlLoop",
+           "compiled_states", "batch_variations", "compare_routes", "run_bench", "profile_compiled",
+           "render_markdown", "render_table", "write_outputs", "REQUIRED_KEYS", "ROUTE_KEYS"]
+
+#: Agreement tolerances (max |difference| of any state at any sample, vs ``compiled``).
+#:
+#: * ``compiled_batch``, ``c_loop``: the same generated step code, evaluated in another
+#:   order of calls: equal up to round-off (measured: 0).
+#: * ``numpy``: the same expressions, the same stage scheme, evaluated by NumPy in
+#:   another operation order (lambdify's cse): round-off only (measured 3.4e-16 over 20 s).
+#: * ``python_control``: RK45 at rtol = 1e-8, atol = 1e-10 against fixed-step RK4 at dt =
+#:   1e-3.  The difference is the RK4 error at the Coulomb-friction switches (sign(v),
+#:   sign(omega) jump as the robot starts from rest and when omega crosses 0): measured
+#:   1.7e-5 on the first 0.5 s and 2.3e-5 on 3 s; the simulator itself moves by 1.5e-5 on
+#:   the first 0.5 s when dt goes to 1e-4, so the difference is the fixed-step error, not
+#:   python-control's.  Tolerance 1e-4 (valid for horizons of a few seconds; over 20 s the
+#:   RK4 error grows to ~1.4e-4 by the dt = 1e-4 comparison).
+TOLERANCES = {"compiled_batch": 1e-12, "numpy": 1e-9, "python_control": 1e-4, "c_loop": 1e-12}
+
+#: Targets to report against (not asserted).
+TARGETS = {"speedup_vs_numpy": 50.0, "speedup_vs_python_control": 300.0, "batch_seconds_per_step": 0.3e-6}
+
+STATE_NAMES = ("x", "y", "theta", "v", "omega")  # then W1 .. Wp
+
+#: keys of bench.json (documented in the CLI); ``ROUTE_KEYS``: keys of every route entry
+REQUIRED_KEYS = ("scenario", "steps", "instructions_per_step", "routes", "max_state_difference",
+                 "speedup_vs_numpy", "speedup_vs_python_control", "machine", "notes")
+ROUTE_KEYS = ("seconds_per_run", "seconds_per_step")
+ROUTES = ("compiled", "compiled_batch", "numpy", "python_control")
+#: untimed calls of a compiled route before its timed repeats (the first is reported as warm-up:
+#: it compiles or loads the step; measured here, the next two are still ~2x slower than the rest)
+WARMUP_CALLS = 3
+
+
+# --------------------------------------------------------------------------- settings
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    """What one bench measures (JSON-able via ``asdict``).  ``validate()`` raises
+    :class:`~toolbox.errors.UsageError` listing every problem."""
+
+    scenario: str = "line"
+    controller: str = "nn"
+    robust: str = "tanh"
+    epsilon: float = 0.05
+    repeats: int = 5  # compiled and compiled_batch
+    slow_repeats: int = 3  # numpy and python_control
+    batch_runs: int = 64
+    threads: int = 2
+    numpy_horizon: float | None = None  # seconds; None: the scenario's horizon
+    pc_horizon: float | None = 2.0  # seconds; None: the scenario's horizon
+    pc_rtol: float = 1e-8
+    pc_atol: float = 1e-10
+    pc_max_step: float = 0.01  # s (10 dt of the line scenario)
+    profile: bool = True  # the compiled route's breakdown (profile_compiled)
+
+    def validate(self) -> "BenchSettings":
+        problems = []
+
+        def integer(name, low):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                problems.append(f"{name} must be an integer >= {low}, got {v!r}")
+
+        def positive(name, allow_none=False):
+            v = getattr(self, name)
+            if v is None and allow_none:
+                return
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                problems.append(f"{name} must be a finite number > 0{' (or None)' if allow_none else ''}, got {v!r}")
+
+        integer("repeats", 1)
+        integer("slow_repeats", 1)
+        integer("batch_runs", 1)
+        integer("threads", 1)
+        for name in ("epsilon", "pc_rtol", "pc_atol", "pc_max_step"):
+            positive(name)
+        positive("numpy_horizon", allow_none=True)
+        positive("pc_horizon", allow_none=True)
+        if self.robust not in ("sign", "tanh", "none"):
+            problems.append(f"unknown robust term {self.robust!r}; valid: sign, tanh, none")
+        if self.controller not in ("nn", "nn-printed"):
+            problems.append(f"the bench runs the nn law: controller must be 'nn' or 'nn-printed', got "
+                            f"{self.controller!r}")
+        if not problems:
+            try:
+                scn = _scenario(self.scenario)
+            except UsageError as exc:
+                problems.extend(exc.problems)
+            else:
+                if scn.noise is not None and (scn.noise.std_pose > 0 or scn.noise.std_velocity > 0):
+                    problems.append(f"scenario {scn.name!r} has measurement noise: the routes are deterministic")
+        if problems:
+            raise UsageError(problems)
+        return self
+
+
+def _scenario(scenario):
+    from .scenario import Scenario, ScenarioError, list_scenarios, load_scenario
+
+    if isinstance(scenario, Scenario):
+        return scenario
+    try:
+        return load_scenario(scenario)
+    except ScenarioError as exc:
+        raise UsageError(exc.problems) from None
+    except (FileNotFoundError, OSError, ValueError) as exc:
+        raise UsageError(f"unknown scenario {scenario!r} ({exc}); valid: {', '.join(list_scenarios())} "
+                         "or a TOML file") from None
+
+
+def _steps(scn, horizon: float | None) -> int:
+    """Steps of ``horizon`` seconds (the whole scenario for None), at most the scenario's."""
+    if horizon is None:
+        return scn.n_steps
+    return max(1, min(scn.n_steps, int(round(horizon / scn.dt))))
+
+
+# --------------------------------------------------------------------------- the routes
+
+
+def _gains(scn, n_weights: int) -> np.ndarray:
+    g = scn.gains
+    gamma = list(g.Gamma)
+    if len(gamma) != n_weights:
+        gamma = gamma[:1] * n_weights  # a uniform vector is broadcast (as the simulator does)
+    return np.array([g.k1, g.k2, g.k3, *g.K4, *g.kd, *gamma], dtype=float)
+
+
+def _params(names, params) -> np.ndarray:
+    from .functions import EXTRA_PARAM_DEFAULTS
+
+    base = {"m": params.m, "I": params.I, "d": params.d, "R": params.R, "r": params.r}
+    return np.array([base[n] if n in base else EXTRA_PARAM_DEFAULTS[n] for n in names], dtype=float)
+
+
+def compiled_states(result) -> np.ndarray:
+    """``[x, y, theta, v, omega, W...]`` of a :class:`~toolbox.result.SimulationResult`, (N+1, 5+p)."""
+    return np.column_stack([result.q, result.nu, result.W])
+
+
+def _simulate(settings: BenchSettings, scn, **extra):
+    from .simulate import simulate
+
+    return simulate(scenario=scn, controller=settings.controller, robust=settings.robust,
+                    epsilon=settings.epsilon, lyapunov=False, **extra)
+
+
+def batch_variations(scn, n: int) -> list[dict]:
+    """``n`` scenario overrides: the scenario as is, then initial poses on a spiral around it
+    (up to 0.5 m and 0.5 rad away)."""
+    init = scn.initial
+    out: list[dict] = [{}]
+    for i in range(1, n):
+        a = 2 * math.pi * i / max(n - 1, 1)
+        r = 0.5 * i / max(n - 1, 1)
+        out.append({"initial.x": init.x + r * math.cos(a), "initial.y": init.y + r * math.sin(a),
+                    "initial.theta": init.theta + 0.5 * math.sin(3 * a)})
+    return out
+
+
+class NumpyLoop:
+    """The closed loop of the simulator's continuous-control nn step as a Python RK4 loop over
+    NumPy (see the module docstring).  Set-up (SymPy expressions, lambdify) happens here."""
+
+    def __init__(self, scenario, *, controller: str = "nn", robust: str = "tanh", epsilon: float = 0.05,
+                 model: str = "paper"):
+        import sympy as sp
+
+        from . import functions as F
+        from .controllers import get_controller
+
+        t0 = time.perf_counter()
+        self.scenario = scn = _scenario(scenario)
+        ctrl = get_controller(controller)
+        info = F.model_info(model)
+        if info.nq != 3:
+            raise UsageError(f"the NumPy loop covers models with the pose as coordinates (nq = 3), not {model!r}")
+        ins, outs = F.expressions(model, "nn")
+        outs = dict(outs)
+        self._nn_inputs = [name for name, _ in ins]
+        self._nn = sp.lambdify([list(s) for _, s in ins], [outs["tau"], outs["Wdot"]], modules="numpy", cse=True)
+        ins, outs = F.expressions(model, "plant")
+        outs = dict(outs)
+        self._plant_inputs = [name for name, _ in ins]
+        self._plant = sp.lambdify([list(s) for _, s in ins], [outs["qdot"], outs["nudot"]], modules="numpy",
+                                  cse=True)
+        if self._nn_inputs != ["q", "nu", "W", "ref", "gains", "switches", "params"] or \
+                self._plant_inputs != ["q", "nu", "tau", "params", "taud"]:  # pragma: no cover - layout contract
+            raise RuntimeError(f"unexpected inputs {self._nn_inputs} / {self._plant_inputs}")
+        self.n_weights = info.n_weights
+        self.gains = _gains(scn, info.n_weights)
+        self.switches = np.array(ctrl.switches(robust, epsilon), dtype=float)
+        self.p_nominal = _params(info.parameters, scn.params)
+        self.p_before = self.p_nominal.copy()
+        self.p_after = self.p_before.copy()
+        self.k_payload = None
+        if scn.payload is not None:
+            for name, value in (("m", scn.payload.m), ("I", scn.payload.I)):
+                self.p_after[info.parameters.index(name)] = value
+            self.k_payload = scn.step_index(scn.payload.time)
+        fr = scn.friction
+        self.f_base = np.array([fr.f1, fr.f2]) if fr is not None else np.zeros(2)
+        self.f_step = fr.step.value if fr is not None and fr.step is not None else 0.0
+        self.k_friction = scn.step_index(fr.step.time) if fr is not None and fr.step is not None else None
+        self.limit = math.inf if scn.torque_limit is None else float(scn.torque_limit)
+        W0 = list(scn.gains.W0)
+        if len(W0) != info.n_weights:
+            W0 = W0[:1] * info.n_weights
+        init = scn.initial
+        self.x0 = np.array([init.x, init.y, init.theta, init.v, init.omega], dtype=float)
+        self.W0 = np.array(W0, dtype=float)
+        self.setup_s = time.perf_counter() - t0
+
+    def _f(self, x, W, ref, levels, p_true):
+        q, nu = x[:3], x[3:5]
+        tau, Wdot = self._nn(q, nu, W, ref, self.gains, self.switches, self.p_nominal)
+        tau = np.clip(tau[:, 0], -self.limit, self.limit)
+        qdot, nudot = self._plant(q, nu, tau, p_true, levels * np.sign(nu))
+        return np.concatenate([qdot[:, 0], nudot[:, 0]]), Wdot[:, 0]
+
+    def run(self, n_steps: int | None = None) -> np.ndarray:
+        """States ``[x, y, theta, v, omega, W]`` at ``t_0 .. t_n`` ((n+1, 5+p))."""
+        scn = self.scenario
+        n = scn.n_steps if n_steps is None else int(n_steps)
+        dt = h = scn.dt
+        t = np.arange(n) * dt
+        ref0 = scn.reference.sample(t)
+        refh = scn.reference.sample(t + dt / 2)
+        ref1 = scn.reference.sample(t + dt)
+        out = np.empty((n + 1, 5 + self.n_weights))
+        x, W = self.x0.copy(), self.W0.copy()
+        out[0, :5], out[0, 5:] = x, W
+        f = self._f
+        for k in range(n):
+            levels = self.f_base + (self.f_step if self.k_friction is not None and k >= self.k_friction else 0.0)
+            p = self.p_after if self.k_payload is not None and k >= self.k_payload else self.p_before
+            k1, w1 = f(x, W, ref0[k], levels, p)
+            k2, w2 = f(x + h / 2 * k1, W + h / 2 * w1, refh[k], levels, p)
+            k3, w3 = f(x + h / 2 * k2, W + h / 2 * w2, refh[k], levels, p)
+            k4, w4 = f(x + h * k3, W + h * w3, ref1[k], levels, p)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            W = W + h / 6 * (w1 + 2 * w2 + 2 * w3 + w4)
+            if not np.all(np.abs(x) <= 1e6) or not np.all(np.abs(W) <= 1e6):  # the simulator's divergence rule
+                x, W = x * np.nan, W * np.nan
+            out[k + 1, :5], out[k + 1, 5:] = x, W
+        return out
+
+
+class PythonControlLoop:
+    """The Fig. 2 interconnection (:func:`toolbox.iosys.closed_loop`) run by
+    ``control.input_output_response`` (``solve_ivp`` RK45).  Set-up (importing python-control,
+    building the blocks) happens here."""
+
+    def __init__(self, scenario, *, controller: str = "nn", robust: str = "tanh", epsilon: float = 0.05,
+                 rtol: float = 1e-8, atol: float = 1e-10, max_step: float = 0.01, method: str = "RK45"):
+        t0 = time.perf_counter()
+        import control  # noqa: F401  (about 1 s: part of the set-up)
+
+        from . import iosys
+
+        self.scenario = scn = _scenario(scenario)
+        self.sys = iosys.closed_loop(scn, controller, robust=robust, epsilon=epsilon)
+        self.x0 = iosys.initial_state(scn, controller, sys=self.sys)
+        labels = list(self.sys.state_labels)
+        n_w = sum(1 for s in labels if s.startswith("torque_W"))
+        names = [f"robot_{s}" for s in STATE_NAMES] + [f"torque_W{i + 1}" for i in range(n_w)]
+        self._order = [labels.index(s) for s in names]
+        self.solver = {"method": method, "rtol": rtol, "atol": atol, "max_step": max_step}
+        self.setup_s = time.perf_counter() - t0
+
+    def run(self, n_steps: int | None = None) -> np.ndarray:
+        """States ``[x, y, theta, v, omega, W]`` at ``t_0 .. t_n`` ((n+1, 5+p))."""
+        import control
+
+        scn = self.scenario
+        n = scn.n_steps if n_steps is None else int(n_steps)
+        t = np.arange(n + 1) * scn.dt
+        s = self.solver
+        resp = control.input_output_response(
+            self.sys, t, 0.0, self.x0, solve_ivp_method=s["method"],
+            solve_ivp_kwargs={"rtol": s["rtol"], "atol": s["atol"], "max_step": s["max_step"]}, return_states=True)
+        return np.asarray(resp.states, dtype=float)[self._order].T
+
+
+def _max_diff(a: np.ndarray, b: np.ndarray) -> tuple[float, list[float]]:
+    n = min(len(a), len(b))
+    d = np.abs(a[:n] - b[:n])
+    per = np.where(np.isnan(d), np.inf, d).max(axis=0)
+    return float(per.max()), [float(v) for v in per]
+
+
+def _agreement(name: str, states: np.ndarray, ref: np.ndarray, dt: float) -> dict:
+    worst, per = _max_diff(states, ref)
+    tol = TOLERANCES[name]
+    return {"max_state_difference": worst, "per_state": per, "tolerance": tol,
+            "horizon_s": round((min(len(states), len(ref)) - 1) * dt, 12), "ok": bool(worst <= tol)}
+
+
+def compare_routes(scenario="line", *, horizon: float = 0.5, batch_runs: int = 4, controller: str = "nn",
+                   robust: str = "tanh", epsilon: float = 0.05, rtol: float = 1e-8, atol: float = 1e-10,
+                   max_step: float = 0.01) -> dict:
+    """Agreement of the routes with ``compiled`` over the first ``horizon`` seconds (no timing):
+    ``{route: {max_state_difference, per_state, tolerance, horizon_s, ok}}``.
+
+    The compiled single run and the batch cover the whole scenario (the scenario is not
+    changed); only their first ``horizon`` seconds are compared."""
+    from .simulate import simulate_batch
+
+    settings = BenchSettings(scenario=scenario, controller=controller, robust=robust, epsilon=epsilon)
+    scn = _scenario(scenario)
+    n = _steps(scn, horizon)
+    ref = compiled_states(_simulate(settings, scn))[: n + 1]
+    batch = simulate_batch(scenario=scn, controller=controller, robust=robust, epsilon=epsilon, lyapunov=False,
+                           variations=batch_variations(scn, batch_runs))
+    out = {"compiled_batch": _agreement("compiled_batch", compiled_states(batch[0])[: n + 1], ref, scn.dt)}
+    out["numpy"] = _agreement("numpy", NumpyLoop(scn, controller=controller, robust=robust, epsilon=epsilon).run(n),
+                              ref, scn.dt)
+    pc = PythonControlLoop(scn, controller=controller, robust=robust, epsilon=epsilon, rtol=rtol, atol=atol,
+                           max_step=max_step)
+    out["python_control"] = _agreement("python_control", pc.run(n), ref, scn.dt)
+    return out
+
+
+# --------------------------------------------------------------------------- timing
+
+
+def _timed(fn: Callable[[], Any], repeats: int) -> tuple[list[float], Any]:
+    samples, last = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        last = fn()
+        samples.append(time.perf_counter() - t0)
+    return samples, last
+
+
+def _route_entry(samples: list[float], *, steps_timed: int, steps: int, runs: int = 1, **extra) -> dict:
+    """Per run and per step figures from wall-clock samples of ``runs`` runs of ``steps_timed``
+    steps each; scaled to ``steps`` per run when the timed horizon is shorter."""
+    med = statistics.median(samples)
+    per_step = med / (runs * steps_timed)
+    entry = {"seconds_per_run": per_step * steps, "seconds_per_step": per_step,
+             "min_seconds_per_run": min(samples) / (runs * steps_timed) * steps,
+             "seconds_per_call": med, "samples_s": [round(s, 6) for s in samples], "repeats": len(samples),
+             "steps_timed": steps_timed, "scaled": steps_timed != steps}
+    entry.update(extra)
+    return entry
+
+
+def _progress(msg: str, progress: bool) -> None:
+    if progress:
+        print(f"bench: {msg}", file=sys.stderr, flush=True)
+
+
+def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) -> dict:
+    """Measure every route (see the module docstring); returns the ``bench.json`` document."""
+    import casadi as ca
+
+    from .simulate import simulate_batch
+
+    settings = (settings or BenchSettings()).validate()
+    scn = _scenario(settings.scenario)
+    N = scn.n_steps
+    load_before = _loadavg()
+    started = time.time()
+    warmup: dict[str, float] = {}
+    routes: dict[str, dict] = {}
+    agreement: dict[str, dict] = {}
+    notes: list[str] = []
+
+    # -- compiled single run
+    _progress("compiled: warm-up (compile or load the step)", progress)
+    t0 = time.perf_counter()
+    res = _simulate(settings, scn)
+    warmup["compiled_s"] = time.perf_counter() - t0
+    for _ in range(WARMUP_CALLS - 1):  # the first few calls after the build are slower (allocator, caches)
+        _simulate(settings, scn)
+    instructions = res.settings.get("n_instructions")
+    ref = compiled_states(res)
+    if not res.success:
+        notes.append(f"the compiled run did not succeed: {res.message}")
+    _progress(f"compiled: {settings.repeats} runs", progress)
+    calls: list[float] = []
+
+    def one():
+        r = _simulate(settings, scn)
+        calls.append(r.settings["timing"]["run_s"])
+        return r
+
+    samples, _ = _timed(one, settings.repeats)
+    call = statistics.median(calls)
+    routes["compiled"] = _route_entry(samples, steps_timed=N, steps=N, call_seconds_per_run=call,
+                                      call_seconds_per_step=call / N,
+                                      python_seconds_per_run=statistics.median(samples) - call,
+                                      step_function=res.settings.get("step_function"))
+
+    # -- batch
+    variations = batch_variations(scn, settings.batch_runs)
+    kw = dict(scenario=scn, controller=settings.controller, robust=settings.robust, epsilon=settings.epsilon,
+              lyapunov=False, variations=variations, threads=settings.threads)
+    _progress(f"compiled_batch: warm-up ({settings.batch_runs} runs)", progress)
+    t0 = time.perf_counter()
+    batch = simulate_batch(**kw)
+    warmup["compiled_batch_s"] = time.perf_counter() - t0
+    simulate_batch(**kw)
+    agreement["compiled_batch"] = _agreement("compiled_batch", compiled_states(batch[0]), ref, scn.dt)
+    failed = [i for i, r in enumerate(batch) if not r.success]
+    if failed:
+        notes.append(f"batch runs {failed} did not succeed")
+    del batch
+    _progress(f"compiled_batch: {settings.repeats} batches", progress)
+    bcalls: list[float] = []
+
+    def one_batch():
+        rs = simulate_batch(**kw)
+        bcalls.append(rs[0].settings["timing"]["run_s"])
+
+    samples, _ = _timed(one_batch, settings.repeats)
+    bcall = statistics.median(bcalls)
+    R = settings.batch_runs
+    routes["compiled_batch"] = _route_entry(samples, steps_timed=N, steps=N, runs=R,
+                                            threads=settings.threads,
+                                            call_seconds_per_step=bcall / (R * N),
+                                            python_seconds_per_run=(statistics.median(samples) - bcall) / R)
+    routes["compiled_batch"] = {"runs": R, **routes["compiled_batch"]}
+
+    # -- numpy
+    n_np = _steps(scn, settings.numpy_horizon)
+    _progress("numpy: set-up (SymPy expressions, lambdify)", progress)
+    loop = NumpyLoop(scn, controller=settings.controller, robust=settings.robust, epsilon=settings.epsilon)
+    t0 = time.perf_counter()
+    loop.run(min(10, n_np))
+    warmup["numpy_s"] = time.perf_counter() - t0
+    _progress(f"numpy: {settings.slow_repeats} runs of {n_np} steps", progress)
+    samples, states = _timed(lambda: loop.run(n_np), settings.slow_repeats)
+    routes["numpy"] = _route_entry(samples, steps_timed=n_np, steps=N, setup_s=loop.setup_s,
+                                   horizon_s=n_np * scn.dt)
+    agreement["numpy"] = _agreement("numpy", states, ref, scn.dt)
+
+    # -- python-control
+    n_pc = _steps(scn, settings.pc_horizon)
+    _progress("python_control: set-up (import control, build the blocks)", progress)
+    pc = PythonControlLoop(scn, controller=settings.controller, robust=settings.robust, epsilon=settings.epsilon,
+                           rtol=settings.pc_rtol, atol=settings.pc_atol, max_step=settings.pc_max_step)
+    t0 = time.perf_counter()
+    pc.run(min(10, n_pc))
+    warmup["python_control_s"] = time.perf_counter() - t0
+    _progress(f"python_control: {settings.slow_repeats} runs of {n_pc} steps", progress)
+    samples, states = _timed(lambda: pc.run(n_pc), settings.slow_repeats)
+    routes["python_control"] = _route_entry(samples, steps_timed=n_pc, steps=N, setup_s=pc.setup_s,
+                                            horizon_s=n_pc * scn.dt, solver=dict(pc.solver))
+    agreement["python_control"] = _agreement("python_control", states, ref, scn.dt)
+
+    # -- breakdown of the compiled route
+    profile: dict[str, Any] = {}
+    if settings.profile:
+        _progress("profile: compiled route breakdown", progress)
+        try:
+            profile = profile_compiled(settings, scn, ref=ref, repeats=settings.repeats)
+        except Exception as exc:  # noqa: BLE001 - a profile is optional; the bench reports why it is missing
+            profile = {"error": f"{type(exc).__name__}: {exc}"}
+        if "c_loop" in profile and "agreement" in profile["c_loop"]:
+            agreement["c_loop"] = profile["c_loop"].pop("agreement")
+
+    comp = routes["compiled"]["seconds_per_run"]
+    speed_np = routes["numpy"]["seconds_per_run"] / comp
+    speed_pc = routes["python_control"]["seconds_per_run"] / comp
+    batch_step = routes["compiled_batch"]["seconds_per_step"]
+    targets = {
+        "speedup_vs_numpy": {"target": TARGETS["speedup_vs_numpy"], "measured": speed_np,
+                             "met": speed_np >= TARGETS["speedup_vs_numpy"]},
+        "speedup_vs_python_control": {"target": TARGETS["speedup_vs_python_control"], "measured": speed_pc,
+                                      "met": speed_pc >= TARGETS["speedup_vs_python_control"]},
+        "batch_seconds_per_step": {"target": TARGETS["batch_seconds_per_step"], "measured": batch_step,
+                                   "met": batch_step <= TARGETS["batch_seconds_per_step"]},
+    }
+    notes += _notes(settings, scn, routes, n_np, n_pc)
+    doc = {
+        "scenario": scn.name,
+        "controller": settings.controller,
+        "robust": settings.robust,
+        "epsilon": settings.epsilon,
+        "dt": scn.dt,
+        "steps": N,
+        "instructions_per_step": instructions,
+        "routes": routes,
+        "max_state_difference": {k: v["max_state_difference"] for k, v in agreement.items()},
+        "agreement": agreement,
+        "agreement_ok": all(v["ok"] for v in agreement.values()),
+        "speedup_vs_numpy": speed_np,
+        "speedup_vs_python_control": speed_pc,
+        "speedup_call_only": {"vs_numpy": routes["numpy"]["seconds_per_run"] / call,
+                              "vs_python_control": routes["python_control"]["seconds_per_run"] / call},
+        "targets": targets,
+        "warmup_s": warmup,
+        "profile": profile,
+        "settings": asdict(settings),
+        "machine": _machine(load_before),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(started)),
+        "casadi": ca.__version__,
+        "notes": notes,
+    }
+    return doc
+
+
+def _notes(settings, scn, routes, n_np, n_pc) -> list[str]:
+    pc = routes["python_control"]
+    notes = [
+        f"All routes run the {settings.controller} law with the {settings.robust!r} robust term (epsilon = "
+        f"{settings.epsilon:g}); the Coulomb friction (39) stays sign(nu) in every route. The compiled routes "
+        "record no Lyapunov signal (lyapunov=False), so every route computes the same closed loop.",
+        f"Timings are wall-clock medians: {settings.repeats} repeats for the compiled routes, "
+        f"{settings.slow_repeats} for numpy and python_control; set-up and the first calls are excluded "
+        f"(warmup_s: the first call; {WARMUP_CALLS} untimed calls of the single compiled run, 2 of the batch, "
+        "one short run of numpy and python_control; setup_s). The machine is shared: see machine.loadavg; "
+        "min_seconds_per_run is the least noisy figure.",
+        f"steps = {scn.n_steps} per run (the compiled call integrates one more step to give the outputs at t_N); "
+        "seconds_per_step = seconds_per_run / steps; for the batch, seconds per run-step "
+        "(batch wall time / (runs x steps)).",
+        "compiled seconds_per_run is the whole simulate() call (validation, input stream, result object); "
+        "call_seconds_per_run is the CasADi call alone (settings['timing']['run_s']).",
+        f"python_control: solve_ivp {pc['solver']['method']} at rtol = {pc['solver']['rtol']:g}, atol = "
+        f"{pc['solver']['atol']:g}, max_step = {pc['solver']['max_step']:g} s.",
+    ]
+    if n_pc < scn.n_steps:
+        notes.append(f"python_control was timed over the first {n_pc * scn.dt:g} s ({n_pc} steps) of "
+                     f"{scn.t_final:g} s; its per-run figures are the per-step time x {scn.n_steps} (scaled). "
+                     "The start is the cheap part: from t = 5.6 s on, omega sticks at 0 under the Coulomb friction "
+                     "(the fixed-step runs switch sign(omega) hundreds of times) and RK45 at this tolerance all but "
+                     "stops there. Measured while writing the bench: the full 20 s did not finish within 600 s, and "
+                     "the window 5.6-5.7 s alone, started from the compiled state, did not finish within 11 min. "
+                     "The speed-up against python-control is therefore a lower bound.")
+    if n_np < scn.n_steps:
+        notes.append(f"numpy was timed over the first {n_np * scn.dt:g} s ({n_np} steps); per-run figures scaled.")
+    return notes
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:  # pragma: no cover - not on every platform
+        return None
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:  # pragma: no cover
+        pass
+    return platform.processor()
+
+
+def _machine(load_before) -> dict:
+    import casadi
+    import scipy
+    import sympy
+
+    versions = {"python": platform.python_version(), "numpy": np.__version__, "casadi": casadi.__version__,
+                "scipy": scipy.__version__, "sympy": sympy.__version__}
+    try:
+        import control
+
+        versions["control"] = control.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    return {"cpu_count": os.cpu_count(), "cpu": _cpu_model(), "platform": platform.platform(), **versions,
+            "loadavg": {"before": load_before, "after": _loadavg()},
+            "env": {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OMP_NUM_THREADS")
+                    if k in os.environ}}
+
+
+# --------------------------------------------------------------------------- profile of the compiled route
+
+_C_DRIVER = r"""
+#include <pthread.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include "step.h"
+
+typedef struct { long N, r0, r1; const double *X0, *C, *U; double *Y; int status; } job_t;
+static long NX, NC, NU, NY;
+
+static void* work(void* p) {
+  job_t* j = (job_t*)p;
+  casadi_int sa, sr, si, sw;
+  STEP_work(&sa, &sr, &si, &sw);
+  const casadi_real** arg = malloc((sa > 3 ? sa : 3) * sizeof(void*));
+  casadi_real** res = malloc((sr > 3 ? sr : 3) * sizeof(void*));
+  casadi_int* iw = malloc((si + 1) * sizeof(casadi_int));
+  casadi_real* w = malloc((sw + 1) * sizeof(casadi_real));
+  double *x = malloc(NX * sizeof(double)), *xn = malloc(NX * sizeof(double)), *cn = malloc(NC * sizeof(double));
+  j->status = 0;
+  for (long r = j->r0; r < j->r1; ++r) {
+    memcpy(x, j->X0 + r * NX, NX * sizeof(double));
+    for (long k = 0; k < j->N; ++k) {
+      arg[0] = x; arg[1] = j->C + r * NC; arg[2] = j->U + k * NU;
+      res[0] = xn; res[1] = cn; res[2] = j->Y + (r * j->N + k) * NY;
+      if (STEP(arg, res, iw, w, 0)) { j->status = 1; break; }
+      double* t = x; x = xn; xn = t;
+    }
+  }
+  free(arg); free(res); free(iw); free(w); free(x); free(xn); free(cn);
+  return NULL;
+}
+
+/* runs n_runs runs of N steps (in n_threads OS threads); returns the wall-clock seconds */
+double run_loop(long N, long n_runs, int n_threads, long nx, long nc, long nu, long ny,
+                const double* X0, const double* C, const double* U, double* Y) {
+  NX = nx; NC = nc; NU = nu; NY = ny;
+  pthread_t th[64]; job_t jobs[64];
+  if (n_threads < 1) n_threads = 1;
+  if (n_threads > 64) n_threads = 64;
+  struct timespec a, b;
+  clock_gettime(CLOCK_MONOTONIC, &a);
+  for (int i = 0; i < n_threads; ++i) {
+    jobs[i] = (job_t){N, n_runs * i / n_threads, n_runs * (i + 1) / n_threads, X0, C, U, Y, 0};
+    if (n_threads == 1) work(&jobs[i]); else pthread_create(&th[i], NULL, work, &jobs[i]);
+  }
+  if (n_threads > 1) for (int i = 0; i < n_threads; ++i) pthread_join(th[i], NULL);
+  clock_gettime(CLOCK_MONOTONIC, &b);
+  for (int i = 0; i < n_threads; ++i) if (jobs[i].status) return -1.0;
+  return (b.tv_sec - a.tv_sec) + 1e-9 * (b.tv_nsec - a.tv_nsec);
+}
+"""
+
+
+def _c_loop_library(step, directory: Path, cflags) -> ctypes.CDLL:
+    """The generated step plus :data:`_C_DRIVER` as a shared library (gcc ``cflags``)."""
+    import casadi as ca
+
+    cg = ca.CodeGenerator("step.c", {"with_header": True})
+    cg.add(step)
+    cg.generate(str(directory) + os.sep)
+    (directory / "driver.c").write_text(_C_DRIVER)
+    lib = directory / "libsteploop.so"
+    name = step.name()
+    cmd = ["gcc", *cflags, "-pthread", f"-DSTEP={name}", f"-DSTEP_work={name}_work", "-I", str(directory),
+           "-o", str(lib), str(directory / "driver.c"), str(directory / "step.c"), "-lm"]
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    dll = ctypes.CDLL(str(lib))
+    dp = ctypes.POINTER(ctypes.c_double)
+    dll.run_loop.restype = ctypes.c_double
+    dll.run_loop.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_long, ctypes.c_long,
+                             ctypes.c_long, ctypes.c_long, dp, dp, dp, dp]
+    return dll
+
+
+def profile_compiled(settings: BenchSettings, scn, *, ref: np.ndarray | None = None, repeats: int = 5) -> dict:
+    """Where the compiled route's time goes (medians of ``repeats``; seconds per step):
+
+    * ``run_call``: the whole-run CasADi call (the unrolled ``mapaccum`` over 1000-step blocks);
+    * ``block_call``: one compiled 1000-step block (``step_function``), per step;
+    * ``c_loop``: the *generated step function* called from a plain C loop (no CasADi map
+      machinery; gcc with the simulator's ``STEP_CFLAGS``), one run, and ``batch_runs`` runs
+      in ``threads`` OS threads -- the floor of what this step code costs on this machine;
+    * ``batch_core``: ``run_batch`` alone (no ``simulate_batch`` validation or result objects),
+      with 1 and ``threads`` CasADi threads;
+    * ``compiled_robust_sign``: ``simulate`` with the ``sign`` robust term (the simulator's
+      default), for comparison.
+
+    Uses the simulator's private input helpers (``_prepare``, ``_stream``, ``_constants``):
+    read-only, and the bench reports an ``error`` entry if they change."""
+    from . import functions as F
+    from . import simulate as S
+    from .codegen.cache import compiler_available
+    from .integrator import CHUNK, call_buffered, layout, run_batch, run_function
+
+    prep = S._prepare(scn, settings.controller, **{**S._defaults(), "robust": settings.robust,
+                                                    "epsilon": settings.epsilon, "lyapunov": False,
+                                                    "overrides": None})
+    chunk, meta = S.step_function(prep.plan, prep.controller)
+    cinfo = F.model_info(prep.plan.controller_model)
+    pinfo = F.model_info(prep.plan.plant_model)
+    lay = layout(prep.plan, cinfo, pinfo)
+    U = S._stream(prep.scenario, prep.hold_every)
+    x0, c = S._constants(prep, lay)
+    n_total = U.shape[0]
+    n_chunks = -(-n_total // CHUNK)
+    U_pad = np.ascontiguousarray(np.concatenate([U, np.repeat(U[-1:], n_chunks * CHUNK - n_total, axis=0)]))
+    out: dict[str, Any] = {"steps_per_call": n_total, "block_steps": CHUNK, "step_function": prep.plan.name,
+                           "instructions_per_step": meta.get("n_instructions")}
+
+    def med_min(fn, n, per):
+        samples, _ = _timed(fn, n)
+        return {"seconds_per_step": statistics.median(samples) / per, "min_seconds_per_step": min(samples) / per}
+
+    fn = run_function(chunk, n_chunks)
+    call_buffered(fn, [x0, c, U_pad])
+    out["run_call"] = med_min(lambda: call_buffered(fn, [x0, c, U_pad]), repeats, n_total)
+    block = np.ascontiguousarray(U_pad[:CHUNK])
+    call_buffered(chunk, [x0, c, block])
+    out["block_call"] = med_min(lambda: call_buffered(chunk, [x0, c, block]), 10 * repeats, CHUNK)
+
+    R, th = settings.batch_runs, settings.threads
+    X0 = np.tile(x0, (R, 1))
+    C = np.tile(c, (R, 1))
+    core = {}
+    for t in sorted({1, th}):
+        if R % t:
+            continue
+        run_batch(chunk, X0[:t], C[:t], U_pad, t)
+        core[f"threads_{t}"] = med_min(lambda: run_batch(chunk, X0, C, U_pad, t), repeats, R * n_total)
+    out["batch_core_seconds_per_step"] = core
+
+    t0 = time.perf_counter()
+    res_sign = _simulate(replace(settings, robust="sign"), scn)
+    warm = time.perf_counter() - t0
+    samples, _ = _timed(lambda: _simulate(replace(settings, robust="sign"), scn), repeats)
+    out["compiled_robust_sign"] = {"seconds_per_run": statistics.median(samples),
+                                   "seconds_per_step": statistics.median(samples) / scn.n_steps,
+                                   "instructions_per_step": res_sign.settings.get("n_instructions"),
+                                   "warmup_s": warm}
+
+    if not compiler_available() or shutil.which("gcc") is None:
+        out["c_loop"] = {"skipped": "no C compiler"}
+        return out
+    step = S.symbolic_step(prep.plan, prep.controller)
+    ny = step.size1_out(2)
+    nx, nc, nu = step.size1_in(0), step.size1_in(1), step.size1_in(2)
+    N = n_total - 1  # the integrated steps (the extra output row of the simulator is not needed here)
+    dp = ctypes.POINTER(ctypes.c_double)
+    with tempfile.TemporaryDirectory(prefix="nhbot-bench-") as tmp:
+        from .simulate import STEP_CFLAGS
+
+        cflags = [f for f in STEP_CFLAGS if f != "-shared"] + ["-shared"]
+        t0 = time.perf_counter()
+        dll = _c_loop_library(step, Path(tmp), cflags)
+        compile_s = time.perf_counter() - t0
+        Uc = np.ascontiguousarray(U[:N])
+        loop: dict[str, Any] = {"cflags": cflags, "compile_s": compile_s, "configs": []}
+        for runs, threads in ((1, 1), (R, 1), (R, th)):
+            Xr = np.ascontiguousarray(np.tile(x0, (runs, 1)))
+            Cr = np.ascontiguousarray(np.tile(c, (runs, 1)))
+            Y = np.empty((runs, N, ny))
+            args = [ctypes.c_long(N), ctypes.c_long(runs), ctypes.c_int(threads), ctypes.c_long(nx),
+                    ctypes.c_long(nc), ctypes.c_long(nu), ctypes.c_long(ny),
+                    Xr.ctypes.data_as(dp), Cr.ctypes.data_as(dp), Uc.ctypes.data_as(dp), Y.ctypes.data_as(dp)]
+            dll.run_loop(*args)  # warm-up: touches Y, faults its pages in
+            times = [dll.run_loop(*args) for _ in range(repeats)]
+            if min(times) < 0:
+                raise RuntimeError("the generated step returned an error in the C loop")
+            loop["configs"].append({"runs": runs, "threads": threads,
+                                    "seconds_per_step": statistics.median(times) / (runs * N),
+                                    "min_seconds_per_step": min(times) / (runs * N)})
+            if runs == 1 and ref is not None:
+                # Y row k holds the state at the start of step k: rows 0..N-1 are t_0..t_{N-1}
+                states = np.column_stack([Y[0][:, lay.sl("y", "q")], Y[0][:, lay.sl("y", "nu")],
+                                          Y[0][:, lay.sl("y", "W")]])
+                loop["agreement"] = _agreement("c_loop", states, ref, scn.dt)
+        out["c_loop"] = loop
+    return out
+
+
+# --------------------------------------------------------------------------- output
+
+
+def _fmt_s(v: float | None) -> str:
+    if v is None or not math.isfinite(v):
+        return "-"
+    for unit, scale in (("s", 1.0), ("ms", 1e-3), ("us", 1e-6), ("ns", 1e-9)):
+        if abs(v) >= scale:
+            return f"{v / scale:.3g} {unit}"
+    return f"{v / 1e-9:.3g} ns"
+
+
+def _rows(doc: dict) -> list[list[str]]:
+    routes, diff = doc["routes"], doc["max_state_difference"]
+    comp = routes["compiled"]["seconds_per_run"]
+    rows = []
+    for name in ROUTES:
+        r = routes[name]
+        label = name + (f" ({r['runs']} runs)" if name == "compiled_batch" else "")
+        if r.get("scaled"):
+            label += f" [timed {r['steps_timed']} steps, scaled]"
+        slower = "1" if name == "compiled" else (f"{r['seconds_per_run'] / comp:.3g}x" if name != "compiled_batch"
+                                                 else f"{comp / r['seconds_per_run']:.3g}x faster")
+        d = diff.get(name)
+        rows.append([label, _fmt_s(r["seconds_per_run"]), _fmt_s(r["min_seconds_per_run"]),
+                     _fmt_s(r["seconds_per_step"]), slower,
+                     "-" if d is None else f"{d:.2g}"])
+    return rows
+
+
+_HEAD = ["route", "per run (median)", "per run (min)", "per step (median)", "vs compiled",
+         "max abs state diff vs compiled"]
+
+
+def render_table(doc: dict) -> str:
+    """Plain-text table for stdout."""
+    rows = [_HEAD] + _rows(doc)
+    widths = [max(len(r[i]) for r in rows) for i in range(len(_HEAD))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    t = doc["targets"]
+    lines.append("")
+    lines.append(f"{doc['scenario']}: {doc['steps']} steps of dt = {doc['dt']:g} s, "
+                 f"{doc['instructions_per_step']} CasADi instructions per step")
+    for key, label in (("speedup_vs_numpy", "speed-up vs numpy"),
+                       ("speedup_vs_python_control", "speed-up vs python-control")):
+        lines.append(f"{label}: {t[key]['measured']:.3g}x (target >= {t[key]['target']:g}x: "
+                     f"{'met' if t[key]['met'] else 'MISSED'})")
+    b = t["batch_seconds_per_step"]
+    lines.append(f"batch per run-step: {_fmt_s(b['measured'])} (target <= {_fmt_s(b['target'])}: "
+                 f"{'met' if b['met'] else 'MISSED'})")
+    lines.append(f"agreement: {'ok' if doc['agreement_ok'] else 'FAILED'} ("
+                 + ", ".join(f"{k} {v['max_state_difference']:.2g} <= {v['tolerance']:g}"
+                             for k, v in doc["agreement"].items()) + ")")
+    return "\n".join(lines)
+
+
+def render_markdown(doc: dict) -> str:
+    """``bench.md``."""
+    m = doc["machine"]
+    out = [f"# Bench: the {doc['controller']} closed loop on `{doc['scenario']}`", "",
+           f"{doc['steps']} steps of dt = {doc['dt']:g} s, robust term `{doc['robust']}` (epsilon = "
+           f"{doc['epsilon']:g}); one step of the compiled loop is {doc['instructions_per_step']} CasADi "
+           f"instructions. Measured {doc['started']} on {m['cpu_count']} CPUs ({m['cpu']}), load average "
+           f"{m['loadavg']['before']} before / {m['loadavg']['after']} after; python {m['python']}, numpy "
+           f"{m['numpy']}, casadi {m['casadi']}, control {m.get('control', '-')}.", "",
+           "| " + " | ".join(_HEAD) + " |", "|" + "---|" * len(_HEAD)]
+    out += ["| " + " | ".join(r) + " |" for r in _rows(doc)]
+    out += ["", "## Targets (reported, not asserted)", "", "| target | measured | met |", "|---|---|---|"]
+    t = doc["targets"]
+    out.append(f"| speed-up vs numpy >= {t['speedup_vs_numpy']['target']:g}x | "
+               f"{t['speedup_vs_numpy']['measured']:.3g}x | {'yes' if t['speedup_vs_numpy']['met'] else 'no'} |")
+    out.append(f"| speed-up vs python-control >= {t['speedup_vs_python_control']['target']:g}x | "
+               f"{t['speedup_vs_python_control']['measured']:.3g}x | "
+               f"{'yes' if t['speedup_vs_python_control']['met'] else 'no'} |")
+    out.append(f"| batch per run-step <= {_fmt_s(t['batch_seconds_per_step']['target'])} | "
+               f"{_fmt_s(t['batch_seconds_per_step']['measured'])} | "
+               f"{'yes' if t['batch_seconds_per_step']['met'] else 'no'} |")
+    c = doc["routes"]["compiled"]
+    b = doc["routes"]["compiled_batch"]
+    out += ["", "## Where the compiled time goes", "",
+            f"* `simulate()` {_fmt_s(c['seconds_per_run'])} per run, of which the CasADi call "
+            f"{_fmt_s(c['call_seconds_per_run'])} ({_fmt_s(c['call_seconds_per_step'])} per step) and Python "
+            f"around it {_fmt_s(c['python_seconds_per_run'])}.",
+            f"* `simulate_batch()` of {b['runs']} runs: {_fmt_s(b['seconds_per_step'])} per run-step, of which "
+            f"the CasADi calls {_fmt_s(b['call_seconds_per_step'])}; Python around them "
+            f"{_fmt_s(b['python_seconds_per_run'])} per run.",
+            f"* Speed-up of the CasADi call alone: {doc['speedup_call_only']['vs_numpy']:.3g}x vs numpy, "
+            f"{doc['speedup_call_only']['vs_python_control']:.3g}x vs python-control."]
+    p = doc.get("profile") or {}
+    if "error" in p:
+        out.append(f"* profile not available: {p['error']}")
+    elif p:
+        out.append(f"* one compiled {p['block_steps']}-step block called alone: "
+                   f"{_fmt_s(p['block_call']['seconds_per_step'])} per step (min "
+                   f"{_fmt_s(p['block_call']['min_seconds_per_step'])}); the whole-run call (blocks chained by an "
+                   f"unrolled mapaccum): {_fmt_s(p['run_call']['seconds_per_step'])} per step (min "
+                   f"{_fmt_s(p['run_call']['min_seconds_per_step'])}).")
+        core = p.get("batch_core_seconds_per_step", {})
+        out.append(f"* `run_batch` alone ({doc['routes']['compiled_batch']['runs']} runs; no validation, no result "
+                   "objects): " + ", ".join(f"{k.replace('_', ' ')}: {_fmt_s(v['seconds_per_step'])} per run-step "
+                                            f"(min {_fmt_s(v['min_seconds_per_step'])})" for k, v in core.items())
+                   + ".")
+        cl = p.get("c_loop", {})
+        if "skipped" in cl:
+            out.append(f"* C loop: skipped ({cl['skipped']}).")
+        elif cl:
+            out.append(f"* the generated step called from a plain C loop (gcc {' '.join(cl['cflags'])}, no CasADi "
+                       "map): " + ", ".join(f"{c['runs']} run{'s' if c['runs'] > 1 else ''} in {c['threads']} "
+                                            f"thread{'s' if c['threads'] > 1 else ''}: "
+                                            f"{_fmt_s(c['seconds_per_step'])} per run-step "
+                                            f"(min {_fmt_s(c['min_seconds_per_step'])})" for c in cl["configs"])
+                       + ".")
+        s = p.get("compiled_robust_sign")
+        if s:
+            out.append(f"* `simulate()` with the `sign` robust term: {_fmt_s(s['seconds_per_run'])} per run "
+                       f"({s['instructions_per_step']} instructions per step).")
+    out += ["", "## Agreement (states x, y, theta, v, omega, W vs the compiled run)", "",
+            "| route | horizon | max abs difference | tolerance | ok |", "|---|---|---|---|---|"]
+    for k, v in doc["agreement"].items():
+        out.append(f"| {k} | {v['horizon_s']:g} s | {v['max_state_difference']:.3g} | {v['tolerance']:g} | "
+                   f"{'yes' if v['ok'] else 'no'} |")
+    w = doc["warmup_s"]
+    out += ["", "## Warm-up (excluded from the timings)", "",
+            ", ".join(f"{k[:-2]}: {v:.3g} s" for k, v in w.items())
+            + f"; set-up: numpy (lambdify) {doc['routes']['numpy']['setup_s']:.3g} s, python-control "
+              f"{doc['routes']['python_control']['setup_s']:.3g} s.", "", "## Notes", ""]
+    out += [f"* {n}" for n in doc["notes"]]
+    out += ["", "Regenerate: `python -m toolbox bench --out reports/bench` (figures vary from run to run; "
+            "`bench.json` has every sample).", ""]
+    return "\n".join(out)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.stem}-", suffix=path.suffix)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    return obj
+
+
+def write_outputs(doc: dict, out_dir: Path) -> tuple[Path, Path]:
+    """``bench.json`` and ``bench.md`` in ``out_dir``, each written atomically."""
+    out_dir = Path(out_dir)
+    js, md = out_dir / "bench.json", out_dir / "bench.md"
+    _write_atomic(js, json.dumps(_jsonable(doc), indent=1) + "\n")
+    _write_atomic(md, render_markdown(doc))
+    return js, md

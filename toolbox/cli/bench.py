@@ -1,0 +1,72 @@
+"""``python -m toolbox bench``: speed of the closed loop, all routes side by side in one run.
+
+    python -m toolbox bench [--out DIR] [--repeats N] [--slow-repeats M] [--batch-runs R]
+        [--scenario line] [--robust tanh] [--pc-horizon S] [--numpy-horizon S] [--no-profile]
+
+Routes (:mod:`toolbox.bench`): the compiled single run (``simulate``), a batch of
+``--batch-runs`` runs (``simulate_batch``), the same closed loop as a plain NumPy RK4 loop
+(lambdified derivation expressions) and through python-control (``input_output_response``,
+RK45).  Writes ``DIR/bench.json`` and ``DIR/bench.md`` (each atomically; default DIR
+``reports/bench``) and prints a table.
+
+``bench.json`` keys: ``scenario``, ``steps``, ``instructions_per_step``, ``routes``
+(``compiled``, ``compiled_batch`` (with ``runs``), ``numpy``, ``python_control``; each with
+``seconds_per_run``, ``seconds_per_step``, the samples, ``scaled`` when the timed horizon is
+shorter than the scenario's), ``max_state_difference`` (route -> max abs state difference vs
+``compiled``), ``agreement`` (with tolerances), ``speedup_vs_numpy``,
+``speedup_vs_python_control``, ``targets``, ``warmup_s``, ``profile``, ``machine`` (cpu
+count, python, numpy, casadi, control versions, load average), ``notes``.
+
+Exit codes: 0 when every route agrees within its tolerance, 1 when one does not (the files
+are written either way), 2 on bad input.  Timings never decide the exit code.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+HELP = "speed of the compiled closed loop (single and batch) vs a NumPy RK4 loop and python-control"
+DEFAULT_OUT = Path("reports/bench")
+
+
+def _horizon(text: str):
+    return None if text.lower() in ("full", "none") else float(text)
+
+
+def configure(parser) -> None:
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="DIR",
+                        help=f"output directory (default: {DEFAULT_OUT})")
+    parser.add_argument("--repeats", type=int, default=5, metavar="N",
+                        help="repeats of the compiled routes (median; default: 5)")
+    parser.add_argument("--slow-repeats", type=int, default=3, metavar="M",
+                        help="repeats of the numpy and python-control routes (default: 3)")
+    parser.add_argument("--batch-runs", type=int, default=64, metavar="R", help="runs in the batch (default: 64)")
+    parser.add_argument("--threads", type=int, default=2, metavar="T", help="threads of the batch (default: 2)")
+    parser.add_argument("--scenario", default="line", metavar="NAME_OR_FILE", help="scenario (default: line)")
+    parser.add_argument("--robust", default="tanh", metavar="TERM",
+                        help="robust term of every route: tanh (default), sign or none")
+    parser.add_argument("--numpy-horizon", type=_horizon, default=None, metavar="S",
+                        help="seconds of the NumPy loop that are timed (default: full)")
+    parser.add_argument("--pc-horizon", type=_horizon, default=2.0, metavar="S",
+                        help="seconds of the python-control run that are timed (default: 2; 'full' for all)")
+    parser.add_argument("--no-profile", action="store_true",
+                        help="skip the breakdown of the compiled route (block call, C loop, batch core)")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def run(args) -> int:
+    from ..bench import BenchSettings, render_table, run_bench, write_outputs
+
+    settings = BenchSettings(scenario=args.scenario, robust=args.robust, repeats=args.repeats,
+                             slow_repeats=args.slow_repeats, batch_runs=args.batch_runs, threads=args.threads,
+                             numpy_horizon=args.numpy_horizon, pc_horizon=args.pc_horizon,
+                             profile=not args.no_profile).validate()  # UsageError -> exit code 2
+    doc = run_bench(settings, progress=not args.quiet)
+    js, md = write_outputs(doc, args.out)
+    print(render_table(doc))
+    print(f"wrote {js} and {md}")
+    if not doc["agreement_ok"]:
+        bad = [k for k, v in doc["agreement"].items() if not v["ok"]]
+        print(f"error: routes disagree beyond tolerance: {', '.join(bad)}", file=sys.stderr)
+        return 1
+    return 0
