@@ -21,8 +21,9 @@ derivation: $(STAMP)
 	$(PY) -m derivation --out reports/derivation
 
 study: derivation
-	$(PY) -m toolbox study --out reports/paper-study
+	$(PY) -m toolbox linearize --out reports/control --gains-study
 	$(PY) -m toolbox verify --out reports/lyapunov
+	$(PY) -m toolbox study --out reports/paper-study
 
 bench: $(STAMP)
 	$(PY) -m toolbox bench --out reports/bench
