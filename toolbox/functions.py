@@ -166,7 +166,14 @@ def _source_parts() -> tuple[bytes, ...]:
 
 def source_digest() -> str:
     """Hash of every source the generated functions depend on (and the casadi version)."""
-    return content_hash(*_source_parts(), ca.__version__)
+    return _digest_of(_source_parts())
+
+
+@functools.lru_cache(maxsize=8)
+def _digest_of(parts: tuple[bytes, ...]) -> str:
+    # memoised on the contents (``_source_parts`` is read once per process): hashing
+    # 0.2 MB took 0.4 ms, and a simulation asks for keys several times
+    return content_hash(*parts, ca.__version__)
 
 
 def function_key(model: str, purpose: str) -> str:
@@ -210,12 +217,21 @@ def model_info(model: str, cache: FunctionCache | None = None) -> ModelInfo:
     cache = _cache(cache)
     key = function_key(model, "info")
     path = cache.directory / f"{_ident(model)}_info_{key}.json"
+    hit = _INFO_MEMO.get(str(path))
+    if hit is not None:
+        return hit
     if path.exists():
         data = json.loads(path.read_text())
-        return ModelInfo(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
-    info = _derive_info(model)
-    _write_atomic(path, json.dumps(asdict(info), indent=1))
+        info = ModelInfo(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    else:
+        info = _derive_info(model)
+        _write_atomic(path, json.dumps(asdict(info), indent=1))
+    _INFO_MEMO[str(path)] = info
     return info
+
+
+#: ModelInfo by file path (the path holds the content key): the JSON is read once per process
+_INFO_MEMO: dict[str, ModelInfo] = {}
 
 
 def compiled(model: str, purpose: str, cache: FunctionCache | None = None) -> ca.Function:

@@ -50,9 +50,29 @@ def wrap_angle(angle: Any) -> np.ndarray:
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
+    """A read-only float array with the values of ``a``: ``a`` itself when nothing can write
+    to it any more (the simulator hands over read-only views of its output, ~0.1 GB for a
+    64-run batch, which are not copied), else a read-only copy."""
+    if isinstance(a, np.ndarray) and a.dtype == np.float64 and _read_only(a):
+        return a
     a = np.array(a, dtype=float, copy=True)
     a.setflags(write=False)
     return a
+
+
+def _read_only(a: np.ndarray) -> bool:
+    """``a`` and every array it is a view of are read-only numpy arrays.  A view of a
+    read-only base cannot be made writeable again; the base itself could be, by whoever
+    holds it (the simulator keeps no reference to its output arrays)."""
+    while True:
+        if a.flags.writeable:
+            return False
+        base = a.base
+        if base is None:
+            return True
+        if not isinstance(base, np.ndarray):
+            return False  # a foreign buffer (bytes, mmap, ctypes) may still be written
+        a = base
 
 
 def _json_default(obj: Any) -> Any:

@@ -1,9 +1,20 @@
 """Closed-loop simulation: ``simulate(*, scenario, controller, ...) -> SimulationResult``.
 
 The whole run -- plant, controller, reference samples, friction (39), payload
-event, measurement noise, torque saturation, Lyapunov function -- is one call of
-a CasADi function (:mod:`toolbox.integrator`): fixed-step RK4 with the step
-``dt`` of the scenario, ``N`` steps on the grid ``t_k = k dt``.
+event, measurement noise, torque saturation, Lyapunov function -- is one generated
+step function (:mod:`toolbox.integrator`: fixed-step RK4 with the step ``dt`` of the
+scenario, ``N`` steps on the grid ``t_k = k dt``) called ``N + 1`` times in one call
+from Python, by one of two engines (``engine=``):
+
+* ``'c'`` (default with a C compiler): the step compiled with a small C driver that
+  loops over the steps, and over the runs of a batch in POSIX threads
+  (:mod:`toolbox.cloop`);
+* ``'casadi'``: compiled 1000-step blocks (``mapaccum``) chained by CasADi, a batch as
+  a threaded ``map`` (:func:`toolbox.integrator.run_batch`); without a compiler, the
+  same functions in CasADi's virtual machine.
+
+Both evaluate the same generated C code of the step, so they agree bit for bit
+(tested); the C engine is ~1.6x faster for one run and ~2.5x for a batch (bench).
 
 Inputs prepared here with numpy (all seeded, all on the step grid):
 
@@ -20,9 +31,9 @@ samples from there on are NaN.
 
 ``simulate_batch`` runs several variations of one scenario (initial states,
 parameters, gains, ...: anything but the time grid, the reference, the event
-times and the noise, which the runs share) together: one CasADi call per block of
-1000 steps evaluates the block for every run, in two threads
-(:func:`toolbox.integrator.run_batch`).
+times and the noise, which the runs share) together, in ``threads`` threads.  The
+options are checked once for the batch; the results' arrays are read-only views of
+the engine's output (no copies).
 
 Settings: :class:`SimulationSettings` (frozen, JSON-able through ``to_dict``) is
 recorded in ``result.settings``, plus ``timing`` (wall-clock seconds of the
@@ -32,7 +43,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,25 +52,17 @@ import casadi as ca
 import numpy as np
 
 from . import functions as F
-from .codegen.cache import CFLAGS, FunctionCache, content_hash, default_cache_dir
+from .codegen.cache import FunctionCache
 from .controllers import Controller, get_controller
 from .errors import UsageError
-from .integrator import (CHUNK, N_STREAM, StepPlan, build_chunk, build_step, call_buffered, layout, run_batch,
-                         run_function)
+from .integrator import CHUNK, DIVERGENCE_LIMIT, N_STREAM, StepPlan, call_buffered, layout, run_batch, run_function
 from .plant import PLANT_KINDS, Plant
 from .result import SimulationResult
 from .scenario import Scenario, ScenarioError, load_scenario
+from .steps import STEP_CFLAGS, c_engine_available, loop_function, step_function, step_key, symbolic_step
 
-__all__ = ["SimulationSettings", "simulate", "simulate_batch", "step_function", "STEP_CFLAGS",
-           "SIMULATE_OPTIONS"]
-
-REPO = Path(__file__).resolve().parents[1]
-_STEP_SOURCES = ("toolbox/controllers.py", "toolbox/plant.py", "toolbox/integrator.py")
-
-#: Compile flags of the compiled block.  Measured on the nn step (paper model, ~900
-#: instructions, plain C loop): -O1 437 ns/step, -O2 413, -O3 412, -O2 -fno-math-errno
-#: 421; compile 0.3-0.5 s each.  -O2: the run-time gain of -O3 at -O1's compile time.
-STEP_CFLAGS: tuple[str, ...] = ("-O2", "-fPIC", "-shared")
+__all__ = ["SimulationSettings", "simulate", "simulate_batch", "step_function", "symbolic_step", "loop_function",
+           "STEP_CFLAGS", "SIMULATE_OPTIONS", "ENGINES", "default_engine"]
 
 #: keyword options of :func:`simulate` that ``--set`` may address (the CLI's list)
 SIMULATE_OPTIONS = ("controller_model", "plant_model", "plant", "robust", "epsilon", "gamma", "W0",
@@ -104,69 +106,18 @@ class SimulationSettings:
         return d
 
 
-# --------------------------------------------------------------------------- step functions
+# --------------------------------------------------------------------------- engines
+
+#: ``'c'``: the generated step in a C loop (:mod:`toolbox.cloop`, the default with a
+#: compiler); ``'casadi'``: compiled 1000-step blocks chained by CasADi (the virtual
+#: machine without a compiler).  Both evaluate the same generated step code.
+ENGINES = ("c", "casadi")
+_step_key = step_key  # the name the tests and the bench use
 
 
-_STEP_MEMO: dict[tuple[str, str, str], tuple[ca.Function, dict]] = {}
-
-
-def _step_key(plan: StepPlan) -> str:
-    sources = [(REPO / rel).read_bytes() for rel in _STEP_SOURCES]
-    return content_hash(F.source_digest(), *sources, json.dumps(plan.to_dict(), sort_keys=True),
-                        " ".join(STEP_CFLAGS))
-
-
-def step_function(plan: StepPlan, controller: Controller, cache: FunctionCache | None = None
-                  ) -> tuple[ca.Function, dict]:
-    """The compiled chunk of :data:`~toolbox.integrator.CHUNK` steps of ``plan`` and its
-    metadata (``n_instructions`` of one step, build time).
-
-    Cached on disk by content hash (:class:`FunctionCache` with :data:`STEP_CFLAGS`)
-    and in the process; the one-step SX function is stored beside it as
-    ``<plan>_<key>.casadi`` (see :func:`symbolic_step`)."""
-    directory = cache.directory if cache is not None else default_cache_dir()
-    key = _step_key(plan)
-    memo_key = (str(directory), plan.name, key)
-    if memo_key in _STEP_MEMO:
-        return _STEP_MEMO[memo_key]
-    step_cache = FunctionCache(directory, cflags=STEP_CFLAGS)
-    meta_path = step_cache.directory / f"{plan.name}_{key}.json"
-    name = f"{plan.name}_k{CHUNK}"
-
-    def build():
-        t0 = time.perf_counter()
-        step = symbolic_step(plan, controller, cache)
-        meta = {"n_instructions": step.n_instructions(), "build_s": time.perf_counter() - t0,
-                "chunk": CHUNK, "plan": plan.to_dict()}
-        F._write_atomic(meta_path, json.dumps(meta, indent=1))
-        return build_chunk(step)
-
-    t0 = time.perf_counter()
-    fn = step_cache.get(name, key, build)
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    meta.update(key=key, get_s=time.perf_counter() - t0, stats=dict(step_cache.stats))
-    _STEP_MEMO[memo_key] = (fn, meta)
-    return fn, meta
-
-
-def symbolic_step(plan: StepPlan, controller: Controller, cache: FunctionCache | None = None) -> ca.Function:
-    """The one-step SX function of ``plan`` (from ``<plan>_<key>.casadi``, or built)."""
-    directory = cache.directory if cache is not None else default_cache_dir()
-    fx_cache = cache if cache is not None else F.default_cache()
-    path = Path(directory) / f"{plan.name}_{_step_key(plan)}.casadi"
-    if path.exists():
-        try:
-            fn = ca.Function.load(str(path))
-            if fn.name() == plan.name:
-                return fn
-        except RuntimeError:
-            pass
-    fn = build_step(plan, controller, fx_cache)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    fn.save(str(tmp))
-    os.replace(tmp, path)
-    return fn
+def default_engine() -> str:
+    """``'c'`` when a C compiler is available, else ``'casadi'`` (its virtual machine)."""
+    return "c" if c_engine_available() else "casadi"
 
 
 # --------------------------------------------------------------------------- validation
@@ -236,6 +187,22 @@ def _params(problems, what, names, base: Mapping[str, float], overrides: Mapping
 
 
 @dataclass(frozen=True)
+class _Options:
+    """The validated options that do not depend on the scenario (shared by a batch)."""
+
+    controller: Controller
+    controller_model: str
+    plant_model: str
+    plant_kind: str
+    robust: str
+    epsilon: float
+    lyapunov: tuple[str, ...]
+    cinfo: F.ModelInfo
+    pinfo: F.ModelInfo
+    cache: Any = None
+
+
+@dataclass(frozen=True)
 class _Prepared:
     scenario: Scenario
     controller: Controller
@@ -243,19 +210,13 @@ class _Prepared:
     plan: StepPlan
     hold_every: int  # steps per control period (1 = every step / continuous)
     cache: Any = None
+    options: _Options | None = None
 
 
-def _prepare(scenario, controller, *, plant_model, controller_model, robust, epsilon, gamma, W0,
-             control_period, plant, overrides, plant_params, controller_params, lyapunov, torque_limit,
-             cache=None) -> _Prepared:
-    problems: list[str] = []
-    try:
-        scn = _as_scenario(scenario)
-        if overrides:
-            scn = scn.with_overrides(dict(overrides))
-    except ScenarioError as exc:
-        problems.extend(exc.problems)
-        scn = None
+def _options(controller, *, plant_model, controller_model, robust, epsilon, plant, lyapunov, cache=None,
+             problems: list[str]) -> _Options | None:
+    """Check the scenario-independent options; problems go to ``problems`` (None if any)."""
+    n0 = len(problems)
     ctrl = None
     try:
         ctrl = get_controller(controller)
@@ -273,18 +234,39 @@ def _prepare(scenario, controller, *, plant_model, controller_model, robust, eps
     if robust not in ("sign", "tanh", "none"):
         problems.append(f"unknown robust term {robust!r}; valid: sign, tanh, none")
     eps = _number(problems, "epsilon", epsilon, positive=True)
-    if problems:
-        raise UsageError(problems)
+    if len(problems) > n0:
+        return None
+    plant_kind = "kinematic" if ctrl.output == "velocity" else plant
+    available = ctrl.lyapunov if plant_kind != "kinematic" else ()
+    if lyapunov is None:  # L by default; L_dot (~+35 % instructions per step) on request
+        lyap = tuple(n for n in available if n == "L")
+    elif lyapunov is False:
+        lyap = ()
+    elif lyapunov is True:
+        lyap = available
+    else:
+        lyap = tuple(lyapunov)
+        bad = [n for n in lyap if n not in available]
+        if bad:
+            problems.append(f"lyapunov signals {bad} are not defined for controller {ctrl.name!r} "
+                            f"(available: {list(available) or 'none'})")
+            return None
+    return _Options(ctrl, controller_model, plant_model, plant_kind, robust, eps, lyap,
+                    F.model_info(controller_model, cache), F.model_info(plant_model, cache), cache)
 
+
+def _bind(opts: _Options, scn: Scenario, *, gamma, W0, control_period, overrides, plant_params,
+          controller_params, torque_limit, problems: list[str]) -> _Prepared | None:
+    """The run of ``opts`` on the scenario ``scn`` (overrides already applied); problems go
+    to ``problems`` (None if any)."""
+    n0 = len(problems)
+    ctrl, cinfo, pinfo = opts.controller, opts.cinfo, opts.pinfo
     if ctrl.gain_design == "lqr":
         # designed gains replace the scenario's k1..k3, unless the user set them explicitly
         from .gains import lqr_kinematic_overrides
 
         mine = {k: v for k, v in lqr_kinematic_overrides(scn).items() if k not in (overrides or {})}
         scn = scn.with_overrides(mine) if mine else scn
-    plant_kind = "kinematic" if ctrl.output == "velocity" else plant
-    cinfo = F.model_info(controller_model, cache)
-    pinfo = F.model_info(plant_model, cache)
     p = cinfo.n_weights
     g = scn.gains
     gam = _vector(problems, "gamma", g.Gamma if gamma is None else gamma, p, nonneg=True,
@@ -305,32 +287,56 @@ def _prepare(scenario, controller, *, plant_model, controller_model, robust, eps
     base = {"m": scn.params.m, "I": scn.params.I, "d": scn.params.d, "R": scn.params.R, "r": scn.params.r}
     cpar = _params(problems, "controller_params", cinfo.parameters, base, controller_params)
     ppar = _params(problems, "plant_params", pinfo.parameters, base, plant_params)
-    available = ctrl.lyapunov if plant_kind != "kinematic" else ()
-    if lyapunov is None:  # L by default; L_dot (~+35 % instructions per step) on request
-        lyap = tuple(n for n in available if n == "L")
-    elif lyapunov is False:
-        lyap = ()
-    elif lyapunov is True:
-        lyap = available
-    else:
-        lyap = tuple(lyapunov)
-        bad = [n for n in lyap if n not in available]
-        if bad:
-            problems.append(f"lyapunov signals {bad} are not defined for controller {ctrl.name!r} "
-                            f"(available: {list(available) or 'none'})")
+    if len(problems) > n0:
+        return None
+    noisy = scn.noise is not None and (scn.noise.std_pose > 0 or scn.noise.std_velocity > 0)
+    plan = StepPlan.for_controller(ctrl, controller_model=opts.controller_model, plant=opts.plant_kind,
+                                   plant_model=opts.plant_model, hold=period is not None, lyapunov=opts.lyapunov,
+                                   noise=noisy, robust=opts.robust)
+    settings = SimulationSettings(
+        scenario=scn.name, controller=ctrl.name, controller_model=opts.controller_model, plant=opts.plant_kind,
+        plant_model=opts.plant_model, robust=opts.robust if ctrl.robust else None,
+        epsilon=opts.epsilon if ctrl.robust else None, gamma=gam if ctrl.learns else (),
+        W0=w0 if ctrl.learns else (), control_period=period, dt=scn.dt, n_steps=scn.n_steps,
+        t_final=scn.t_final, controller_params=cpar, plant_params=ppar, torque_limit=limit,
+        lyapunov=opts.lyapunov, overrides=dict(overrides or {}), step_function=plan.name)
+    return _Prepared(scn, ctrl, settings, plan, hold_every, opts.cache, opts)
+
+
+def _with_overrides(problems: list[str], scn: Scenario | None, overrides) -> Scenario | None:
+    if scn is None or not overrides:
+        return scn
+    try:
+        return scn.with_overrides(dict(overrides))
+    except ScenarioError as exc:
+        problems.extend(exc.problems)
+        return None
+
+
+def _load(problems: list[str], scenario) -> Scenario | None:
+    try:
+        return _as_scenario(scenario)
+    except ScenarioError as exc:
+        problems.extend(exc.problems)
+        return None
+
+
+def _prepare(scenario, controller, *, plant_model, controller_model, robust, epsilon, gamma, W0,
+             control_period, plant, overrides, plant_params, controller_params, lyapunov, torque_limit,
+             cache=None) -> _Prepared:
+    """One run, every argument checked (:class:`UsageError` listing every problem)."""
+    problems: list[str] = []
+    scn = _with_overrides(problems, _load(problems, scenario), overrides)
+    opts = _options(controller, plant_model=plant_model, controller_model=controller_model, robust=robust,
+                    epsilon=epsilon, plant=plant, lyapunov=lyapunov, cache=cache, problems=problems)
     if problems:
         raise UsageError(problems)
-    noisy = scn.noise is not None and (scn.noise.std_pose > 0 or scn.noise.std_velocity > 0)
-    plan = StepPlan.for_controller(ctrl, controller_model=controller_model, plant=plant_kind,
-                                   plant_model=plant_model, hold=period is not None, lyapunov=lyap,
-                                   noise=noisy, robust=robust)
-    settings = SimulationSettings(
-        scenario=scn.name, controller=ctrl.name, controller_model=controller_model, plant=plant_kind,
-        plant_model=plant_model, robust=robust if ctrl.robust else None, epsilon=eps if ctrl.robust else None,
-        gamma=gam if ctrl.learns else (), W0=w0 if ctrl.learns else (), control_period=period, dt=scn.dt,
-        n_steps=scn.n_steps, t_final=scn.t_final, controller_params=cpar, plant_params=ppar,
-        torque_limit=limit, lyapunov=lyap, overrides=dict(overrides or {}), step_function=plan.name)
-    return _Prepared(scn, ctrl, settings, plan, hold_every, cache)
+    prep = _bind(opts, scn, gamma=gamma, W0=W0, control_period=control_period, overrides=overrides,
+                 plant_params=plant_params, controller_params=controller_params, torque_limit=torque_limit,
+                 problems=problems)
+    if problems:
+        raise UsageError(problems)
+    return prep
 
 
 # --------------------------------------------------------------------------- numeric inputs
@@ -367,8 +373,7 @@ def _stream(scn: Scenario, hold_every: int) -> np.ndarray:
 def _constants(prep: _Prepared, lay) -> tuple[np.ndarray, np.ndarray]:
     """``(x0, c)`` for one run."""
     scn, st = prep.scenario, prep.settings
-    cinfo = F.model_info(st.controller_model, prep.cache)
-    pinfo = F.model_info(st.plant_model, prep.cache)
+    cinfo, pinfo = prep.options.cinfo, prep.options.pinfo
     g = scn.gains
     gains = [g.k1, g.k2, g.k3, *g.K4, *g.kd, *(st.gamma if prep.controller.learns else (0.0,) * cinfo.n_weights)]
     switches = prep.controller.switches(st.robust or "none", st.epsilon or 1.0)
@@ -396,25 +401,50 @@ def _constants(prep: _Prepared, lay) -> tuple[np.ndarray, np.ndarray]:
     return x0, c
 
 
-def _result(prep: _Prepared, lay, Y: np.ndarray, U: np.ndarray, meta: dict, timing: dict) -> SimulationResult:
+def _mark_divergence(lay, Y: np.ndarray, first_nan: int | None) -> int | None:
+    """The first row of ``Y`` (N+1, ny) whose state is non-finite or beyond
+    :data:`~toolbox.integrator.DIVERGENCE_LIMIT` (None if there is none); from there on
+    ``Y`` is set to NaN in place, with the torque of the step into it.
+
+    ``first_nan``: the first all-NaN row when the engine already knows it (the C loop
+    stops a diverged run there), else ``None`` (the state is scanned here)."""
+    state = [Y[:, lay.sl("y", name)] for name in ("q", "nu", "W")]
+    if first_nan is None:
+        rows = np.zeros(Y.shape[0], dtype=bool)
+        for part in state:
+            rows |= ~np.all(np.isfinite(part), axis=1) | np.any(np.abs(part) > DIVERGENCE_LIMIT, axis=1)
+        if not rows.any():
+            return None
+        k = int(np.argmax(rows))
+    else:  # only the initial row, which the step does not produce, can be out of range before first_nan
+        bad0 = any(not np.all(np.isfinite(part[0])) or np.any(np.abs(part[0]) > DIVERGENCE_LIMIT)
+                   for part in state)
+        if bad0:
+            k = 0
+        elif first_nan >= 0:
+            k = first_nan
+        else:
+            return None
+    Y[k:] = np.nan
+    if k > 0:  # the torque of the step into the divergence is not meaningful either
+        Y[k - 1, lay.sl("y", "tau")] = np.nan
+    return k
+
+
+def _result(prep: _Prepared, lay, Y: np.ndarray, U: np.ndarray, meta: dict, timing: dict,
+            diverged_row: int | None, t: np.ndarray) -> SimulationResult:
+    """The result of one run from its output rows ``Y`` (N+1, ny), already marked by
+    :func:`_mark_divergence`: the result's arrays are views of ``Y``."""
     scn, st = prep.scenario, prep.settings
     N = scn.n_steps
-    t = scn.time_grid()
     col = lambda name: Y[:, lay.sl("y", name)]  # noqa: E731
-    q_all = col("q")
-    state = np.column_stack([q_all, col("nu"), col("W")])
-    bad = ~np.all(np.isfinite(state), axis=1) | np.any(np.abs(state) > 1e6, axis=1)
     diverged_at = None
     success, message = True, "ok"
-    Y = Y.copy()
-    if bad.any():
-        k = int(np.argmax(bad))
+    if diverged_row is not None:
+        k = diverged_row
         diverged_at = float(t[k])
         success = False
         message = f"state diverged (non-finite or |entry| > 1e6) at t = {diverged_at:.6g} s (step {k})"
-        Y[k:] = np.nan
-        if k > 0:  # the torque of the step into the divergence is not meaningful either
-            Y[k - 1, lay.sl("y", "tau")] = np.nan
     extras = {}
     for name in (*st.lyapunov, "constraint_drift"):
         if name in lay.y:
@@ -426,6 +456,7 @@ def _result(prep: _Prepared, lay, Y: np.ndarray, U: np.ndarray, meta: dict, timi
     settings["gains"] = {"k1": g.k1, "k2": g.k2, "k3": g.k3, "K4": list(g.K4), "kd": list(g.kd)}
     settings["step_key"] = meta.get("key", "")
     settings["n_instructions"] = meta.get("n_instructions")
+    settings["engine"] = meta.get("engine", "casadi")
     settings["timing"] = timing
     return SimulationResult(
         scenario=scn.name, controller=prep.controller.name, t=t, q=col("q")[:, :3], nu=col("nu"),
@@ -441,7 +472,8 @@ def simulate(*, scenario, controller: str, plant_model: str = "paper", controlle
              W0: Sequence[float] | None = None, control_period: float | None = None, plant: str = "reduced",
              overrides: Mapping[str, Any] | None = None, plant_params: Mapping[str, float] | None = None,
              controller_params: Mapping[str, float] | None = None, lyapunov: bool | Sequence[str] | None = None,
-             torque_limit: float | None = None, cache: FunctionCache | None = None) -> SimulationResult:
+             torque_limit: float | None = None, cache: FunctionCache | None = None,
+             engine: str | None = None) -> SimulationResult:
     """Simulate ``scenario`` (a :class:`Scenario`, a name or a TOML path) under ``controller``.
 
     ``plant_model`` / ``controller_model``: the robot model simulated / assumed by
@@ -457,51 +489,101 @@ def simulate(*, scenario, controller: str, plant_model: str = "paper", controlle
     (true) / of the controller (nominal) that differ from the scenario's (e.g.
     ``{"d": 0.1}``, or ``I_w`` of ``paper-wheels``).  ``lyapunov``: which of
     ``L``, ``L_dot`` to record (default: all the controller defines).
-    ``torque_limit``: overrides the scenario's saturation.
+    ``torque_limit``: overrides the scenario's saturation.  ``engine``: ``'c'`` (the
+    generated step in a C loop) or ``'casadi'`` (compiled blocks chained by CasADi);
+    default :func:`default_engine`.  Both give the same trajectory.
 
     Bad arguments raise :class:`~toolbox.errors.UsageError` listing every problem;
     a diverging run returns a result with ``success = False``.
     """
-    prep = _prepare(scenario, controller, plant_model=plant_model, controller_model=controller_model,
-                    robust=robust, epsilon=epsilon, gamma=gamma, W0=W0, control_period=control_period,
-                    plant=plant, overrides=overrides, plant_params=plant_params,
-                    controller_params=controller_params, lyapunov=lyapunov, torque_limit=torque_limit,
-                    cache=cache)
-    return _run([prep], cache)[0]
+    problems: list[str] = []
+    eng = _engine(problems, engine)
+    try:
+        prep = _prepare(scenario, controller, plant_model=plant_model, controller_model=controller_model,
+                        robust=robust, epsilon=epsilon, gamma=gamma, W0=W0, control_period=control_period,
+                        plant=plant, overrides=overrides, plant_params=plant_params,
+                        controller_params=controller_params, lyapunov=lyapunov, torque_limit=torque_limit,
+                        cache=cache)
+    except UsageError as exc:
+        raise UsageError(problems + list(exc.problems)) from None
+    if problems:
+        raise UsageError(problems)
+    return _run([prep], cache, engine=eng)[0]
 
 
 def simulate_batch(*, scenario, controller: str, variations: Sequence[Mapping[str, Any]],
-                   threads: int = 2, **options) -> list[SimulationResult]:
+                   threads: int = 2, engine: str | None = None, **options) -> list[SimulationResult]:
     """Run ``len(variations)`` variations of ``scenario`` in one call (``threads`` in parallel).
 
     Each variation is a mapping of scenario overrides (e.g. ``{"initial.x": 1.5}``,
     ``{"params.m": 12.0}``) applied on top of ``options["overrides"]``; the
     other keyword options are those of :func:`simulate` and apply to every run.
     The runs share the time grid, the reference, the event times and the noise
-    sequence (one input stream); a variation that changes them is rejected."""
-    if not variations:
-        raise UsageError("variations is empty: give at least one (an empty dict is the scenario as is)")
-    if not isinstance(threads, int) or threads < 1:
-        raise UsageError(f"threads must be an integer >= 1, got {threads!r}")
-    base_over = dict(options.pop("overrides", None) or {})
-    cache = options.pop("cache", None)
-    preps, problems = [], []
+    sequence (one input stream); a variation that changes them is rejected.
+    The options are checked and the scenario is loaded once; each variation costs a
+    scenario copy with its overrides (~1 ms) and its constants."""
+    problems: list[str] = []
+    eng = _engine(problems, engine)
+    if not isinstance(variations, Sequence) or isinstance(variations, (str, bytes)) or not variations:
+        problems.append("variations must be a non-empty list of override mappings "
+                        "(an empty dict is the scenario as is)")
+        variations = []
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        problems.append(f"threads must be an integer >= 1, got {threads!r}")
+    kw = {**_defaults(), **options}
+    unknown = sorted(set(kw) - set(_defaults()) - {"overrides", "cache"})
+    if unknown:
+        problems.append(f"unknown option(s) {', '.join(unknown)} (valid: {', '.join(sorted(_defaults()))}, "
+                        "overrides, cache)")
+        return _raise(problems)
+    base_over = dict(kw.pop("overrides", None) or {})
+    cache = kw.pop("cache", None)
+    opts = _options(controller, plant_model=kw["plant_model"], controller_model=kw["controller_model"],
+                    robust=kw["robust"], epsilon=kw["epsilon"], plant=kw["plant"], lyapunov=kw["lyapunov"],
+                    cache=cache, problems=problems)
+    base = _load(problems, scenario)
+    preps = []
     for i, var in enumerate(variations):
-        try:
-            preps.append(_prepare(scenario, **{"controller": controller, **_defaults(), **options,
-                                               "overrides": {**base_over, **dict(var)}, "cache": cache}))
-        except UsageError as exc:
-            problems.extend(f"variation {i}: {p}" for p in exc.problems)
+        if not isinstance(var, Mapping):
+            problems.append(f"variation {i}: must be a mapping of scenario overrides, got {var!r}")
+            continue
+        mine: list[str] = []
+        over = {**base_over, **dict(var)}
+        scn = _with_overrides(mine, base, over)
+        if opts is not None and scn is not None:
+            preps.append(_bind(opts, scn, gamma=kw["gamma"], W0=kw["W0"], control_period=kw["control_period"],
+                               overrides=over, plant_params=kw["plant_params"],
+                               controller_params=kw["controller_params"], torque_limit=kw["torque_limit"],
+                               problems=mine))
+        problems.extend(f"variation {i}: {p}" for p in mine)
     if problems:
-        raise UsageError(problems)
+        return _raise(problems)
     sig0 = _stream_signature(preps[0])
     for i, prep in enumerate(preps[1:], 1):
         if _stream_signature(prep) != sig0 or prep.plan != preps[0].plan:
             problems.append(f"variation {i} changes what the runs share (time grid, reference, event times, "
                             "noise, or the controller/plant/models)")
     if problems:
-        raise UsageError(problems)
-    return _run(preps, cache, threads=threads)
+        return _raise(problems)
+    return _run(preps, cache, threads=threads, engine=eng)
+
+
+def _raise(problems: list[str]):
+    # one message for repeated problems (e.g. a bad option seen by every variation)
+    raise UsageError(list(dict.fromkeys(problems)))
+
+
+def _engine(problems: list[str], engine: str | None) -> str | None:
+    if engine is None:
+        return default_engine()
+    if engine not in ENGINES:
+        problems.append(f"unknown engine {engine!r}; valid: {', '.join(ENGINES)}")
+        return None
+    if engine == "c" and not c_engine_available():
+        problems.append("engine 'c' needs a C compiler (gcc on PATH, NHBOT_NO_COMPILE unset); "
+                        "use engine='casadi'")
+        return None
+    return engine
 
 
 def _defaults() -> dict:
@@ -518,43 +600,69 @@ def _stream_signature(prep: _Prepared):
             s.noise, prep.hold_every)
 
 
-def _run(preps: list[_Prepared], cache, threads: int = 2) -> list[SimulationResult]:
+def _run(preps: list[_Prepared], cache, threads: int = 2, engine: str = "casadi") -> list[SimulationResult]:
     first = preps[0]
-    t0 = time.perf_counter()
-    chunk, meta = step_function(first.plan, first.controller, cache)
-    t_step = time.perf_counter() - t0
-    cinfo = F.model_info(first.plan.controller_model, cache)
-    pinfo = F.model_info(first.plan.plant_model, cache)
-    lay = layout(first.plan, cinfo, pinfo)
+    lay = layout(first.plan, first.options.cinfo, first.options.pinfo)
     n_total = first.scenario.n_steps + 1  # the extra step gives the outputs at t_N
-    n_chunks = -(-n_total // CHUNK)
-    t0 = time.perf_counter()
-    U = _stream(first.scenario, first.hold_every)
-    # padding steps (repeating the last row) only fill the last chunk; their outputs are dropped
-    U_pad = np.concatenate([U, np.repeat(U[-1:], n_chunks * CHUNK - n_total, axis=0)])
-    consts = [_constants(p, lay) for p in preps]
-    t_inputs = time.perf_counter() - t0
     n = len(preps)
     t0 = time.perf_counter()
-    if n == 1:
-        fn = run_function(chunk, n_chunks)
-        t_fn = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        (Y,) = call_buffered(fn, [consts[0][0], consts[0][1], U_pad])
-        t_run = time.perf_counter() - t0
-        Ys = [Y[:n_total]]
+    if engine == "c":
+        lib, meta = loop_function(first.plan, first.controller, cache)
     else:
-        th = min(threads, n)
-        n_pad = -(-n // th) * th
-        consts_p = consts + [consts[-1]] * (n_pad - n)
-        X0 = np.stack([x for x, _ in consts_p])
-        C = np.stack([c for _, c in consts_p])
-        t_fn = time.perf_counter() - t0
+        chunk, meta = step_function(first.plan, first.controller, cache)
+    t_step = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    U = _stream(first.scenario, first.hold_every)
+    U.setflags(write=False)  # shared by the results (their reference is a view)
+    consts = [_constants(p, lay) for p in preps]
+    X0 = np.stack([x for x, _ in consts])
+    C = np.stack([c for _, c in consts])
+    t_inputs = time.perf_counter() - t0
+    first_nan: list[int | None] = [None] * n
+    t_fn = 0.0
+    if engine == "c":
         t0 = time.perf_counter()
-        Yb = run_batch(chunk, X0, C, U_pad, th)
+        Yr, fn_rows = lib.run(X0, C, U, threads)
         t_run = time.perf_counter() - t0
-        Ys = [Yb[:, i].reshape(-1, Yb.shape[-1])[:n_total] for i in range(n)]
+        Ys = list(Yr)
+        first_nan = [int(v) for v in fn_rows]
+    else:
+        n_chunks = -(-n_total // CHUNK)
+        # padding steps (repeating the last row) only fill the last chunk; their outputs are dropped
+        U_pad = np.concatenate([U, np.repeat(U[-1:], n_chunks * CHUNK - n_total, axis=0)])
+        t0 = time.perf_counter()
+        if n == 1:
+            fn = run_function(chunk, n_chunks)
+            t_fn = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            (Y,) = call_buffered(fn, [X0[0], C[0], U_pad])
+            t_run = time.perf_counter() - t0
+            Ys = [Y[:n_total]]
+        else:
+            th = min(threads, n)
+            n_pad = -(-n // th) * th
+            X0p = np.concatenate([X0, np.repeat(X0[-1:], n_pad - n, axis=0)])
+            Cp = np.concatenate([C, np.repeat(C[-1:], n_pad - n, axis=0)])
+            t_fn = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            Yb = run_batch(chunk, X0p, Cp, U_pad, th)
+            t_run = time.perf_counter() - t0
+            # (block, run, step, out) -> (run, block * step, out): one copy, then views per run
+            Yr = np.ascontiguousarray(Yb.transpose(1, 0, 2, 3)).reshape(n_pad, -1, Yb.shape[-1])
+            del Yb
+            Ys = [Yr[i, :n_total] for i in range(n)]
     timing = {"step_function_s": round(t_step, 6), "inputs_s": round(t_inputs, 6),
               "run_function_s": round(t_fn, 6), "run_s": round(t_run, 6), "runs_in_call": n,
-              "steps_per_run": n_total, "cache": meta.get("stats", {})}
-    return [_result(p, lay, Y_, U, meta, timing) for p, Y_ in zip(preps, Ys)]
+              "steps_per_run": n_total, "threads": threads if n > 1 else 1, "engine": engine,
+              "cache": meta.get("stats", {})}
+    t = first.scenario.time_grid()  # the runs share the time grid (checked by simulate_batch)
+    t.setflags(write=False)
+    rows = [_mark_divergence(lay, Y_, fn_) for Y_, fn_ in zip(Ys, first_nan)]
+    # the results' arrays are views of the engine's output array: made read-only, not copied
+    out = Ys[0]
+    while out.base is not None:
+        out = out.base
+    out.setflags(write=False)
+    for Y_ in Ys:  # views made before keep their own flag
+        Y_.setflags(write=False)
+    return [_result(p, lay, Y_, U, meta, timing, k, t) for p, Y_, k in zip(preps, Ys, rows)]
