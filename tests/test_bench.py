@@ -119,10 +119,16 @@ def test_profile_of_the_compiled_route():
     assert prof["run_call"]["seconds_per_step"] > 0 and prof["block_call"]["seconds_per_step"] > 0
     assert set(prof["batch_core_seconds_per_step"]) == {"threads_1", "threads_2"}
     assert prof["compiled_robust_sign"]["instructions_per_step"] > 0
+    engines = prof["engines"]
+    for e in engines.values():
+        assert e["single"]["seconds_per_run"] > 0 and e["batch"]["runs"] == 2
+        assert e["batch"]["call_seconds_per_step"] <= e["batch"]["seconds_per_step"]
     if compiler_available():
-        loop = prof["c_loop"]
-        assert [(c["runs"], c["threads"]) for c in loop["configs"]] == [(1, 1), (2, 1), (2, 2)]
-        assert loop["agreement"]["max_state_difference"] <= B.TOLERANCES["c_loop"]
+        assert set(engines) == {"c", "casadi"} and set(prof["c_threads"]) == {"threads_1", "threads_2"}
+        for name in ("casadi_engine", "casadi_engine_batch"):
+            assert prof["agreement"][name]["max_state_difference"] <= B.TOLERANCES[name]
+    text = "\n".join(B._profile_lines({"routes": {"compiled_batch": {"runs": 2}}}, prof))
+    assert "engines side by side" in text and "run_batch" in text
 
 
 def test_committed_report_has_the_documented_keys():

@@ -4,7 +4,9 @@ One scenario (default ``line``: dt = 1e-3, 20 000 steps), one controller (``nn``
 robust term (default ``tanh``), through four routes that must agree on the trajectory:
 
 ``compiled``         :func:`toolbox.simulate.simulate`: the whole run is one call of the
-                     compiled RK4 blocks (:mod:`toolbox.integrator`).
+                     compiled RK4 step's engine (``engine``, default ``'c'``: the generated
+                     step in a C loop, :mod:`toolbox.cloop`; ``'casadi'``: compiled
+                     1000-step blocks chained by CasADi, :mod:`toolbox.integrator`).
 ``compiled_batch``   :func:`toolbox.simulate.simulate_batch` with ``batch_runs`` (64)
                      variations of the initial pose (variation 0 is the scenario as is).
 ``numpy``            a plain Python loop over the steps, the right-hand side evaluated with
@@ -31,21 +33,18 @@ Timing: wall clock (``time.perf_counter``), medians over repeats; set-up and the
 (warm-up) call -- compilation, library loading, building the python-control blocks,
 lambdify -- are excluded and reported separately.  Nothing here asserts a speed.
 
-:func:`profile_compiled` breaks the compiled route down (Python around the call, the
-CasADi call, one compiled 1000-step block, and the generated step function in a plain C
-loop -- one and two OS threads -- compiled with the simulator's flags), to show where the
-time goes.
+:func:`profile_compiled` breaks the compiled route down, to show where the time goes:
+both engines side by side through the public API (one run, and a batch), the C engine's
+batch call in one and two threads, and the CasADi engine's pieces (one compiled
+1000-step block, the whole-run call, ``run_batch`` in one and two threads).
 """
 from __future__ import annotations
 
-import ctypes
 import json
 import math
 import os
 import platform
-import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -63,8 +62,8 @@ __all__ = ["BenchSettings", "TOLERANCES", "TARGETS", "STATE_NAMES", "NumpyLoop",
 
 #: Agreement tolerances (max |difference| of any state at any sample, vs ``compiled``).
 #:
-#: * ``compiled_batch``, ``c_loop``: the same generated step code, evaluated in another
-#:   order of calls: equal up to round-off (measured: 0).
+#: * ``compiled_batch``, ``casadi_engine``, ``casadi_engine_batch``: the same generated step
+#:   code, called by another loop: equal (measured: 0; tests assert bit equality).
 #: * ``numpy``: the same expressions, the same stage scheme, evaluated by NumPy in
 #:   another operation order (lambdify's cse): round-off only (measured 3.4e-16 over 20 s).
 #: * ``python_control``: RK45 at rtol = 1e-8, atol = 1e-10 against fixed-step RK4 at dt =
@@ -74,7 +73,8 @@ __all__ = ["BenchSettings", "TOLERANCES", "TARGETS", "STATE_NAMES", "NumpyLoop",
 #:   the first 0.5 s when dt goes to 1e-4, so the difference is the fixed-step error, not
 #:   python-control's.  Tolerance 1e-4 (valid for horizons of a few seconds; over 20 s the
 #:   RK4 error grows to ~1.4e-4 by the dt = 1e-4 comparison).
-TOLERANCES = {"compiled_batch": 1e-12, "numpy": 1e-9, "python_control": 1e-4, "c_loop": 1e-12}
+TOLERANCES = {"compiled_batch": 1e-12, "numpy": 1e-9, "python_control": 1e-4, "casadi_engine": 1e-12,
+              "casadi_engine_batch": 1e-12}
 
 #: Targets to report against (not asserted).
 TARGETS = {"speedup_vs_numpy": 50.0, "speedup_vs_python_control": 300.0, "batch_seconds_per_step": 0.3e-6}
@@ -113,6 +113,7 @@ class BenchSettings:
     pc_atol: float = 1e-10
     pc_max_step: float = 0.01  # s (10 dt of the line scenario)
     profile: bool = True  # the compiled route's breakdown (profile_compiled)
+    engine: str | None = None  # of the compiled routes; None: toolbox.simulate.default_engine()
 
     def validate(self) -> "BenchSettings":
         problems = []
@@ -139,6 +140,11 @@ class BenchSettings:
         positive("pc_horizon", allow_none=True)
         if self.robust not in ("sign", "tanh", "none"):
             problems.append(f"unknown robust term {self.robust!r}; valid: sign, tanh, none")
+        if self.engine is not None:
+            from .simulate import ENGINES
+
+            if self.engine not in ENGINES:
+                problems.append(f"unknown engine {self.engine!r}; valid: {', '.join(ENGINES)}")
         if self.controller not in ("nn", "nn-printed"):
             problems.append(f"the bench runs the nn law: controller must be 'nn' or 'nn-printed', got "
                             f"{self.controller!r}")
@@ -203,7 +209,7 @@ def _simulate(settings: BenchSettings, scn, **extra):
     from .simulate import simulate
 
     return simulate(scenario=scn, controller=settings.controller, robust=settings.robust,
-                    epsilon=settings.epsilon, lyapunov=False, **extra)
+                    epsilon=settings.epsilon, lyapunov=False, **{"engine": settings.engine, **extra})
 
 
 def batch_variations(scn, n: int) -> list[dict]:
@@ -452,12 +458,13 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
     routes["compiled"] = _route_entry(samples, steps_timed=N, steps=N, call_seconds_per_run=call,
                                       call_seconds_per_step=call / N,
                                       python_seconds_per_run=statistics.median(samples) - call,
-                                      step_function=res.settings.get("step_function"))
+                                      step_function=res.settings.get("step_function"),
+                                      engine=res.settings.get("engine"))
 
     # -- batch
     variations = batch_variations(scn, settings.batch_runs)
     kw = dict(scenario=scn, controller=settings.controller, robust=settings.robust, epsilon=settings.epsilon,
-              lyapunov=False, variations=variations, threads=settings.threads)
+              lyapunov=False, variations=variations, threads=settings.threads, engine=settings.engine)
     _progress(f"compiled_batch: warm-up ({settings.batch_runs} runs)", progress)
     t0 = time.perf_counter()
     batch = simulate_batch(**kw)
@@ -479,7 +486,7 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
     bcall = statistics.median(bcalls)
     R = settings.batch_runs
     routes["compiled_batch"] = _route_entry(samples, steps_timed=N, steps=N, runs=R,
-                                            threads=settings.threads,
+                                            threads=settings.threads, engine=res.settings.get("engine"),
                                             call_seconds_per_step=bcall / (R * N),
                                             python_seconds_per_run=(statistics.median(samples) - bcall) / R)
     routes["compiled_batch"] = {"runs": R, **routes["compiled_batch"]}
@@ -519,8 +526,8 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
             profile = profile_compiled(settings, scn, ref=ref, repeats=settings.repeats)
         except Exception as exc:  # noqa: BLE001 - a profile is optional; the bench reports why it is missing
             profile = {"error": f"{type(exc).__name__}: {exc}"}
-        if "c_loop" in profile and "agreement" in profile["c_loop"]:
-            agreement["c_loop"] = profile["c_loop"].pop("agreement")
+        for name, value in profile.pop("agreement", {}).items():
+            agreement[name] = value
 
     comp = routes["compiled"]["seconds_per_run"]
     speed_np = routes["numpy"]["seconds_per_run"] / comp
@@ -578,7 +585,9 @@ def _notes(settings, scn, routes, n_np, n_pc) -> list[str]:
         "seconds_per_step = seconds_per_run / steps; for the batch, seconds per run-step "
         "(batch wall time / (runs x steps)).",
         "compiled seconds_per_run is the whole simulate() call (validation, input stream, result object); "
-        "call_seconds_per_run is the CasADi call alone (settings['timing']['run_s']).",
+        "call_seconds_per_run is the engine call alone (settings['timing']['run_s']). Engine of the compiled "
+        f"routes: {routes['compiled'].get('engine')!r} ('c': the generated step in a C loop, the runs of a "
+        "batch split over POSIX threads; 'casadi': compiled 1000-step blocks chained by CasADi).",
         f"python_control: solve_ivp {pc['solver']['method']} at rtol = {pc['solver']['rtol']:g}, atol = "
         f"{pc['solver']['atol']:g}, max_step = {pc['solver']['max_step']:g} s.",
     ]
@@ -633,108 +642,30 @@ def _machine(load_before) -> dict:
 
 # --------------------------------------------------------------------------- profile of the compiled route
 
-_C_DRIVER = r"""
-#include <pthread.h>
-#include <stdlib.h>
-#include <string.h>
-#include <time.h>
-#include "step.h"
-
-typedef struct { long N, r0, r1; const double *X0, *C, *U; double *Y; int status; } job_t;
-static long NX, NC, NU, NY;
-
-static void* work(void* p) {
-  job_t* j = (job_t*)p;
-  casadi_int sa, sr, si, sw;
-  STEP_work(&sa, &sr, &si, &sw);
-  const casadi_real** arg = malloc((sa > 3 ? sa : 3) * sizeof(void*));
-  casadi_real** res = malloc((sr > 3 ? sr : 3) * sizeof(void*));
-  casadi_int* iw = malloc((si + 1) * sizeof(casadi_int));
-  casadi_real* w = malloc((sw + 1) * sizeof(casadi_real));
-  double *x = malloc(NX * sizeof(double)), *xn = malloc(NX * sizeof(double)), *cn = malloc(NC * sizeof(double));
-  j->status = 0;
-  for (long r = j->r0; r < j->r1; ++r) {
-    memcpy(x, j->X0 + r * NX, NX * sizeof(double));
-    for (long k = 0; k < j->N; ++k) {
-      arg[0] = x; arg[1] = j->C + r * NC; arg[2] = j->U + k * NU;
-      res[0] = xn; res[1] = cn; res[2] = j->Y + (r * j->N + k) * NY;
-      if (STEP(arg, res, iw, w, 0)) { j->status = 1; break; }
-      double* t = x; x = xn; xn = t;
-    }
-  }
-  free(arg); free(res); free(iw); free(w); free(x); free(xn); free(cn);
-  return NULL;
-}
-
-/* runs n_runs runs of N steps (in n_threads OS threads); returns the wall-clock seconds */
-double run_loop(long N, long n_runs, int n_threads, long nx, long nc, long nu, long ny,
-                const double* X0, const double* C, const double* U, double* Y) {
-  NX = nx; NC = nc; NU = nu; NY = ny;
-  pthread_t th[64]; job_t jobs[64];
-  if (n_threads < 1) n_threads = 1;
-  if (n_threads > 64) n_threads = 64;
-  struct timespec a, b;
-  clock_gettime(CLOCK_MONOTONIC, &a);
-  for (int i = 0; i < n_threads; ++i) {
-    jobs[i] = (job_t){N, n_runs * i / n_threads, n_runs * (i + 1) / n_threads, X0, C, U, Y, 0};
-    if (n_threads == 1) work(&jobs[i]); else pthread_create(&th[i], NULL, work, &jobs[i]);
-  }
-  if (n_threads > 1) for (int i = 0; i < n_threads; ++i) pthread_join(th[i], NULL);
-  clock_gettime(CLOCK_MONOTONIC, &b);
-  for (int i = 0; i < n_threads; ++i) if (jobs[i].status) return -1.0;
-  return (b.tv_sec - a.tv_sec) + 1e-9 * (b.tv_nsec - a.tv_nsec);
-}
-"""
-
-
-def _c_loop_library(step, directory: Path, cflags) -> ctypes.CDLL:
-    """The generated step plus :data:`_C_DRIVER` as a shared library (gcc ``cflags``)."""
-    import casadi as ca
-
-    cg = ca.CodeGenerator("step.c", {"with_header": True})
-    cg.add(step)
-    cg.generate(str(directory) + os.sep)
-    (directory / "driver.c").write_text(_C_DRIVER)
-    lib = directory / "libsteploop.so"
-    name = step.name()
-    cmd = ["gcc", *cflags, "-pthread", f"-DSTEP={name}", f"-DSTEP_work={name}_work", "-I", str(directory),
-           "-o", str(lib), str(directory / "driver.c"), str(directory / "step.c"), "-lm"]
-    subprocess.run(cmd, check=True, capture_output=True, text=True)
-    dll = ctypes.CDLL(str(lib))
-    dp = ctypes.POINTER(ctypes.c_double)
-    dll.run_loop.restype = ctypes.c_double
-    dll.run_loop.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_long, ctypes.c_long,
-                             ctypes.c_long, ctypes.c_long, dp, dp, dp, dp]
-    return dll
-
-
 def profile_compiled(settings: BenchSettings, scn, *, ref: np.ndarray | None = None, repeats: int = 5) -> dict:
     """Where the compiled route's time goes (medians of ``repeats``; seconds per step):
 
-    * ``run_call``: the whole-run CasADi call (the unrolled ``mapaccum`` over 1000-step blocks);
-    * ``block_call``: one compiled 1000-step block (``step_function``), per step;
-    * ``c_loop``: the *generated step function* called from a plain C loop (no CasADi map
-      machinery; gcc with the simulator's ``STEP_CFLAGS``), one run, and ``batch_runs`` runs
-      in ``threads`` OS threads -- the floor of what this step code costs on this machine;
-    * ``batch_core``: ``run_batch`` alone (no ``simulate_batch`` validation or result objects),
-      with 1 and ``threads`` CasADi threads;
-    * ``compiled_robust_sign``: ``simulate`` with the ``sign`` robust term (the simulator's
-      default), for comparison.
+    * ``engines``: :func:`~toolbox.simulate.simulate` and :func:`~toolbox.simulate.simulate_batch`
+      (``batch_runs`` variations) with each engine, ``'c'`` and ``'casadi'``, side by side:
+      whole call and engine call alone (``settings['timing']['run_s']``);
+    * ``c_threads``: the C engine's batch call alone (``LoopLibrary.run``, the same
+      ``batch_runs`` runs) in 1 and ``threads`` threads;
+    * CasADi engine pieces: ``block_call`` (one compiled 1000-step block), ``run_call`` (the
+      whole-run call: blocks chained by an unrolled ``mapaccum``),
+      ``batch_core_seconds_per_step`` (``run_batch`` in 1 and ``threads`` CasADi threads);
+    * ``compiled_robust_sign``: ``simulate`` with the ``sign`` robust term, for comparison;
+    * ``agreement``: the CasADi engine's single run and first batch run against ``ref``.
 
     Uses the simulator's private input helpers (``_prepare``, ``_stream``, ``_constants``):
     read-only, and the bench reports an ``error`` entry if they change."""
-    from . import functions as F
     from . import simulate as S
-    from .codegen.cache import compiler_available
     from .integrator import CHUNK, call_buffered, layout, run_batch, run_function
 
     prep = S._prepare(scn, settings.controller, **{**S._defaults(), "robust": settings.robust,
                                                     "epsilon": settings.epsilon, "lyapunov": False,
                                                     "overrides": None})
     chunk, meta = S.step_function(prep.plan, prep.controller)
-    cinfo = F.model_info(prep.plan.controller_model)
-    pinfo = F.model_info(prep.plan.plant_model)
-    lay = layout(prep.plan, cinfo, pinfo)
+    lay = layout(prep.plan, prep.options.cinfo, prep.options.pinfo)
     U = S._stream(prep.scenario, prep.hold_every)
     x0, c = S._constants(prep, lay)
     n_total = U.shape[0]
@@ -742,27 +673,71 @@ def profile_compiled(settings: BenchSettings, scn, *, ref: np.ndarray | None = N
     U_pad = np.ascontiguousarray(np.concatenate([U, np.repeat(U[-1:], n_chunks * CHUNK - n_total, axis=0)]))
     out: dict[str, Any] = {"steps_per_call": n_total, "block_steps": CHUNK, "step_function": prep.plan.name,
                            "instructions_per_step": meta.get("n_instructions")}
+    R, th, N = settings.batch_runs, settings.threads, scn.n_steps
 
     def med_min(fn, n, per):
         samples, _ = _timed(fn, n)
         return {"seconds_per_step": statistics.median(samples) / per, "min_seconds_per_step": min(samples) / per}
 
+    # -- both engines through the public API
+    kw = dict(scenario=scn, controller=settings.controller, robust=settings.robust, epsilon=settings.epsilon,
+              lyapunov=False)
+    variations = batch_variations(scn, R)
+    engines: dict[str, Any] = {}
+    agreement: dict[str, dict] = {}
+    for engine in ([S.default_engine()] if S.default_engine() == "casadi" else ["c", "casadi"]):
+        entry: dict[str, Any] = {}
+        first = S.simulate(**kw, engine=engine)
+        calls: list[float] = []
+
+        def single(engine=engine, calls=calls):
+            calls.append(S.simulate(**kw, engine=engine).settings["timing"]["run_s"])
+
+        samples, _ = _timed(single, repeats)
+        entry["single"] = {"seconds_per_run": statistics.median(samples), "min_seconds_per_run": min(samples),
+                           "call_seconds_per_step": statistics.median(calls) / N}
+        batch = S.simulate_batch(**kw, variations=variations, threads=th, engine=engine)
+        bcalls: list[float] = []
+
+        def many(engine=engine, bcalls=bcalls):
+            bcalls.append(S.simulate_batch(**kw, variations=variations, threads=th,
+                                           engine=engine)[0].settings["timing"]["run_s"])
+
+        samples, _ = _timed(many, repeats)
+        entry["batch"] = {"runs": R, "threads": th, "seconds_per_step": statistics.median(samples) / (R * N),
+                          "min_seconds_per_step": min(samples) / (R * N),
+                          "call_seconds_per_step": statistics.median(bcalls) / (R * N)}
+        engines[engine] = entry
+        if engine == "casadi" and ref is not None:
+            agreement["casadi_engine"] = _agreement("casadi_engine", compiled_states(first), ref, scn.dt)
+            agreement["casadi_engine_batch"] = _agreement("casadi_engine_batch", compiled_states(batch[0]), ref,
+                                                          scn.dt)
+        del batch
+    out["engines"] = engines
+
+    # -- the C engine's call alone, 1 and `threads` threads
+    if "c" in engines:
+        lib, _ = S.loop_function(prep.plan, prep.controller)
+        X0, C = np.tile(x0, (R, 1)), np.tile(c, (R, 1))
+        out["c_threads"] = {}
+        for t in sorted({1, th}):
+            lib.run(X0, C, U, t)
+            out["c_threads"][f"threads_{t}"] = med_min(lambda t=t: lib.run(X0, C, U, t), repeats, R * n_total)
+
+    # -- the CasADi engine's pieces
     fn = run_function(chunk, n_chunks)
     call_buffered(fn, [x0, c, U_pad])
     out["run_call"] = med_min(lambda: call_buffered(fn, [x0, c, U_pad]), repeats, n_total)
     block = np.ascontiguousarray(U_pad[:CHUNK])
     call_buffered(chunk, [x0, c, block])
     out["block_call"] = med_min(lambda: call_buffered(chunk, [x0, c, block]), 10 * repeats, CHUNK)
-
-    R, th = settings.batch_runs, settings.threads
-    X0 = np.tile(x0, (R, 1))
-    C = np.tile(c, (R, 1))
+    X0, C = np.tile(x0, (R, 1)), np.tile(c, (R, 1))
     core = {}
     for t in sorted({1, th}):
         if R % t:
             continue
         run_batch(chunk, X0[:t], C[:t], U_pad, t)
-        core[f"threads_{t}"] = med_min(lambda: run_batch(chunk, X0, C, U_pad, t), repeats, R * n_total)
+        core[f"threads_{t}"] = med_min(lambda t=t: run_batch(chunk, X0, C, U_pad, t), repeats, R * n_total)
     out["batch_core_seconds_per_step"] = core
 
     t0 = time.perf_counter()
@@ -773,44 +748,7 @@ def profile_compiled(settings: BenchSettings, scn, *, ref: np.ndarray | None = N
                                    "seconds_per_step": statistics.median(samples) / scn.n_steps,
                                    "instructions_per_step": res_sign.settings.get("n_instructions"),
                                    "warmup_s": warm}
-
-    if not compiler_available() or shutil.which("gcc") is None:
-        out["c_loop"] = {"skipped": "no C compiler"}
-        return out
-    step = S.symbolic_step(prep.plan, prep.controller)
-    ny = step.size1_out(2)
-    nx, nc, nu = step.size1_in(0), step.size1_in(1), step.size1_in(2)
-    N = n_total - 1  # the integrated steps (the extra output row of the simulator is not needed here)
-    dp = ctypes.POINTER(ctypes.c_double)
-    with tempfile.TemporaryDirectory(prefix="nhbot-bench-") as tmp:
-        from .simulate import STEP_CFLAGS
-
-        cflags = [f for f in STEP_CFLAGS if f != "-shared"] + ["-shared"]
-        t0 = time.perf_counter()
-        dll = _c_loop_library(step, Path(tmp), cflags)
-        compile_s = time.perf_counter() - t0
-        Uc = np.ascontiguousarray(U[:N])
-        loop: dict[str, Any] = {"cflags": cflags, "compile_s": compile_s, "configs": []}
-        for runs, threads in ((1, 1), (R, 1), (R, th)):
-            Xr = np.ascontiguousarray(np.tile(x0, (runs, 1)))
-            Cr = np.ascontiguousarray(np.tile(c, (runs, 1)))
-            Y = np.empty((runs, N, ny))
-            args = [ctypes.c_long(N), ctypes.c_long(runs), ctypes.c_int(threads), ctypes.c_long(nx),
-                    ctypes.c_long(nc), ctypes.c_long(nu), ctypes.c_long(ny),
-                    Xr.ctypes.data_as(dp), Cr.ctypes.data_as(dp), Uc.ctypes.data_as(dp), Y.ctypes.data_as(dp)]
-            dll.run_loop(*args)  # warm-up: touches Y, faults its pages in
-            times = [dll.run_loop(*args) for _ in range(repeats)]
-            if min(times) < 0:
-                raise RuntimeError("the generated step returned an error in the C loop")
-            loop["configs"].append({"runs": runs, "threads": threads,
-                                    "seconds_per_step": statistics.median(times) / (runs * N),
-                                    "min_seconds_per_step": min(times) / (runs * N)})
-            if runs == 1 and ref is not None:
-                # Y row k holds the state at the start of step k: rows 0..N-1 are t_0..t_{N-1}
-                states = np.column_stack([Y[0][:, lay.sl("y", "q")], Y[0][:, lay.sl("y", "nu")],
-                                          Y[0][:, lay.sl("y", "W")]])
-                loop["agreement"] = _agreement("c_loop", states, ref, scn.dt)
-        out["c_loop"] = loop
+    out["agreement"] = agreement
     return out
 
 
@@ -895,42 +833,21 @@ def render_markdown(doc: dict) -> str:
     c = doc["routes"]["compiled"]
     b = doc["routes"]["compiled_batch"]
     out += ["", "## Where the compiled time goes", "",
-            f"* `simulate()` {_fmt_s(c['seconds_per_run'])} per run, of which the CasADi call "
+            f"* `simulate()` ({c.get('engine', 'casadi')} engine) {_fmt_s(c['seconds_per_run'])} per run, "
+            f"of which the engine call "
             f"{_fmt_s(c['call_seconds_per_run'])} ({_fmt_s(c['call_seconds_per_step'])} per step) and Python "
             f"around it {_fmt_s(c['python_seconds_per_run'])}.",
-            f"* `simulate_batch()` of {b['runs']} runs: {_fmt_s(b['seconds_per_step'])} per run-step, of which "
-            f"the CasADi calls {_fmt_s(b['call_seconds_per_step'])}; Python around them "
+            f"* `simulate_batch()` of {b['runs']} runs ({b.get('engine', 'casadi')} engine): "
+            f"{_fmt_s(b['seconds_per_step'])} per run-step, of which "
+            f"the engine call {_fmt_s(b['call_seconds_per_step'])}; Python around it "
             f"{_fmt_s(b['python_seconds_per_run'])} per run.",
-            f"* Speed-up of the CasADi call alone: {doc['speedup_call_only']['vs_numpy']:.3g}x vs numpy, "
+            f"* Speed-up of the engine call alone: {doc['speedup_call_only']['vs_numpy']:.3g}x vs numpy, "
             f"{doc['speedup_call_only']['vs_python_control']:.3g}x vs python-control."]
     p = doc.get("profile") or {}
     if "error" in p:
         out.append(f"* profile not available: {p['error']}")
     elif p:
-        out.append(f"* one compiled {p['block_steps']}-step block called alone: "
-                   f"{_fmt_s(p['block_call']['seconds_per_step'])} per step (min "
-                   f"{_fmt_s(p['block_call']['min_seconds_per_step'])}); the whole-run call (blocks chained by an "
-                   f"unrolled mapaccum): {_fmt_s(p['run_call']['seconds_per_step'])} per step (min "
-                   f"{_fmt_s(p['run_call']['min_seconds_per_step'])}).")
-        core = p.get("batch_core_seconds_per_step", {})
-        out.append(f"* `run_batch` alone ({doc['routes']['compiled_batch']['runs']} runs; no validation, no result "
-                   "objects): " + ", ".join(f"{k.replace('_', ' ')}: {_fmt_s(v['seconds_per_step'])} per run-step "
-                                            f"(min {_fmt_s(v['min_seconds_per_step'])})" for k, v in core.items())
-                   + ".")
-        cl = p.get("c_loop", {})
-        if "skipped" in cl:
-            out.append(f"* C loop: skipped ({cl['skipped']}).")
-        elif cl:
-            out.append(f"* the generated step called from a plain C loop (gcc {' '.join(cl['cflags'])}, no CasADi "
-                       "map): " + ", ".join(f"{c['runs']} run{'s' if c['runs'] > 1 else ''} in {c['threads']} "
-                                            f"thread{'s' if c['threads'] > 1 else ''}: "
-                                            f"{_fmt_s(c['seconds_per_step'])} per run-step "
-                                            f"(min {_fmt_s(c['min_seconds_per_step'])})" for c in cl["configs"])
-                       + ".")
-        s = p.get("compiled_robust_sign")
-        if s:
-            out.append(f"* `simulate()` with the `sign` robust term: {_fmt_s(s['seconds_per_run'])} per run "
-                       f"({s['instructions_per_step']} instructions per step).")
+        out += _profile_lines(doc, p)
     out += ["", "## Agreement (states x, y, theta, v, omega, W vs the compiled run)", "",
             "| route | horizon | max abs difference | tolerance | ok |", "|---|---|---|---|---|"]
     for k, v in doc["agreement"].items():
@@ -945,6 +862,44 @@ def render_markdown(doc: dict) -> str:
     out += ["", "Regenerate: `python -m toolbox bench --out reports/bench` (figures vary from run to run; "
             "`bench.json` has every sample).", ""]
     return "\n".join(out)
+
+
+def _profile_lines(doc: dict, p: dict) -> list[str]:
+    out = []
+    eng = p.get("engines", {})
+    if eng:
+        out += ["", "### The two engines side by side (same step code; medians)", "",
+                "| engine | simulate() per run | engine call per step | simulate_batch() per run-step | "
+                "engine call per run-step |", "|---|---|---|---|---|"]
+        for name, e in eng.items():
+            s1, b1 = e["single"], e["batch"]
+            out.append(f"| {name} | {_fmt_s(s1['seconds_per_run'])} (min {_fmt_s(s1['min_seconds_per_run'])}) | "
+                       f"{_fmt_s(s1['call_seconds_per_step'])} | {_fmt_s(b1['seconds_per_step'])} (min "
+                       f"{_fmt_s(b1['min_seconds_per_step'])}) | {_fmt_s(b1['call_seconds_per_step'])} |")
+        if "c" in eng and "casadi" in eng:
+            out += ["", f"C engine vs CasADi engine: {eng['casadi']['single']['seconds_per_run'] / eng['c']['single']['seconds_per_run']:.2g}x "
+                    f"faster for one run, {eng['casadi']['batch']['seconds_per_step'] / eng['c']['batch']['seconds_per_step']:.2g}x "
+                    f"for a batch of {eng['c']['batch']['runs']} in {eng['c']['batch']['threads']} threads.", ""]
+    ct = p.get("c_threads", {})
+    if ct:
+        out.append("* the C engine's batch call alone: " + ", ".join(
+            f"{k.replace('_', ' ')}: {_fmt_s(v['seconds_per_step'])} per run-step (min "
+            f"{_fmt_s(v['min_seconds_per_step'])})" for k, v in ct.items()) + ".")
+    out.append(f"* CasADi engine: one compiled {p['block_steps']}-step block called alone: "
+               f"{_fmt_s(p['block_call']['seconds_per_step'])} per step (min "
+               f"{_fmt_s(p['block_call']['min_seconds_per_step'])}); the whole-run call (blocks chained by an "
+               f"unrolled mapaccum): {_fmt_s(p['run_call']['seconds_per_step'])} per step (min "
+               f"{_fmt_s(p['run_call']['min_seconds_per_step'])}).")
+    core = p.get("batch_core_seconds_per_step", {})
+    out.append(f"* CasADi engine: `run_batch` alone ({doc['routes']['compiled_batch']['runs']} runs; no validation, "
+               "no result objects): " + ", ".join(f"{k.replace('_', ' ')}: {_fmt_s(v['seconds_per_step'])} per "
+                                                 f"run-step (min {_fmt_s(v['min_seconds_per_step'])})"
+                                                 for k, v in core.items()) + ".")
+    s = p.get("compiled_robust_sign")
+    if s:
+        out.append(f"* `simulate()` with the `sign` robust term: {_fmt_s(s['seconds_per_run'])} per run "
+                   f"({s['instructions_per_step']} instructions per step).")
+    return out
 
 
 def _write_atomic(path: Path, text: str) -> None:

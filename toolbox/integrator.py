@@ -41,7 +41,11 @@ kinematic 479, ideal-kinematic 279.
 
 Whole runs
 ----------
-Choices, measured on this machine (2 shared cores; nn step of ~860 instructions):
+Two engines call the step (:mod:`toolbox.simulate`, ``engine=``): the C engine
+(:mod:`toolbox.cloop`: the step's generated C in a plain C loop, the default with a
+compiler) and CasADi's, described here (the engine without a compiler, and the
+reference the C engine is tested against bit for bit).  CasADi's engine, choices
+measured on this machine (2 shared cores; nn step of ~860 instructions):
 
 * What is compiled: a *block* of :data:`CHUNK` = 1000 steps (:func:`build_chunk`: a
   ``mapaccum`` of 100 steps, chained ten times), generated and compiled in one C

@@ -66,7 +66,7 @@ __all__ = ["SimulationSettings", "simulate", "simulate_batch", "step_function", 
 
 #: keyword options of :func:`simulate` that ``--set`` may address (the CLI's list)
 SIMULATE_OPTIONS = ("controller_model", "plant_model", "plant", "robust", "epsilon", "gamma", "W0",
-                    "control_period", "plant_params", "controller_params", "lyapunov", "torque_limit")
+                    "control_period", "plant_params", "controller_params", "lyapunov", "torque_limit", "engine")
 
 
 @dataclass(frozen=True)

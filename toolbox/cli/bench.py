@@ -49,8 +49,11 @@ def configure(parser) -> None:
                         help="seconds of the NumPy loop that are timed (default: full)")
     parser.add_argument("--pc-horizon", type=_horizon, default=2.0, metavar="S",
                         help="seconds of the python-control run that are timed (default: 2; 'full' for all)")
+    parser.add_argument("--engine", default=None, metavar="ENGINE",
+                        help="engine of the compiled routes: c (default with a C compiler) or casadi")
     parser.add_argument("--no-profile", action="store_true",
-                        help="skip the breakdown of the compiled route (block call, C loop, batch core)")
+                        help="skip the breakdown of the compiled route (both engines side by side, thread "
+                             "scaling, CasADi block and batch calls)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -60,7 +63,7 @@ def run(args) -> int:
     settings = BenchSettings(scenario=args.scenario, robust=args.robust, repeats=args.repeats,
                              slow_repeats=args.slow_repeats, batch_runs=args.batch_runs, threads=args.threads,
                              numpy_horizon=args.numpy_horizon, pc_horizon=args.pc_horizon,
-                             profile=not args.no_profile).validate()  # UsageError -> exit code 2
+                             profile=not args.no_profile, engine=args.engine).validate()  # UsageError -> exit code 2
     doc = run_bench(settings, progress=not args.quiet)
     js, md = write_outputs(doc, args.out)
     print(render_table(doc))

@@ -5,7 +5,7 @@
 
 ``--set KEY=VALUE`` (repeatable): a key of :data:`toolbox.simulate.SIMULATE_OPTIONS`
 (``robust``, ``epsilon``, ``plant``, ``plant_model``, ``control_period``,
-``plant_params.d``, ...) sets that option of :func:`toolbox.simulate.simulate`;
+``plant_params.d``, ``engine`` = ``c`` | ``casadi``, ...) sets that option of :func:`toolbox.simulate.simulate`;
 any other key is a scenario override (``gains.k1``, ``initial.x``, ``friction``,
 ...).  Values are read as JSON (``2``, ``[18, 18]``, ``null``, ``true``), else as a
 plain string (``tanh``).  Every problem of every ``--set`` is reported at once
