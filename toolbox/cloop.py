@@ -197,20 +197,21 @@ class LoopLibrary:
         C = np.ascontiguousarray(C, dtype=np.float64)
         U = np.ascontiguousarray(U, dtype=np.float64)
         problems = []
-        if X0.ndim != 2 or X0.shape[1] != nx:
-            problems.append(f"X0 must have shape (runs, {nx}), got {X0.shape}")
-        if C.ndim != 2 or C.shape[1] != nc or C.shape[0] != X0.shape[0]:
-            problems.append(f"C must have shape ({X0.shape[0]}, {nc}), got {C.shape}")
+        runs = X0.shape[0] if X0.ndim == 2 else "runs"
+        if X0.ndim != 2 or X0.shape[1] != nx or X0.shape[0] < 1:
+            problems.append(f"X0 must have shape (runs >= 1, {nx}), got {X0.shape}")
+        if C.ndim != 2 or C.shape[1] != nc or (X0.ndim == 2 and C.shape[0] != X0.shape[0]):
+            problems.append(f"C must have shape ({runs}, {nc}), got {C.shape}")
         if U.ndim != 2 or U.shape[1] != nu or U.shape[0] < 1:
             problems.append(f"U must have shape (steps >= 1, {nu}), got {U.shape}")
-        if not isinstance(threads, int) or threads < 1:
+        if isinstance(threads, (bool, np.bool_)) or not isinstance(threads, (int, np.integer)) or threads < 1:
             problems.append(f"threads must be an integer >= 1, got {threads!r}")
         if problems:
             raise ValueError("; ".join(problems))
         n_runs, n_steps = X0.shape[0], U.shape[0]
         Y = np.empty((n_runs, n_steps, ny))
         first_nan = np.empty(n_runs, dtype=np.int64)
-        status = self._dll.nhbot_run(n_steps, n_runs, threads, X0.ctypes.data, C.ctypes.data, U.ctypes.data,
+        status = self._dll.nhbot_run(n_steps, n_runs, int(threads), X0.ctypes.data, C.ctypes.data, U.ctypes.data,
                                      Y.ctypes.data, first_nan.ctypes.data)
         if status != 0:
             raise LoopError(f"{self.path.name}: {_STATUS.get(status, f'status {status}')}")

@@ -401,6 +401,13 @@ def _constants(prep: _Prepared, lay) -> tuple[np.ndarray, np.ndarray]:
     return x0, c
 
 
+def _read_only_view(a: np.ndarray) -> np.ndarray:
+    """A view of ``a`` after making ``a`` read-only: a view of a read-only base cannot be
+    made writeable again (``a`` itself could, by whoever holds it: nobody does)."""
+    a.setflags(write=False)
+    return a.view()
+
+
 def _mark_divergence(lay, Y: np.ndarray, first_nan: int | None) -> int | None:
     """The first row of ``Y`` (N+1, ny) whose state is non-finite or beyond
     :data:`~toolbox.integrator.DIVERGENCE_LIMIT` (None if there is none); from there on
@@ -528,14 +535,12 @@ def simulate_batch(*, scenario, controller: str, variations: Sequence[Mapping[st
         problems.append("variations must be a non-empty list of override mappings "
                         "(an empty dict is the scenario as is)")
         variations = []
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        problems.append(f"threads must be an integer >= 1, got {threads!r}")
-    kw = {**_defaults(), **options}
-    unknown = sorted(set(kw) - set(_defaults()) - {"overrides", "cache"})
+    threads = _threads(problems, threads)
+    unknown = sorted(set(options) - set(_defaults()) - {"overrides", "cache"})
     if unknown:
         problems.append(f"unknown option(s) {', '.join(unknown)} (valid: {', '.join(sorted(_defaults()))}, "
                         "overrides, cache)")
-        return _raise(problems)
+    kw = {**_defaults(), **{k: v for k, v in options.items() if k not in unknown}}
     base_over = dict(kw.pop("overrides", None) or {})
     cache = kw.pop("cache", None)
     opts = _options(controller, plant_model=kw["plant_model"], controller_model=kw["controller_model"],
@@ -566,6 +571,14 @@ def simulate_batch(*, scenario, controller: str, variations: Sequence[Mapping[st
     if problems:
         return _raise(problems)
     return _run(preps, cache, threads=threads, engine=eng)
+
+
+def _threads(problems: list[str], threads) -> int:
+    """``threads`` as an int >= 1 (numpy integers accepted, bools not)."""
+    if isinstance(threads, (bool, np.bool_)) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        problems.append(f"threads must be an integer >= 1, got {threads!r}")
+        return 1
+    return int(threads)
 
 
 def _raise(problems: list[str]):
@@ -612,8 +625,7 @@ def _run(preps: list[_Prepared], cache, threads: int = 2, engine: str = "casadi"
         chunk, meta = step_function(first.plan, first.controller, cache)
     t_step = time.perf_counter() - t0
     t0 = time.perf_counter()
-    U = _stream(first.scenario, first.hold_every)
-    U.setflags(write=False)  # shared by the results (their reference is a view)
+    U = _read_only_view(_stream(first.scenario, first.hold_every))  # the results' reference is a view of it
     consts = [_constants(p, lay) for p in preps]
     X0 = np.stack([x for x, _ in consts])
     C = np.stack([c for _, c in consts])
@@ -653,10 +665,9 @@ def _run(preps: list[_Prepared], cache, threads: int = 2, engine: str = "casadi"
             Ys = [Yr[i, :n_total] for i in range(n)]
     timing = {"step_function_s": round(t_step, 6), "inputs_s": round(t_inputs, 6),
               "run_function_s": round(t_fn, 6), "run_s": round(t_run, 6), "runs_in_call": n,
-              "steps_per_run": n_total, "threads": threads if n > 1 else 1, "engine": engine,
-              "cache": meta.get("stats", {})}
-    t = first.scenario.time_grid()  # the runs share the time grid (checked by simulate_batch)
-    t.setflags(write=False)
+              "steps_per_run": n_total, "threads": min(threads, n), "engine": engine}
+    stats = meta.get("stats", {})
+    t = _read_only_view(first.scenario.time_grid())  # the runs share the time grid (checked by simulate_batch)
     rows = [_mark_divergence(lay, Y_, fn_) for Y_, fn_ in zip(Ys, first_nan)]
     # the results' arrays are views of the engine's output array: made read-only, not copied
     out = Ys[0]
@@ -665,4 +676,6 @@ def _run(preps: list[_Prepared], cache, threads: int = 2, engine: str = "casadi"
     out.setflags(write=False)
     for Y_ in Ys:  # views made before keep their own flag
         Y_.setflags(write=False)
-    return [_result(p, lay, Y_, U, meta, timing, k, t) for p, Y_, k in zip(preps, Ys, rows)]
+    # every result gets its own timing dict (a user may edit one result's settings)
+    return [_result(p, lay, Y_, U, meta, {**timing, "cache": dict(stats)}, k, t)
+            for p, Y_, k in zip(preps, Ys, rows)]

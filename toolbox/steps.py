@@ -124,7 +124,7 @@ def step_function(plan: StepPlan, controller: Controller, cache: FunctionCache |
     key = step_key(plan)
     memo_key = (str(directory), plan.name, key)
     if memo_key in _STEP_MEMO:
-        return _STEP_MEMO[memo_key]
+        return _memo_hit(_STEP_MEMO[memo_key])
     step_cache = FunctionCache(directory, cflags=STEP_CFLAGS)
     t0 = time.perf_counter()
     fn = step_cache.get(f"{plan.name}_k{CHUNK}", key, lambda: build_chunk(symbolic_step(plan, controller, cache)))
@@ -145,7 +145,7 @@ def loop_function(plan: StepPlan, controller: Controller, cache: FunctionCache |
     lkey = content_hash(key, DRIVER_SOURCE)
     memo_key = (str(directory), f"{plan.name}_loop_{lkey}")
     if memo_key in _LOOP_MEMO:
-        return _LOOP_MEMO[memo_key]
+        return _memo_hit(_LOOP_MEMO[memo_key])
     stats = {"built": 0, "deserialized": 0, "compiled": 0, "loaded": 0, "vm": 0}
     so_path = directory / f"{plan.name}_loop_{lkey}.so"
     t0 = time.perf_counter()
@@ -166,6 +166,14 @@ def loop_function(plan: StepPlan, controller: Controller, cache: FunctionCache |
     meta.update(key=key, get_s=time.perf_counter() - t0, stats=stats, engine="c")
     _LOOP_MEMO[memo_key] = (lib, meta)
     return lib, meta
+
+
+def _memo_hit(entry):
+    """A process-memo hit: the same function, with statistics of *this* call (nothing built,
+    compiled or loaded; ``memo`` 1) in a fresh metadata dict."""
+    fn, meta = entry
+    return fn, {**meta, "get_s": 0.0,
+                "stats": {"built": 0, "deserialized": 0, "compiled": 0, "loaded": 0, "vm": 0, "memo": 1}}
 
 
 def c_engine_available() -> bool:
