@@ -14,7 +14,8 @@ from Python, by one of two engines (``engine=``):
   same functions in CasADi's virtual machine.
 
 Both evaluate the same generated C code of the step, so they agree bit for bit
-(tested); the C engine is ~1.6x faster for one run and ~2.5x for a batch (bench).
+(tested); the C engine is ~1.8-2.5x faster for one run and ~2-3x for a 64-run batch
+(``reports/bench``).
 
 Inputs prepared here with numpy (all seeded, all on the step grid):
 
