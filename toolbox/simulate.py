@@ -529,7 +529,7 @@ def simulate_batch(*, scenario, controller: str, variations: Sequence[Mapping[st
     The runs share the time grid, the reference, the event times and the noise
     sequence (one input stream); a variation that changes them is rejected.
     The options are checked and the scenario is loaded once; each variation costs a
-    scenario copy with its overrides (~1 ms) and its constants."""
+    scenario copy with its overrides (~0.3 ms) and its constants."""
     problems: list[str] = []
     eng = _engine(problems, engine)
     if not isinstance(variations, Sequence) or isinstance(variations, (str, bytes)) or not variations:
