@@ -51,7 +51,7 @@ from toolbox.errors import UsageError
 if TYPE_CHECKING:  # the registry is plain data: CasADi is imported by Controller.law only
     import casadi as ca
 
-__all__ = ["ROBUST_CHOICES", "KINDS", "OUTPUTS", "Command", "Signals", "Controller", "CONTROLLERS",
+__all__ = ["ROBUST_CHOICES", "KINDS", "ENGINES", "OUTPUTS", "Command", "Signals", "Controller", "CONTROLLERS",
            "get_controller", "controller_names"]
 
 #: robust term -> (rho_sign, rho_tanh)
@@ -62,7 +62,11 @@ KINDS = ("controller", "bound")
 #: (the kinematic robot)
 OUTPUTS = ("torque", "velocity")
 #: the symbolic laws of :meth:`Controller.law`
-_FAMILIES = ("nn", "nn_literal", "computed_torque", "kinematic", "ideal_kinematic")
+_FAMILIES = ("nn", "nn_literal", "computed_torque", "kinematic", "ideal_kinematic", "fierro_lewis", "nmpc")
+#: ``Controller.engine``: ``'step'`` = the law is SX, inlined into the compiled RK4 step of the
+#: simulator; ``'solver'`` = an optimisation-based law (NMPC) solved at its own control period by
+#: :mod:`toolbox.sim.nmpc` while the plant integrates at dt (no :meth:`Controller.law`)
+ENGINES = ("step", "solver")
 
 
 @dataclass(frozen=True)
@@ -108,6 +112,7 @@ class Controller:
     ``robust``       whether the robust option applies
     ``gain_design``  ``'lqr'``: k1..k3 are designed per scenario (toolbox.design.gains) instead of read
     ``kind``         ``'controller'`` or ``'bound'`` (see the module docstring)
+    ``engine``       ``'step'`` (SX law in the compiled step) or ``'solver'`` (NMPC, own control period)
 
     Derived: :attr:`needs_dynamics` (the robot's dynamics are simulated, torques are outputs).
     """
@@ -123,11 +128,14 @@ class Controller:
     robust: bool = False
     gain_design: str | None = None
     kind: str = "controller"
+    engine: str = "step"
 
     def __post_init__(self) -> None:
         problems = []
         if self.kind not in KINDS:
             problems.append(f"kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        if self.engine not in ENGINES:
+            problems.append(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if self.output not in OUTPUTS:
             problems.append(f"output must be one of {', '.join(OUTPUTS)}, got {self.output!r}")
         if self.family not in _FAMILIES:
