@@ -344,3 +344,16 @@ def test_derivation_ctrl_c_stops_quickly_with_one_line(tmp_path):
     time.sleep(0.5)
     assert not [k for k in kids if _running(k)]
     assert not (tmp_path / "d").exists()
+
+
+def test_closed_stdout_pipe_is_quiet_not_an_internal_error():
+    """``python -m toolbox scenarios --reference | head -0``: the reader goes away before the
+    command writes; that is neither a bug (exit 1 with a traceback) nor bad input."""
+    proc = subprocess.Popen([sys.executable, "-m", "toolbox", "scenarios", "--reference"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # the reader is gone before anything is written
+    err = proc.stderr.read().decode()
+    proc.wait(timeout=60)
+    assert proc.returncode == 141, err
+    assert "Traceback" not in err and "internal error" not in err

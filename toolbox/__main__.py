@@ -8,7 +8,8 @@ fast.
 Exit codes: 0 success; 2 bad input -- a :class:`toolbox.errors.UsageError` (every
 error class of the toolbox subclasses it), printed as a message naming every
 problem, never a traceback; 1 an internal bug (any other exception): its traceback
-is printed, it is *not* disguised as bad input; 130 interrupted (Ctrl-C).
+is printed, it is *not* disguised as bad input; 130 interrupted (Ctrl-C); 141 the reader
+of standard output went away (``... | head``: like a shell's SIGPIPE, quietly).
 """
 from __future__ import annotations
 
@@ -68,6 +69,14 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # the reader closed the pipe: not a bug and not bad input.  Point stdout at devnull so
+        # the interpreter's final flush does not raise a second time (Python docs, signal module).
+        import os
+
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
     except KeyboardInterrupt:
         print(f"interrupted: python -m toolbox {args.command} stopped; outputs unchanged", file=sys.stderr)
         return 130
