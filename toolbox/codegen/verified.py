@@ -26,7 +26,7 @@ recorded (:func:`mark_loaded`); a rebuild of a role whose usual path was loaded 
 this process is published under a new name ``<stem>-<nonce><role>`` and the manifest
 points to it.
 
-Writes.  Files are given ordinary permissions (0644; shared libraries 0755;
+Writes.  Files are given ordinary permissions (0644; shared libraries and executables 0755;
 directories 0755) and moved into place with ``os.replace``; publishing holds an
 exclusive ``flock`` on the directory so that the file and its manifest change
 together (readers take no lock: they see the old entry, the new one, or a miss).
@@ -55,6 +55,8 @@ __all__ = ["FORMAT", "MANIFEST_SUFFIX", "FILE_MODE", "LIB_MODE", "DIR_MODE", "St
 FORMAT = "nhbot-cache-entry/1"
 MANIFEST_SUFFIX = ".manifest.json"
 FILE_MODE, LIB_MODE, DIR_MODE = 0o644, 0o755, 0o755
+#: roles published executable (0755): shared libraries and the compute-cost harness (toolbox/codegen/harness.py)
+EXECUTABLE_ROLES = (".so", ".exe")
 
 _ROLE_RE = re.compile(r"(\.[A-Za-z0-9_]+)+\Z")
 _STEM_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*\Z")
@@ -274,7 +276,7 @@ class Store:
         tmp = Path(tmp)
         self.open()
         try:
-            os.chmod(tmp, LIB_MODE if role == ".so" else FILE_MODE)
+            os.chmod(tmp, LIB_MODE if role in EXECUTABLE_ROLES else FILE_MODE)
             got = file_digest(tmp)
             if got is None:
                 raise FileNotFoundError(f"cannot publish {tmp}: no such file")
