@@ -177,3 +177,69 @@ def test_an_engine_failure_is_raised_not_swallowed(monkeypatch):
     monkeypatch.setattr(streaming, "BLOCK_RUNS", 2)
     with pytest.raises(LoopError, match="status 1"):
         simulate_metrics(scenario="circle", controller="kinematic", variations=[{}] * 5, overrides={"T": 0.2})
+
+
+# ------------------------------------------------------------------ fast binding of samples
+
+FAST_CASES = {
+    "line": ["params.m", "params.I", "params.d", "friction.f1", "friction.f2", "friction.step.value",
+             "friction.step.time", "initial.x", "initial.theta", "gains.k1"],
+    "ellipse": ["params.m", "payload.m", "payload.I", "payload.time", "initial.y", "initial.v"],
+}
+
+
+def _bound(scenario, controller, variations, fast):
+    from toolbox.analysis import streaming as ST
+    from toolbox.sim import simulate as S
+    from toolbox.sim.integrator import layout
+
+    ctx = ST._Context(scenario, controller, {})
+    groups, problems = ctx.bind(variations, 0, len(variations), ST._shared_signature, fast=fast)
+    rows = {}
+    for idx, preps in groups:
+        lay = layout(preps[0].plan, preps[0].options.cinfo, preps[0].options.pinfo)
+        t = preps[0].scenario.time_grid()
+        for i, p in zip(idx, preps):
+            x0, c = S._constants(p, lay)
+            rows[i] = (x0, c, ST._event_rows(p.scenario, t, 1e-9 * p.scenario.dt), p.scenario)
+    return [sorted(idx) for idx, _ in groups], problems, rows
+
+
+@pytest.mark.parametrize("scenario", sorted(FAST_CASES))
+@pytest.mark.parametrize("controller", ["nn", "computed-torque", "kinematic"])
+def test_fast_binding_equals_the_validated_scenario_copy(scenario, controller):
+    """A sample bound into a copy of the template scenario gives, bit for bit, the constants and
+    event rows of the full route (Scenario.with_overrides + _bind), and every value that breaks
+    a rule (a mass <= 0, an event after T or before 0, a negative friction, NaN) gets the same
+    problem, in the validator's words, for the same variation."""
+    rng = np.random.default_rng(5)
+    keys = FAST_CASES[scenario]
+    variations = []
+    for i in range(120):
+        var = {k: float(rng.uniform(0.5, 9.0)) for k in keys}
+        if i % 7 == 3:  # one value out of its rule
+            k = keys[int(rng.integers(len(keys)))]
+            var[k] = float(rng.choice([-1.0, 0.0, 1e3, -0.3, np.nan]))
+        variations.append(var)
+    g_full, p_full, full = _bound(scenario, controller, variations, fast=False)
+    g_fast, p_fast, fast = _bound(scenario, controller, variations, fast=True)
+    assert p_full and p_fast == p_full  # the invalid samples are reported, the same way
+    assert any("must be > 0" in p for p in p_full) or any("after the final time" in p for p in p_full)
+    assert g_fast == g_full and fast.keys() == full.keys()
+    for i in full:
+        np.testing.assert_array_equal(fast[i][0], full[i][0])
+        np.testing.assert_array_equal(fast[i][1], full[i][1])
+        assert fast[i][2] == full[i][2]
+        # the fast copy is the same scenario (values as normalised; a later with_overrides starts from it)
+        assert fast[i][3] == full[i][3]
+        assert fast[i][3].with_overrides({}) == full[i][3]
+
+
+def test_fast_binding_a_non_physical_sample_is_an_error_not_a_run():
+    variations = [{"params.m": 10.0}, {"params.m": 11.0}, {"params.m": -2.0}, {"params.m": 12.0}]
+    with pytest.raises(UsageError) as exc:
+        simulate_metrics(scenario="line", controller="nn", variations=variations,
+                         overrides={"T": 0.05, "friction.step.time": 0.02})
+    assert [p for p in exc.value.problems if p.startswith("variation 2:")] and \
+        all(p.startswith("variation 2:") for p in exc.value.problems)
+    assert "params.m" in str(exc.value) and "> 0" in str(exc.value)

@@ -43,9 +43,13 @@ Engines (``metrics_engine``)
 The runs of one engine call share the time grid, the reference and the noise; event
 times (the payload drop, the friction step) are per-run constants of the driver, so
 variations of them run together.  Variations are bound and run in blocks of
-:data:`BLOCK_RUNS`.  Per variation, Python spends ~0.7 ms binding it (a validated
-scenario copy, ``Scenario.with_overrides``: ~0.6 ms of it), against ~2 ms of engine time
-for a 20 s run at 1 ms steps on 2 cores.
+:data:`BLOCK_RUNS`.  The first variation setting a given set of keys is bound through a
+validated scenario copy (``Scenario.with_overrides``, ~0.4-0.7 ms); the next ones setting
+the same scalar keys (:data:`FAST_KEYS`: parameters, initial state, gains k1..k3, friction,
+the payload, event times) are set into a copy of it, each value checked by its key's rule
+(a value that breaks it takes the full route and is reported in the validator's words):
+~0.06-0.12 ms per variation, against ~1.5-2 ms of engine time for a 20 s run at 1 ms
+steps on 2 cores.
 """
 from __future__ import annotations
 
@@ -171,25 +175,135 @@ class _Context:
         self.opts = S._options(controller, self.sim, cache=options.get("cache"), problems=self.problems)
         self.base = S._load(self.problems, scenario)
         self.base_over = dict(S._given_overrides(self.sim, given, options) or {})
+        #: per set of variation keys, the first fully bound variation: (prep, group key)
+        self.templates: dict[frozenset, tuple[Any, Any]] = {}
+        # the designed gains of lqr-kinematic depend on the scenario: always the full route
+        self.fast_ok = self.opts is not None and self.opts.controller.gain_design != "lqr"
 
-    def bind(self, variations, start: int, stop: int, key):
+    def bind(self, variations, start: int, stop: int, key, *, fast: bool = False):
         """Variations ``start:stop`` bound to runs and grouped by ``key(S, prep)``, and their
-        problems (``variation i: ...``)."""
+        problems (``variation i: ...``).
+
+        ``fast`` (only for a ``key`` that the scalar keys of :data:`FAST_KEYS` do not change,
+        such as :func:`_shared_signature`): a variation setting the same keys as an earlier,
+        fully validated one (its *template*), all of them in :data:`FAST_KEYS`, is bound by
+        setting its values into a copy of the template's scenario (:func:`_fast_scenario`:
+        each value checked by the scenario validator's rule for that key) and then through the
+        simulator's own ``_bind``; a value that breaks its rule takes the full route, so its
+        problem is reported in the validator's words."""
         S = self.S
         problems: list[str] = []
         keys: dict[Any, tuple[list[int], list]] = {}
         for i in range(start, min(stop, len(variations))):
             mine: list[str] = []
-            over = {**self.base_over, **dict(variations[i])}
-            scn = S._with_overrides(mine, self.base, over)
-            prep = (S._bind(self.opts, scn, overrides=over, problems=mine)
-                    if self.opts is not None and scn is not None else None)
+            var = dict(variations[i])
+            over = {**self.base_over, **var}
+            prep, k = None, None
+            tkey = frozenset(var) if fast and self.fast_ok and var and all(
+                isinstance(n, str) and n in FAST_KEYS for n in var) else None
+            tmpl = self.templates.get(tkey) if tkey is not None else None
+            if tmpl is not None:
+                scn = _fast_scenario(tmpl[0].scenario, var)
+                if scn is not None:
+                    prep = S._bind(self.opts, scn, overrides=over, problems=mine)
+                    k = tmpl[1]
+            if prep is None and not mine:
+                scn = S._with_overrides(mine, self.base, over)
+                prep = (S._bind(self.opts, scn, overrides=over, problems=mine)
+                        if self.opts is not None and scn is not None else None)
+                if prep is not None:
+                    k = key(S, prep)
+                    if tkey is not None and tmpl is None:
+                        self.templates[tkey] = (prep, k)
             problems.extend(f"variation {i}: {p}" for p in mine)
             if prep is not None:
-                entry = keys.setdefault(key(S, prep), ([], []))
+                entry = keys.setdefault(k, ([], []))
                 entry[0].append(i)
                 entry[1].append(prep)
         return list(keys.values()), problems
+
+
+#: scenario keys a variation can set without rebuilding the scenario (``Context.bind(fast=True)``):
+#: key -> (table attribute, sub-table attribute or "", field, the validator's rule). Rules, as in
+#: :func:`toolbox.model.scenario._parse`: ">0", ">=0", "" (any finite number), "event" (an event
+#: time: finite, 0 <= t <= T, rounded to the step grid, its step <= N)
+FAST_KEYS: dict[str, tuple[str, str, str, str]] = {
+    **{f"params.{n}": ("params", "", n, ">0") for n in ("m", "I", "R", "r")},
+    "params.d": ("params", "", "d", ""),
+    **{f"initial.{n}": ("initial", "", n, "") for n in ("x", "y", "theta", "v", "omega")},
+    **{f"gains.{n}": ("gains", "", n, ">0") for n in ("k1", "k2", "k3")},
+    "friction.f1": ("friction", "", "f1", ">=0"),
+    "friction.f2": ("friction", "", "f2", ">=0"),
+    "friction.step.value": ("friction", "step", "value", ""),
+    "friction.step.time": ("friction", "step", "time", "event"),
+    "payload.m": ("payload", "", "m", ">0"),
+    "payload.I": ("payload", "", "I", ">0"),
+    "payload.time": ("payload", "", "time", "event"),
+}
+
+
+def _fast_scenario(tmpl, var: Mapping[str, Any]):
+    """``tmpl`` (a validated :class:`~toolbox.model.scenario.Scenario`) with the values of
+    ``var`` (keys of :data:`FAST_KEYS`) set, or None when a value breaks its key's rule or
+    its table is absent (the caller then takes the full route, which names the problem).
+
+    The values are normalised as the validator does (``float``, event times rounded onto the
+    grid by the validator's own ``_on_grid``), so that the run's constants are bit for bit
+    those of ``tmpl.with_overrides(var)``; ``_input`` (the values as given) and ``notes``
+    follow the sample, so that a later ``with_overrides`` of the result starts from it."""
+    import copy
+    import dataclasses
+
+    from toolbox.model.scenario import _on_grid
+
+    fields: dict[tuple[str, str], dict[str, float]] = {}
+    notes = list(tmpl.notes)
+    raw = dict(tmpl._input) if tmpl._input is not None else None
+    n_steps = tmpl.n_steps
+    for key, value in var.items():
+        table, sub, name, rule = FAST_KEYS[key]
+        v = checks.as_float(value)
+        if v is None or (rule == ">0" and not v > 0) or (rule == ">=0" and not v >= 0):
+            return None
+        if notes:
+            label = f"{key} = "
+            notes = [n for n in notes if not n.startswith(label)]
+        if rule == "event":
+            if not (0.0 <= v <= tmpl.T):
+                return None
+            k_ev, t_round, exact = _on_grid(v, tmpl.dt)
+            if k_ev > n_steps:
+                return None
+            if not exact:
+                notes.append(f"{key} = {v!r} is not on a step boundary: rounded to step {k_ev}, t = {t_round!r}")
+            v = t_round
+        fields.setdefault((table, sub), {})[name] = v
+        if raw is not None:  # the path to the value copied, the rest shared (nobody mutates it)
+            node = raw
+            parts = key.split(".")
+            for part in parts[:-1]:
+                child = node.get(part)
+                if not isinstance(child, dict):
+                    raw = None
+                    break
+                node[part] = child = dict(child)
+                node = child
+            if raw is not None:
+                node[parts[-1]] = value
+    new_parts: dict[str, Any] = {}
+    for (table, sub), values in sorted(fields.items(), key=lambda kv: kv[0][1]):  # a table, then its sub-table
+        obj = new_parts.get(table, getattr(tmpl, table))
+        inner = getattr(obj, sub) if (obj is not None and sub) else obj
+        if inner is None:
+            return None
+        inner = dataclasses.replace(inner, **values)
+        new_parts[table] = dataclasses.replace(obj, **{sub: inner}) if sub else inner
+    out = copy.copy(tmpl)
+    for table, obj in new_parts.items():
+        object.__setattr__(out, table, obj)
+    object.__setattr__(out, "notes", tuple(dict.fromkeys(notes)))
+    object.__setattr__(out, "_input", raw)
+    return out
 
 
 #: variations bound (scenario copies, constants) and run per engine call: memory is bounded by
@@ -215,7 +329,7 @@ def _compiled_metrics(scenario, controller, variations, threads, options, *, lan
     pending: list = []
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhbot-campaign") as pool:
         for b0 in range(0, len(variations), BLOCK_RUNS):
-            groups, mine = ctx.bind(variations, b0, b0 + BLOCK_RUNS, _shared_signature)
+            groups, mine = ctx.bind(variations, b0, b0 + BLOCK_RUNS, _shared_signature, fast=True)
             problems += mine
             for f in pending:  # the previous block: at most two blocks are held
                 f.result()  # an engine error surfaces here
