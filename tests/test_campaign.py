@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -238,6 +239,48 @@ def test_resume_after_a_kill_gives_the_uninterrupted_table_bit_for_bit(tmp_path)
     again = C.run_campaign(spec, work_dir=work, resume=True)
     assert again.timings["chunks_run"] == 0
     _frames_equal(again.to_pandas(), fresh)
+
+
+def test_resume_after_a_code_change_is_refused(tmp_path, monkeypatch):
+    """The chunk manifest records the toolbox source's digest: chunks computed by other code are
+    not mixed with this code's (refused, naming the reason); without resume the campaign starts
+    over; a manifest from before the digest existed is refused too."""
+    import json
+
+    from toolbox.studies import chunks as store
+
+    spec = C.load_spec(_spec(sample={**SMALL["sample"], "runs": 4}, vary={k: SMALL["vary"][k] for k in ("T", "mass", "friction.step.time")}))
+    work = tmp_path / "w"
+    with pytest.raises(RuntimeError, match="injected failure"):
+        C.run_campaign(spec, work_dir=work, _fail_after_chunks=1)
+    manifest = json.loads((work / "chunks" / store.MANIFEST).read_text())
+    assert manifest["source_sha256"] == store.source_digest() and len(manifest["source_sha256"]) == 64
+    # the digest is that of the files (an independent hash of toolbox/ and derivation/ sources)
+    import hashlib
+
+    import casadi
+
+    root = Path(C.__file__).resolve().parents[2]
+    h = hashlib.sha256()
+    for f in sorted([*root.glob("toolbox/**/*.py"), *root.glob("toolbox/scenarios/*.toml"),
+                     *root.glob("derivation/**/*.py")]):
+        if "__pycache__" not in f.parts:
+            h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    h.update(f"casadi {casadi.__version__}".encode())
+    assert manifest["source_sha256"] == h.hexdigest()
+    monkeypatch.setattr(store, "source_digest", lambda: "f" * 64)  # "the code changed"
+    with pytest.raises(UsageError, match="another version of the toolbox's source"):
+        C.run_campaign(spec, work_dir=work, resume=True)
+    fresh = C.run_campaign(spec, work_dir=work)  # no --resume: starts over with this code
+    assert fresh.timings["chunks_reused"] == 0
+    assert json.loads((work / "chunks" / store.MANIFEST).read_text())["source_sha256"] == "f" * 64
+    again = C.run_campaign(spec, work_dir=work, resume=True)
+    assert again.timings["chunks_run"] == 0
+    _frames_equal(again.to_pandas(), fresh.to_pandas())
+    manifest = json.loads((work / "chunks" / store.MANIFEST).read_text())
+    (work / "chunks" / store.MANIFEST).write_text(json.dumps({**manifest, "format": 1}))
+    with pytest.raises(UsageError, match="older toolbox"):
+        C.run_campaign(spec, work_dir=work, resume=True)
 
 
 @pytest.mark.slow
