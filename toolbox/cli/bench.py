@@ -2,6 +2,7 @@
 
     python -m toolbox bench [--out DIR] [--repeats N] [--slow-repeats M] [--batch-runs R]
         [--scenario line] [--robust tanh] [--pc-horizon S] [--numpy-horizon S] [--no-profile]
+        [--no-cost | --only-cost]
 
 Routes (:mod:`toolbox.studies.bench`): the compiled single run (``simulate``), a batch of
 ``--batch-runs`` runs (``simulate_batch``), the same closed loop as a plain NumPy RK4 loop
@@ -11,6 +12,11 @@ RK45).  Writes ``DIR/bench.json`` and ``DIR/bench.md`` as a pair (default DIR
 prints a table.  Every flag and ``--out`` are checked, together, before measuring
 (upper bounds included: ``--repeats`` <= 1000, ``--batch-runs`` <= 4096, ``--threads``
 <= 256, horizons <= 1e6 s or ``full``).
+
+``compute-cost.json`` (unless ``--no-cost``; ``--only-cost`` writes it alone): the compute cost per
+control step of every controller of the registry (:mod:`toolbox.studies.compute_cost`: a step law
+alone in a C loop of its own at a state of the ``line`` run at t = 1 s; a solver law's solve times
+in a closed-loop run), with the machine and date; the study takes it as ``--cost``.
 
 ``bench.json`` keys: ``scenario``, ``steps``, ``instructions_per_step``, ``routes``
 (``compiled``, ``compiled_batch`` (with ``runs``), ``numpy``, ``python_control``; each with
@@ -72,6 +78,11 @@ def configure(parser) -> None:
     parser.add_argument("--no-profile", action="store_true",
                         help="skip the breakdown of the compiled route (both engines side by side, thread "
                              "scaling, CasADi block and batch calls)")
+    parser.add_argument("--no-cost", action="store_true",
+                        help="skip the compute cost per control step of every controller (compute-cost.json)")
+    parser.add_argument("--only-cost", action="store_true",
+                        help="measure only the compute cost per control step of every controller: writes "
+                             "compute-cost.json (the study's --cost input) and leaves bench.json, bench.md alone")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -101,8 +112,18 @@ def _settings(args):
         settings.validate()
     except UsageError as exc:
         checks.extend(exc.problems)
+    if getattr(args, "no_cost", False) and getattr(args, "only_cost", False):
+        checks.add("--no-cost and --only-cost exclude each other")
     checks.done()
     return outputs, settings
+
+
+def _compute_cost(args) -> dict:
+    """The compute-cost document (:mod:`toolbox.studies.compute_cost`: every controller of the registry)."""
+    from toolbox.studies.compute_cost import measure_compute_cost
+
+    progress = None if args.quiet else (lambda msg: print(f"bench: {msg}", file=sys.stderr, flush=True))
+    return measure_compute_cost(progress=progress, errors="record").to_dict()
 
 
 def run(args) -> int:
@@ -110,9 +131,23 @@ def run(args) -> int:
     from toolbox.studies.bench import run_bench
 
     outputs, settings = _settings(args)  # UsageError -> exit code 2, before anything is measured
+    if args.only_cost:
+        from toolbox.report.bench import cost_table, write_cost
+
+        cost = _compute_cost(args)
+        path = write_cost(cost, outputs)
+        print("\n".join(cost_table(cost)[1:]))
+        print(f"wrote {path}")
+        return 0
     doc = run_bench(settings, progress=not args.quiet)
-    js, md = write_outputs(doc, outputs)
+    cost = None if args.no_cost else _compute_cost(args)
+    js, md = write_outputs(doc, outputs, cost)
     print(render_table(doc))
+    if cost is not None:
+        from toolbox.report.bench import COST_FILE, cost_table
+
+        print("\n".join(cost_table(cost)))
+        print(f"wrote {js.with_name(COST_FILE)}")
     print(f"wrote {js} and {md}")
     # The routes that evaluate the same expressions (the other engines, NumPy) must agree to
     # round-off: a disagreement there is a bug (exit 1).  python-control integrates with another

@@ -12,9 +12,13 @@ from pathlib import Path
 
 from toolbox.studies.bench import ROUTES
 
-__all__ = ["OWNED_FILES", "bench_outputs", "render_markdown", "render_table", "write_outputs"]
+__all__ = ["OWNED_FILES", "COST_FILE", "bench_outputs", "render_markdown", "render_table", "write_outputs",
+           "cost_rows", "cost_table", "cost_markdown", "write_cost"]
 
-OWNED_FILES = ("bench.json", "bench.md")
+#: ``compute-cost.json``: the compute cost per control step of every controller
+#: (:mod:`toolbox.studies.compute_cost`; the study's ``--cost`` input)
+COST_FILE = "compute-cost.json"
+OWNED_FILES = (COST_FILE, "bench.json", "bench.md")
 
 
 def _fmt_s(v: float | None) -> str:
@@ -72,8 +76,8 @@ def render_table(doc: dict) -> str:
     return "\n".join(lines)
 
 
-def render_markdown(doc: dict) -> str:
-    """``bench.md``."""
+def render_markdown(doc: dict, cost: dict | None = None) -> str:
+    """``bench.md`` (with the compute-cost section when ``cost``, the ``compute-cost.json`` document, is given)."""
     m = doc["machine"]
     out = [f"# Bench: the {doc['controller']} closed loop on `{doc['scenario']}`", "",
            f"{doc['steps']} steps of dt = {doc['dt']:g} s, robust term `{doc['robust']}` (epsilon = "
@@ -112,6 +116,7 @@ def render_markdown(doc: dict) -> str:
     elif p:
         out += _profile_lines(doc, p)
     out += campaign_markdown(doc)
+    out += cost_markdown(cost)
     out += ["", "## Agreement (states x, y, theta, v, omega, W vs the compiled run)", "",
             "| route | horizon | max abs difference | tolerance | ok |", "|---|---|---|---|---|"]
     for k, v in doc["agreement"].items():
@@ -264,13 +269,95 @@ def bench_outputs(out, *, flag: str = "--out"):
     return OutputSet(out, files=OWNED_FILES, flag=flag)
 
 
-def write_outputs(doc: dict, out) -> tuple[Path, Path]:
-    """``bench.json`` and ``bench.md`` in ``out`` (a folder or a checked :func:`bench_outputs`), as a pair."""
+def write_outputs(doc: dict, out, cost: dict | None = None) -> tuple[Path, Path]:
+    """``bench.json`` and ``bench.md`` in ``out`` (a folder or a checked :func:`bench_outputs`), as a pair;
+    with ``cost`` (the compute-cost document) ``compute-cost.json`` too, in the same set."""
     from toolbox.core.jsonio import dumps  # noqa: PLC0415
     from toolbox.core.outputs import OutputSet  # noqa: PLC0415
 
     outputs = out if isinstance(out, OutputSet) else bench_outputs(out)
     with outputs.check().staging() as stage:
+        if cost is not None:
+            stage.write_text(COST_FILE, dumps(cost, indent=1) + "\n")
         stage.write_text("bench.json", dumps(doc, indent=1) + "\n")
-        stage.write_text("bench.md", render_markdown(doc))
+        stage.write_text("bench.md", render_markdown(doc, cost))
     return outputs.out / "bench.json", outputs.out / "bench.md"
+
+
+def write_cost(cost: dict, out) -> Path:
+    """``compute-cost.json`` alone in ``out`` (``bench --only-cost``: bench.json and bench.md are left as
+    they are)."""
+    from toolbox.core.jsonio import dumps  # noqa: PLC0415
+    from toolbox.core.outputs import OutputSet  # noqa: PLC0415
+
+    outputs = out if isinstance(out, OutputSet) else bench_outputs(out)
+    with outputs.check().staging() as stage:
+        stage.write_text(COST_FILE, dumps(cost, indent=1) + "\n")
+    return outputs.out / COST_FILE
+
+
+# --------------------------------------------------------------------------- compute cost per control step
+
+COST_HEAD = ["controller", "kind", "engine", "per control step (median)", "p10 - p90", "min", "instructions",
+             "flops", "sin/cos/tanh/exp"]
+
+
+def _ns(v) -> str:
+    return "-" if v is None else _fmt_s(float(v) * 1e-9)
+
+
+def cost_rows(cost: dict) -> list[list[str]]:
+    """One row per controller of the compute-cost document (:data:`COST_HEAD`)."""
+    rows = []
+    for r in cost.get("rows", []):
+        lib = r.get("library_calls") or {}
+        libs = "/".join(str(lib.get(k, 0)) for k in ("sin", "cos", "tanh", "exp")) if lib else "-"
+        rows.append([r["controller"], r["kind"], r["engine"], _ns(r["ns_median"]),
+                     f"{_ns(r['ns_p10'])} - {_ns(r['ns_p90'])}", _ns(r["ns_min"]),
+                     "-" if r.get("n_instructions") is None else str(r["n_instructions"]),
+                     "-" if r.get("flops") is None else str(r["flops"]), libs])
+    return rows
+
+
+def _cost_machine(cost: dict) -> str:
+    m = cost.get("machine", {})
+    load = m.get("loadavg", {})
+    return (f"measured {cost.get('measured')} on {m.get('cpu_count')} CPUs ({m.get('cpu')}), {m.get('gcc')}, "
+            f"load average {load.get('before')} before / {load.get('after')} after")
+
+
+def cost_table(cost: dict | None) -> list[str]:
+    """The compute-cost lines of the printed table (none without it)."""
+    if not cost:
+        return []
+    rows = [COST_HEAD] + cost_rows(cost)
+    widths = [max(len(r[i]) for r in rows) for i in range(len(COST_HEAD))]
+    lines = ["", f"compute cost per control step ({_cost_machine(cost)}):"]
+    lines += ["  ".join(col.ljust(w) for col, w in zip(r, widths)) for r in rows]
+    lines.insert(3, "  ".join("-" * w for w in widths))
+    lines += [f"{e['controller']}: not measured ({e['error']})" for e in cost.get("errors", [])]
+    return lines
+
+
+def cost_markdown(cost: dict | None) -> list[str]:
+    """The compute-cost section of ``bench.md`` (none without it)."""
+    if not cost:
+        return []
+    st = cost.get("settings", {})
+    out = ["", "## Compute cost per control step", "",
+           f"Every controller of the registry, {_cost_machine(cost)}. Step laws: the law alone, CasADi-generated C "
+           f"compiled with `{' '.join(st.get('cflags', []))}`, timed in a C loop of its own "
+           f"({st.get('calls')} calls per sample, {st.get('repeats')} samples; inputs from each controller's run "
+           f"of `{st.get('scenario')}` at t = {st.get('t_state')} s). Solver laws: the solve time of each control "
+           "step of a closed-loop run. Written to `compute-cost.json` (the study's `--cost` input).", "",
+           "| " + " | ".join(COST_HEAD) + " |", "|" + "---|" * len(COST_HEAD)]
+    out += ["| " + " | ".join(r) + " |" for r in cost_rows(cost)]
+    solver = [r for r in cost.get("rows", []) if r.get("engine") == "solver"]
+    for r in solver:
+        out.append(f"* `{r['controller']}`: p99 {_ns(r.get('ns_p99'))}, max {_ns(r['ns_max'])} per solve; "
+                   f"iterations median {r.get('iterations_median')}, max {r.get('iterations_max')}; "
+                   f"{r.get('failures')} failed solves of {r.get('control_steps')}.")
+    for e in cost.get("errors", []):
+        out.append(f"* `{e['controller']}`: not measured ({e['error']}).")
+    out += [""] + [f"* {n}" for n in cost.get("notes", [])]
+    return out

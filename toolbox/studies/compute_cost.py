@@ -117,12 +117,14 @@ class ComputeCostResult:
     settings: Mapping[str, Any]
     measured: str  # UTC, ISO 8601
     notes: tuple[str, ...] = ()
+    #: ``(controller, message)`` of the controllers whose measurement failed (``errors="record"``)
+    errors: tuple[tuple[str, str], ...] = ()
 
     def to_dict(self) -> dict:
         """The ``compute-cost.json`` document."""
         return {"format": FORMAT, "measured": self.measured, "machine": dict(self.machine),
                 "settings": dict(self.settings), "rows": [r.to_dict() for r in self.rows],
-                "notes": list(self.notes)}
+                "errors": [{"controller": c, "error": m} for c, m in self.errors], "notes": list(self.notes)}
 
     def records(self) -> list[dict]:
         """One flat dict per controller (:meth:`ComputeCost.record`)."""
@@ -148,11 +150,15 @@ def _robust_of(controller, robust: str) -> str | None:
     return robust if controller.robust else None
 
 
-def law_function(controller, model: str = "paper", *, robust: str = "sign", cache=None):
+def law_function(controller, model: str = "paper", *, robust: str = "sign", n_weights: int | None = None,
+                 n_settings: int = 0, cache=None):
     """The SX law of ``controller`` (engine ``'step'``) alone, as a CasADi Function
-    ``cost_<name>_<model>(q, nu, W, ref, gains, switches, params) -> (u, Wdot)``.  With a robust
-    term, ``rho_sign``, ``rho_tanh`` are fixed by ``robust`` as in the simulator's step (the
-    ``switches`` input keeps its five entries; those two are ignored)."""
+    ``cost_<name>_<model>(q, nu, W, ref, gains, switches, params[, settings]) -> (u, Wdot)``.  With a
+    robust term, ``rho_sign``, ``rho_tanh`` are fixed by ``robust`` as in the simulator's step (the
+    ``switches`` input keeps its five entries; those two are ignored).  ``n_weights``: the size of
+    the weight state (default: the model's regressor weights for a learning law, else 0; the
+    simulator's layout gives it, :func:`law_inputs`); ``n_settings``: the size of the law's
+    ``settings`` input, for a law that has one (``fierro-lewis``), else 0."""
     import casadi as ca  # noqa: PLC0415
 
     from toolbox.codegen import functions as F  # noqa: PLC0415
@@ -162,7 +168,7 @@ def law_function(controller, model: str = "paper", *, robust: str = "sign", cach
     if c.engine != "step":
         raise ValueError(f"controller {c.name!r} has engine {c.engine!r}: no SX law to time")
     info = F.model_info(model, cache)
-    p = info.n_weights if c.learns else 0
+    p = (info.n_weights if c.learns else 0) if n_weights is None else int(n_weights)
     q, nu, W = ca.SX.sym("q", info.nq), ca.SX.sym("nu", 2), ca.SX.sym("W", p)
     ref, gains = ca.SX.sym("ref", len(F.REFERENCE_NAMES)), ca.SX.sym("gains", info.n_gains)
     switches, params = ca.SX.sym("switches", len(F.SWITCH_NAMES)), ca.SX.sym("params", info.n_params)
@@ -171,11 +177,18 @@ def law_function(controller, model: str = "paper", *, robust: str = "sign", cach
     if rob is not None:
         rho_sign, rho_tanh = ROBUST_CHOICES[rob]
         sw = ca.vertcat(switches[0], rho_sign, rho_tanh, switches[3], switches[4])
-    cmd = c.law(model, Signals(q, nu, W, ref, gains, sw, params), cache)
+    ins, names = [q, nu, W, ref, gains, switches, params], list(INPUT_NAMES)
+    extra = {}
+    if n_settings:
+        settings = ca.SX.sym("settings", int(n_settings))
+        ins.append(settings)
+        names.append("settings")
+        extra["settings"] = settings
+    cmd = c.law(model, Signals(q, nu, W, ref, gains, sw, params, **extra), cache)
     Wdot = cmd.Wdot if c.learns else ca.SX(0, 1)
     outs = ca.cse([cmd.u, Wdot])
     name = f"cost_{c.name.replace('-', '_')}_{F._ident(model)}"
-    return ca.Function(name, [q, nu, W, ref, gains, switches, params], outs, list(INPUT_NAMES), ["u", "Wdot"])
+    return ca.Function(name, ins, outs, names, ["u", "Wdot"])
 
 
 @dataclass(frozen=True)
@@ -188,7 +201,17 @@ class LawInputs:
     k: int
 
     def arrays(self) -> list[np.ndarray]:
-        return [np.asarray(self.values[n], dtype=float) for n in INPUT_NAMES]
+        """The inputs in the order of :func:`law_function` (``settings`` last, when present)."""
+        names = list(INPUT_NAMES) + (["settings"] if "settings" in self.values else [])
+        return [np.asarray(self.values[n], dtype=float) for n in names]
+
+    @property
+    def n_weights(self) -> int:
+        return int(np.asarray(self.values["W"]).size)
+
+    @property
+    def n_settings(self) -> int:
+        return int(np.asarray(self.values["settings"]).size) if "settings" in self.values else 0
 
 
 def _prepared(scn, controller: str, robust: str, model: str):
@@ -197,6 +220,7 @@ def _prepared(scn, controller: str, robust: str, model: str):
 
     prep = S._prepare(scn, controller, **{**S._defaults(), "robust": robust, "lyapunov": False,
                                           "overrides": None, "controller_model": model, "plant_model": model})
+    assert prep.options is not None  # _prepare binds the options
     lay = layout(prep.plan, prep.options.cinfo, prep.options.pinfo)
     _, c = S._constants(prep, lay)
     return prep, lay, c
@@ -213,7 +237,7 @@ def law_inputs(controller: str, scenario="line", *, t_state: float = 1.0, robust
 
     scn = _scenario(scenario)
     prep, lay, c = _prepared(scn, controller, robust, model)
-    assert prep.options is not None  # _prepare binds the options
+    assert prep.options is not None
     cinfo, pinfo = prep.options.cinfo, prep.options.pinfo
     k = int(round(t_state / scn.dt))
     if not 0 <= k <= scn.n_steps:
@@ -230,7 +254,8 @@ def law_inputs(controller: str, scenario="line", *, t_state: float = 1.0, robust
         q = np.concatenate([q, np.asarray(wheels[k]) if wheels is not None else np.zeros(cinfo.nq - 3)])
     ctrl = prep.controller
     nu = np.asarray(result.nu[k], dtype=float) if ctrl.needs_dynamics else np.zeros(2)
-    W = np.asarray(result.W[k], dtype=float) if ctrl.learns else np.zeros(0)
+    p = lay.sl("x", "W").stop - lay.sl("x", "W").start  # the weight state of the simulator's plan
+    W = np.asarray(result.W[k], dtype=float)[:p] if p else np.zeros(0)
     ref = np.asarray(scn.reference.sample(np.array([k * scn.dt])), dtype=float)[0]
     part = lambda name: np.asarray(c[lay.sl("c", name)], dtype=float)  # noqa: E731
     params = part("params_nominal")
@@ -241,6 +266,8 @@ def law_inputs(controller: str, scenario="line", *, t_state: float = 1.0, robust
                            for j, n in enumerate(cinfo.parameters)])
     values = {"q": q, "nu": nu, "W": W, "ref": ref, "gains": part("gains"), "switches": part("switches"),
               "params": params}
+    if "settings" in lay.c:  # a law with a settings input (fierro-lewis)
+        values["settings"] = part("settings")
     return LawInputs(values, k * scn.dt, k)
 
 
@@ -268,8 +295,8 @@ def measure_step(controller: str, scenario="line", *, t_state: float = 1.0, robu
 
     c = get_controller(controller)
     scn = _scenario(scenario)
-    fn = law_function(c, model, robust=robust)
     inputs = law_inputs(controller, scn, t_state=t_state, robust=robust, model=model)
+    fn = law_function(c, model, robust=robust, n_weights=inputs.n_weights, n_settings=inputs.n_settings)
     exe, _key = build_harness(fn, cache_dir if cache_dir is not None else default_cache_dir(), cflags=STEP_CFLAGS)
     run = run_harness(exe, inputs.arrays(), calls=calls, repeats=repeats)
     counts = op_counts(fn)
@@ -333,9 +360,13 @@ def measure_compute_cost(controllers: Sequence[str] | None = None, *, scenario="
                          robust: str = "sign", model: str = "paper", calls: int = DEFAULT_CALLS,
                          repeats: int = DEFAULT_REPEATS, solver_options: Mapping[str, Any] | None = None,
                          simulate: Callable | None = None, cache_dir=None,
-                         progress: Callable[[str], None] | None = None) -> ComputeCostResult:
+                         progress: Callable[[str], None] | None = None, errors: str = "raise") -> ComputeCostResult:
     """Every controller's cost (default: the whole registry, in its order); see the module docstring.
-    A controller whose measurement fails raises (an internal failure, not the user's input)."""
+    A controller whose measurement fails raises (``errors="raise"``: an internal failure, not the
+    user's input), or is listed in :attr:`ComputeCostResult.errors` with the exception's message
+    (``errors="record"``: the bench reports what it could measure)."""
+    if errors not in ("raise", "record"):
+        raise ValueError(f"errors must be 'raise' or 'record', got {errors!r}")
     from toolbox.model.controllers import CONTROLLERS, get_controller  # noqa: PLC0415
     from toolbox.studies.bench import _loadavg  # noqa: PLC0415
 
@@ -358,15 +389,21 @@ def measure_compute_cost(controllers: Sequence[str] | None = None, *, scenario="
     load_before = _loadavg()
     measured = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     rows = []
+    failed: list[tuple[str, str]] = []
     for n in names:
         c = get_controller(n)
         if progress is not None:
             progress(f"compute cost: {n} ({c.engine})")
-        if c.engine == "step":
-            rows.append(measure_step(n, scn, t_state=t_state, robust=robust, model=model, calls=calls,
-                                     repeats=repeats, cache_dir=cache_dir))
-        else:
-            rows.append(measure_solver(n, scn, model=model, simulate=simulate, **dict(solver_options or {})))
+        try:
+            if c.engine == "step":
+                rows.append(measure_step(n, scn, t_state=t_state, robust=robust, model=model, calls=calls,
+                                         repeats=repeats, cache_dir=cache_dir))
+            else:
+                rows.append(measure_solver(n, scn, model=model, simulate=simulate, **dict(solver_options or {})))
+        except Exception as exc:  # noqa: BLE001 - errors="record": the bench lists what could not be measured
+            if errors == "raise":
+                raise
+            failed.append((n, f"{type(exc).__name__}: {exc}"))
     steps = [r for r in rows if r.engine == "step"]
     notes = [
         f"Step laws: the law alone (CasADi-generated C, {', '.join(_cflags())}), {calls} calls per sample, "
@@ -385,7 +422,8 @@ def measure_compute_cost(controllers: Sequence[str] | None = None, *, scenario="
                 "repeats": repeats, "cflags": list(_cflags()), "controllers": names,
                 "solver_options": {k: v for k, v in dict(solver_options or {}).items()
                                    if isinstance(v, (int, float, str, bool, type(None)))}}
-    return ComputeCostResult(tuple(rows), machine_facts(load_before), settings, measured, tuple(notes))
+    return ComputeCostResult(tuple(rows), machine_facts(load_before), settings, measured, tuple(notes),
+                             tuple(failed))
 
 
 def _cflags() -> tuple[str, ...]:
