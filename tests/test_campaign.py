@@ -387,3 +387,97 @@ def test_scenario_toml_round_trips_every_builtin_scenario(name, tmp_path):
     back = load_scenario(path)
     assert back == scn
     assert back.to_dict() == scn.to_dict()
+
+
+# --------------------------------------------------------------------------- user models
+
+TOOL_ROOT = Path(__file__).resolve().parents[1]
+TOOL_ROUTE = TOOL_ROOT / "examples" / "robots" / "tool_point_route.toml"
+
+
+@pytest.mark.slow
+def test_campaign_with_a_user_model(run_cli, run_cli_subprocess, tmp_path):
+    """``campaign --model path/to/robot.py:function`` (relative to the working directory, as
+    simulate takes it): every row equals simulate + compute_metrics of the same sample on that
+    model; the model's content is in the spec digest; a worker process without the model
+    registered loads it from its (absolute) reference and gives the same numbers; the worst
+    samples' commands name the model; a bad reference exits 2 with the others' problems."""
+    import os
+    import pickle
+    import subprocess
+    import sys
+
+    import pandas as pd
+
+    from toolbox.analysis.metrics import compute_metrics
+    from toolbox.model.loader import resolve_model
+    from toolbox.sim.simulate import simulate
+
+    spec_file = tmp_path / "tool.toml"
+    spec_file.write_text(f'''name = "tool"
+scenario = "{TOOL_ROUTE}"
+controllers = ["nn", "kinematic"]
+[sample]
+runs = 3
+chunk = 2
+seed = 3
+[vary."params.J"]
+dist = "uniform"
+low = 0.08
+high = 0.12
+[vary."initial.x"]
+dist = "uniform"
+low = -0.05
+high = 0.05
+mode = "offset"
+''')
+    ref = os.path.relpath(TOOL_ROOT / "examples" / "robots" / "tool_point.py", Path.cwd()) + ":robot"
+    handle = resolve_model(str(TOOL_ROOT / "examples" / "robots" / "tool_point.py") + ":robot")
+    out = tmp_path / "out"
+    r = run_cli(["campaign", str(spec_file), "--model", ref, "--out", out, "--quiet", "--keep-worst", "1"])
+    assert r.code == 0, r.stderr
+    df = pd.read_parquet(out / "campaign.parquet")
+    assert len(df) == 6
+    doc = json.loads((out / "campaign.json").read_text())
+    assert doc["spec"]["models"]["plant_model"]["handle"] == handle
+    assert doc["spec"]["models"]["controller_model"]["reference"].startswith("/")
+    spec = C.load_spec(spec_file, models={"plant_model": ref, "controller_model": ref})
+    import dataclasses
+
+    other = {k: (r0, "tool-point@000000000000") for k, (r0, _) in spec.models.items()}
+    assert spec.digest != dataclasses.replace(spec, models=other).digest  # a changed model: another campaign
+    _, values = C.draws(spec, 0)
+    for _, row in df.iterrows():
+        over = {k: float(values[k][row["sample"]]) for k in values}
+        res = simulate(scenario=str(TOOL_ROUTE), controller=row["controller"], plant_model=handle,
+                       controller_model=handle, overrides=over)
+        m = compute_metrics(res)
+        for name in C.FLOAT_METRICS:
+            if m[name] is None:
+                assert math.isnan(row[name]), name
+            else:
+                assert row[name] == pytest.approx(m[name], rel=1e-10, abs=1e-13), name
+    worst = json.loads((out / "campaign.json").read_text())["worst"]
+    cmd = next(iter(worst.values()))[0]["commands"]["nn"]
+    assert "--plant-model" in cmd and "tool_point.py:robot" in cmd
+    # a worker process (nothing registered there): the task resolves the model from its reference
+    task = C.tasks(spec)[0]
+    assert task.models == {handle: str(TOOL_ROOT / "examples" / "robots" / "tool_point.py") + ":robot"}
+    blob = tmp_path / "task.pkl"
+    blob.write_bytes(pickle.dumps(task))
+    code = ("import pickle, sys, numpy as np; from toolbox.studies import campaign as C; "
+            "t = pickle.load(open(sys.argv[1], 'rb')); out = C.run_chunk(t); "
+            "np.savez(sys.argv[2], **out)")
+    env = {**os.environ, "PYTHONPATH": str(TOOL_ROOT)}
+    proc = subprocess.run([sys.executable, "-c", code, str(blob), str(tmp_path / "w.npz")], env=env,
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    here = C.run_chunk(task)
+    with np.load(tmp_path / "w.npz") as z:
+        for name in C.FLOAT_METRICS:
+            np.testing.assert_array_equal(z[name], here[name])
+    # a bad reference: exit 2, named, with the spec's other problems
+    bad = run_cli(["campaign", str(spec_file), "--plant-model", "nowhere.py:robot", "--runs", "0",
+                   "--out", tmp_path / "bad"])
+    assert bad.code == 2
+    assert "nowhere.py" in bad.stderr and "--runs" in bad.stderr

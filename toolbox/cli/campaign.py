@@ -2,6 +2,7 @@
 
     python -m toolbox campaign SPEC.toml [--runs N] [--seed S] [--out DIR] [--workers K]
         [--scheduler local|dask|tcp://HOST:PORT] [--resume] [--keep-worst K] [--quiet]
+        [--model MODEL] [--plant-model MODEL] [--controller-model MODEL]
 
 Samples the spec's uncertain inputs (:mod:`toolbox.studies.campaign`), runs every sample
 under every controller (the same samples for each: a paired comparison) through the
@@ -18,6 +19,12 @@ each worker needs this toolbox with its ``cluster`` extra and a C compiler, the 
 built or loaded from the worker's content-keyed cache).  The progress bar (runs/s, ETA)
 is silent with ``--quiet``, under CI, or when stderr is not a terminal.  Bad input exits
 with 2, naming every problem.
+
+``--model`` / ``--plant-model`` / ``--controller-model`` take a robot model as ``simulate``
+does (:mod:`toolbox.cli.models`: a built-in name, ``module:function`` or
+``path/to/robot.py:function``) for every run; the model's content is part of the spec's
+digest (a changed model file is another campaign for ``--resume``), and Dask workers load it
+from its reference (a file path must exist on every worker machine).
 """
 from __future__ import annotations
 
@@ -48,6 +55,9 @@ def configure(parser) -> None:
     parser.add_argument("--engine", default="streaming", choices=("streaming", "trajectory"),
                         help="metrics engine (trajectory: full trajectories + compute_metrics, the slow check)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    from toolbox.cli.models import add_model_arguments  # noqa: PLC0415
+
+    add_model_arguments(parser)
 
 
 def run(args) -> int:
@@ -64,7 +74,10 @@ def run(args) -> int:
     chk.output(outputs)
     spec = None
     try:
-        spec = C.load_spec(args.spec, runs=args.runs, seed=args.seed)
+        models = {key: ref for key, ref in (("plant_model", args.plant_model or args.model),
+                                            ("controller_model", args.controller_model or args.model))
+                  if ref is not None}
+        spec = C.load_spec(args.spec, runs=args.runs, seed=args.seed, models=models)
     except Exception as exc:  # a UsageError: its problems join the others
         from toolbox.errors import UsageError  # noqa: PLC0415
 

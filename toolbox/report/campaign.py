@@ -456,6 +456,11 @@ def reproduce_command(file: str, controller: str, options: Mapping[str, Any]) ->
     import shlex  # noqa: PLC0415
 
     sets = []
+    flags = []
+    options = dict(options)
+    for key in ("plant_model", "controller_model"):  # a model reference: simulate's own flags
+        if key in options:
+            flags += ["--" + key.replace("_", "-"), shlex.quote(str(options.pop(key)))]
 
     def walk(prefix: str, value: Any) -> None:
         if isinstance(value, Mapping):
@@ -467,7 +472,7 @@ def reproduce_command(file: str, controller: str, options: Mapping[str, Any]) ->
     for k, v in options.items():
         walk(k, v)
     return " ".join(["python -m toolbox simulate --scenario", shlex.quote(file), "--controller", controller,
-                     *[f"--set {shlex.quote(s)}" for s in sets]])
+                     *flags, *[f"--set {shlex.quote(s)}" for s in sets]])
 
 
 def _csv(df) -> str:
@@ -521,7 +526,7 @@ def write_campaign(result, out, *, worst: Mapping[str, Sequence[Mapping]] | None
                 data["description"] = (f"campaign {result.spec.name}: sample {it['sample']} of {label} "
                                        f"(rank {rank} of the worst)")
                 it["commands"] = {c: reproduce_command(f"worst/{fname}", c,
-                                                        result.spec.controller_options(j_of[label], c))
+                                                        result.spec.portable_options(j_of[label], c))
                                   for c in result.spec.controllers}
                 header = (f"Campaign {result.spec.name!r}, scenario {label}, sample {it['sample']} "
                           f"(worst rank {rank}).\nOverrides of the base scenario: "

@@ -146,6 +146,11 @@ class CampaignSpec:
     options: Mapping[str, Any]
     raw: Mapping[str, Any] = field(compare=False, repr=False)
     nominal: str = "base"
+    #: the robot models given by reference (``--model``/``--plant-model``/``--controller-model``,
+    #: or ``[options]``): option name -> (the reference, portable: a file path made absolute; its
+    #: handle in this process, :func:`toolbox.model.loader.resolve_model`). ``options`` hold the
+    #: handles; a worker process resolves the references (:func:`run_chunk`)
+    models: Mapping[str, tuple[str, str]] = field(default_factory=dict)
 
     def controller_options(self, index: int, controller: str) -> dict[str, Any]:
         """The simulator options of ``controller`` on the ``index``-th scenario: the spec's
@@ -181,7 +186,19 @@ class CampaignSpec:
         raw.setdefault("sample", {})
         raw["sample"] = {**raw["sample"], "runs": self.runs, "seed": self.seed, "method": self.method,
                          "chunk": self.chunk}
-        return {"spec": raw, "scenarios": {p.label: dict(p.data) for p in self.scenarios}}
+        out = {"spec": raw, "scenarios": {p.label: dict(p.data) for p in self.scenarios}}
+        if self.models:  # the handles name the models' content: a changed model file is another campaign
+            out["models"] = {k: {"reference": ref, "handle": h} for k, (ref, h) in sorted(self.models.items())}
+        return out
+
+    def portable_options(self, index: int, controller: str) -> dict[str, Any]:
+        """:meth:`controller_options` with each model handle replaced by its reference (what
+        another process, or ``python -m toolbox simulate --set``, can resolve)."""
+        opts = self.controller_options(index, controller)
+        for key, (ref, handle) in self.models.items():
+            if opts.get(key) == handle:
+                opts[key] = ref
+        return opts
 
     @property
     def digest(self) -> str:
@@ -304,10 +321,27 @@ def _check_binding(label: str, scn, options: Mapping[str, Mapping], problems: li
             problems.extend(f"scenario {label} under {c}: {p}" for p in exc.problems)
 
 
-def load_spec(source, *, runs: int | None = None, seed: int | None = None, chunk: int | None = None
-              ) -> CampaignSpec:
+def portable_reference(ref: Any) -> Any:
+    """A model reference that resolves from any working directory: ``path/to/robot.py:function``
+    with the path made absolute (names and ``module:function`` as they are)."""
+    if isinstance(ref, str) and ":" in ref:
+        path, _, fn = ref.rpartition(":")
+        if path.endswith(".py") and not os.path.isabs(path):
+            return f"{os.path.abspath(path)}:{fn}"
+    return ref
+
+
+MODEL_OPTIONS = ("plant_model", "controller_model")
+
+
+def load_spec(source, *, runs: int | None = None, seed: int | None = None, chunk: int | None = None,
+              models: Mapping[str, Any] | None = None) -> CampaignSpec:
     """Validate a campaign spec (a TOML path or a mapping; ``runs``/``seed``/``chunk`` replace
-    the spec's); every problem is raised at once as a :class:`UsageError`."""
+    the spec's); every problem is raised at once as a :class:`UsageError`.  ``models``:
+    ``{"plant_model": REF, "controller_model": REF}`` (either), robot models for every run
+    (a built-in name, ``module:function`` or ``path/to/robot.py:function``: what the
+    command's ``--model``/``--plant-model``/``--controller-model`` give); they join the spec's
+    ``[options]`` (naming one there too is a problem)."""
     from toolbox.model.controllers import CONTROLLERS  # noqa: PLC0415
     from toolbox.model.scenario import load_scenario  # noqa: PLC0415
     from toolbox.sim.options import SimOptions  # noqa: PLC0415
@@ -360,10 +394,28 @@ def load_spec(source, *, runs: int | None = None, seed: int | None = None, chunk
     if not isinstance(options, Mapping):
         problems.append(f"[options] must be a table of simulator options, got {checks.show(options)}")
         options = {}
+    options = dict(options) if isinstance(options, Mapping) else options
+    for key, ref in dict(models or {}).items():
+        if key not in MODEL_OPTIONS:
+            raise TypeError(f"load_spec: models keys are {MODEL_OPTIONS}, got {key!r}")  # a caller's bug
+        if ref is None:
+            continue
+        flag = "--" + key.replace("_", "-")
+        if isinstance(options, dict) and key in options:
+            problems.append(f"{flag} and the spec's [options] {key} both name the {key.split('_')[0]}'s model: "
+                            "give one")
+        elif isinstance(options, dict):
+            options[key] = portable_reference(ref)
+    handles: dict[str, tuple[str, str]] = {}
     if isinstance(options, Mapping):
         n0 = len(problems)
-        SimOptions.collect(problems, None, **dict(options))
+        sim = SimOptions.collect(problems, None, **dict(options))
         options_ok = len(problems) == n0
+        if options_ok and sim is not None:
+            for key in MODEL_OPTIONS:
+                if key in options and getattr(sim, key) != options[key]:  # a reference, resolved
+                    handles[key] = (portable_reference(options[key]), getattr(sim, key))
+                    options[key] = getattr(sim, key)
     common = _parse_vary("vary", data.get("vary"), problems)
     raw_sc = data.get("scenario")
     if isinstance(raw_sc, str):
@@ -409,7 +461,7 @@ def load_spec(source, *, runs: int | None = None, seed: int | None = None, chunk
                     _check_binding(plan.label, median, {c: options for c in known}, problems)
         raise UsageError(list(dict.fromkeys(problems)))
     spec = CampaignSpec(name, desc, tuple(plans), tuple(ctrls), method, seed_v, runs_v, chunk_v, dict(options),
-                        data, nominal)
+                        data, nominal, handles)
     for j, (plan, median) in enumerate(zip(plans, medians)):
         _check_binding(plan.label, median, {c: spec.controller_options(j, c) for c in known}, problems)
     if problems:
@@ -465,6 +517,8 @@ class ChunkTask:
     options: Mapping[str, Any]
     threads: int
     engine: str = "streaming"
+    #: model handle -> its reference, for a worker process that has not resolved it yet
+    models: Mapping[str, str] = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -511,6 +565,7 @@ def run_chunk(task: ChunkTask) -> dict[str, np.ndarray]:
     the compiled step is built or loaded from the content-keyed cache of the process)."""
     from toolbox.model.scenario import scenario_from_dict  # noqa: PLC0415
 
+    _resolve_models(task.models)
     scn = scenario_from_dict(copy.deepcopy(dict(task.scenario)), source=task.source)
     if task.engine == "trajectory":
         fn: Callable = _metrics_by_trajectory
@@ -521,18 +576,38 @@ def run_chunk(task: ChunkTask) -> dict[str, np.ndarray]:
     return {m: np.asarray(out[m]) for m in (*METRICS, "status")}
 
 
+def _resolve_models(models: Mapping[str, str]) -> None:
+    """Register the user models of a task in this process (a Dask worker's first task loads them
+    from their references); a reference that gives other content here than where the campaign
+    was started is refused (the runs would not be the spec's)."""
+    if not models:
+        return
+    from toolbox.codegen import keys  # noqa: PLC0415
+    from toolbox.model.loader import resolve_model  # noqa: PLC0415
+
+    for handle, ref in models.items():
+        if keys.is_registered(handle):
+            continue
+        got = resolve_model(ref)
+        if got != handle:
+            raise UsageError(f"model {ref!r} gives {got} in this process (a worker), but {handle} where the "
+                             "campaign was started: the model file or its nominal values differ between machines")
+
+
 def tasks(spec: CampaignSpec, *, threads: int = 2, engine: str = "streaming") -> list[ChunkTask]:
     """Every task of the campaign, in a fixed order (scenario, chunk, controller)."""
     out = []
     for j, plan in enumerate(spec.scenarios):
         _, values = draws(spec, j)
         opts = {ctrl: spec.controller_options(j, ctrl) for ctrl in spec.controllers}
+        models = {h: ref for ref, h in spec.models.values()}
         for c in range(-(-spec.runs // spec.chunk)):
             rows = range(c * spec.chunk, min((c + 1) * spec.chunk, spec.runs))
             part = {k: _frozen(col[rows.start:rows.stop].copy()) for k, col in values.items()}
             for ctrl in spec.controllers:
                 key = f"{j:02d}-{plan.label}/{ctrl}/{c:06d}"
-                out.append(ChunkTask(key, j, c, ctrl, plan.data, plan.source, part, opts[ctrl], threads, engine))
+                out.append(ChunkTask(key, j, c, ctrl, plan.data, plan.source, part, opts[ctrl], threads, engine,
+                                     models))
     return out
 
 

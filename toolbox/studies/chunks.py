@@ -48,7 +48,7 @@ def source_digest() -> str:
         if "__pycache__" in path.parts:
             continue
         h.update(path.relative_to(ROOT).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
-    h.update(f"casadi {casadi.__version__}".encode())
+    h.update(f"casadi {getattr(casadi, '__version__', '?')}".encode())
     return h.hexdigest()
 
 
