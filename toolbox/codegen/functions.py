@@ -37,7 +37,19 @@ purpose         inputs                                                 outputs
 ``wheels``      q, taubar, params                                      tau = Bbar^-1 taubar
 ``lyapunov``    q, nu, W, ref, params, gains, switches, taud           L (31), L_dot (exact, along the closed loop
                                                                        of the derived law on this model)
+``fierro_lewis  q, nu, W, ref, gains, settings, params                 tau (wheels), Wdot, vc, ec -- Fierro & Lewis
+_h<n_h>``                                                              (1998), n_h hidden units (below)
 ==============  =====================================================  ==========================================
+
+``fierro_lewis_h<n_h>`` (:func:`fierro_lewis_purpose`; :data:`SIZED_PURPOSES`): the two-layer
+network law of :mod:`derivation.fierro_lewis` (its ``tau_bar``, ``W_dot``, ``V_dot``, taken as
+derived, on the intermediates ``e``, ``v_c``, ``e_c``, ``vdot_c``), with ``n_h`` hidden units.
+``n_h`` is structural (it is in the purpose, hence in the name and the cache key); everything
+else is an input: ``W`` = the derivation's weight layout (W (n_h x 2) row-major, then V
+(7 x n_h) row-major, 9 n_h entries), ``gains`` the shared layout (k1..k3 of v_c, K4; kd and
+gamma unused), ``settings`` = ``[K_Z, Z_B, kappa_e, kappa, F_1..F_n_h, G_1..G_7]``
+(:data:`FL_SETTING_NAMES`; F, G the diagonals of the tuning gains).  Outputs as ``nn``:
+``tau = Bbar^-1 tau_bar``, ``Wdot`` (all 9 n_h weight rates, same layout), ``vc``, ``ec``.
 
 How the expressions are composed.  The control laws of the derivation are written
 in error coordinates; the functions evaluate the intermediates ``e = e_M(q, q_r)``,
@@ -78,6 +90,7 @@ name's ``model_<name>_<hash>.json``), nothing imports SymPy.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -89,13 +102,18 @@ from toolbox.codegen.cache import FunctionCache, default_cache_dir
 __all__ = [
     "PURPOSES", "EXTRA_PARAM_DEFAULTS", "ModelInfo", "model_names", "function_name", "function_key",
     "model_info", "compiled", "symbolic", "expressions", "default_cache", "source_digest",
-    "GAIN_NAMES", "SWITCH_NAMES", "REFERENCE_NAMES",
+    "GAIN_NAMES", "SWITCH_NAMES", "REFERENCE_NAMES", "SIZED_PURPOSES", "FL_SETTING_NAMES", "fierro_lewis_purpose",
 ]
 
 REPO = Path(__file__).resolve().parents[2]
 
 PURPOSES = ("plant", "plant_full", "kinematics", "tracking", "nn", "nn_literal", "nominal", "wheels",
             "lyapunov")
+#: purposes with a structural size in their name: ``fierro_lewis_h<n_h>`` (:func:`fierro_lewis_purpose`)
+SIZED_PURPOSES = ("fierro_lewis",)
+_SIZED = re.compile(r"fierro_lewis_h([1-9][0-9]{0,3})")
+#: the scalar head of the Fierro & Lewis law's ``settings`` input (then F_1..F_n_h, G_1..G_7)
+FL_SETTING_NAMES = ("K_Z", "Z_B", "kappa_e", "kappa")
 
 #: Known model names (checked against the derivation's registry by the tests); an
 #: unknown name is looked up in the registry (which imports SymPy) before failing.
@@ -157,6 +175,17 @@ def _ident(model) -> str:
     return ident if ident[:1].isalpha() or ident[:1] == "_" else f"m_{ident}"
 
 
+def fierro_lewis_purpose(n_h: int) -> str:
+    """The purpose of the Fierro & Lewis law with ``n_h`` hidden units: ``fierro_lewis_h<n_h>``."""
+    if isinstance(n_h, bool) or not isinstance(n_h, int) or not 1 <= n_h <= 9999:
+        raise ValueError(f"hidden-layer size must be an integer in 1..9999, got {n_h!r}")
+    return f"fierro_lewis_h{n_h}"
+
+
+def _known_purpose(purpose) -> bool:
+    return purpose in PURPOSES or (isinstance(purpose, str) and _SIZED.fullmatch(purpose) is not None)
+
+
 def function_name(model, purpose: str) -> str:
     """``<model>_<purpose>`` with ``-`` replaced by ``_``."""
     return f"{_ident(model)}_{purpose}"
@@ -184,8 +213,8 @@ def _check(model, purpose: str | None = None) -> None:
                 problems.append(f"unknown model {model!r}; valid: {', '.join(sorted(registry()))}")
     elif not all(hasattr(model, a) for a in ("name", "coordinates", "bodies", "inputs", "constraints")):
         problems.append(f"model must be a model name or a derivation.model.RobotModel, got {type(model).__name__}")
-    if purpose is not None and purpose not in PURPOSES:
-        problems.append(f"unknown purpose {purpose!r}; valid: {', '.join(PURPOSES)}")
+    if purpose is not None and not _known_purpose(purpose):
+        problems.append(f"unknown purpose {purpose!r}; valid: {', '.join(PURPOSES)}, fierro_lewis_h<n_h>")
     if problems:
         raise ValueError("; ".join(problems))
 
@@ -445,6 +474,47 @@ def _literal_law(D):
     return defs, tau_bar, Wdot
 
 
+_FL_MEMO: dict[tuple[str, int], object] = {}
+
+
+def _fierro_lewis(model, n_h: int):
+    """``derivation.fierro_lewis.derive_fierro_lewis`` on the model's Dynamics and Tracking
+    stages (memoised per model digest and n_h; ~3 s for n_h = 10, the proof included)."""
+    from derivation.fierro_lewis import derive_fierro_lewis, proof_holds
+
+    key = (keys.model_digest(_robot_model(model)), n_h)
+    if key not in _FL_MEMO:
+        D = _derivation(model)
+        fl = derive_fierro_lewis(D.dynamics, D.tracking, n_h)
+        if not proof_holds(fl):  # pragma: no cover - the derivation's own check
+            raise ValueError(f"{keys.model_name(model)}: the Fierro & Lewis Lyapunov cross terms do not cancel")
+        _FL_MEMO[key] = fl
+    return _FL_MEMO[key]
+
+
+def _fierro_lewis_law(model, D, n_h: int):
+    """``(inputs, intermediates, outputs)`` of ``fierro_lewis_h<n_h>``: the derivation's
+    ``tau_bar``, ``W_dot``, ``V_dot`` (in e, e_c, vc, vcdot, nu, weights, gains) on the
+    intermediates of :func:`_command_definitions` (the same vc_i, vcdot_i symbols)."""
+    import sympy as sp
+
+    from derivation import fierro_lewis as FLd
+    from derivation import symbols as S
+
+    fl = _fierro_lewis(model, n_h)
+    defs, _, vc_s = _command_definitions(D)
+    if list(vc_s) != list(FLd.VC):  # pragma: no cover - one set of symbols by construction
+        raise ValueError("the Fierro & Lewis stage and the code generator name v_c differently")
+    sym = _symbols(D)
+    settings = [FLd.K_Z, FLd.Z_B, FLd.kappa_e, S.kappa, *fl.F.diagonal(), *fl.G.diagonal()]
+    inputs = [("q", sym["q"]), ("nu", sym["nu"]), ("W", list(fl.weights)), ("ref", sym["ref"]),
+              ("gains", sym["gains"]), ("settings", settings), ("params", sym["params"])]
+    tau_w = D.dynamics.Bbar.LUsolve(sp.Matrix(fl.tau_bar))
+    outputs = [("tau", tau_w), ("Wdot", sp.Matrix(fl.weight_rates)), ("vc", D.tracking.vc),
+               ("ec", sp.Matrix(S.e_c))]
+    return inputs, defs, outputs
+
+
 def _expressions(model, purpose: str):
     """``(inputs, intermediates, outputs)``: intermediates are ``(symbol, expression)``
     definitions evaluated in order before the outputs (see :func:`_error_definitions`)."""
@@ -509,6 +579,9 @@ def _expressions(model, purpose: str):
         defs = _error_definitions(D, with_phitilde=True)
         return (ins("q", "nu", "W", "ref", "params", "gains", "switches", "taud"), defs,
                 [("L", sp.Matrix(Q["L"])), ("L_dot", sp.Matrix(Q["L_dot"]))])
+    sized = _SIZED.fullmatch(purpose)
+    if sized is not None:
+        return _fierro_lewis_law(model, D, int(sized.group(1)))
     raise ValueError(f"unknown purpose {purpose!r}")  # pragma: no cover - checked by _check
 
 

@@ -22,9 +22,15 @@ name                       law
                            (sigma_W = +1); rho = sgn | tanh(./eps) | none
 ``nn-printed``             identical except the learning sign of the printed (38) (sigma_W = -1)
 ``nn-literal``             (25), (26), (29), (38) exactly as printed (see below)
+``fierro-lewis``           Fierro & Lewis (1998): tau_bar = W^T sigma(V^T x) + K4 e_c - gamma, two-layer
+                           network tuned on line (derivation.fierro_lewis; settings: toolbox.model.fierro_lewis)
 ``computed-torque``        tau_bar = Mbar_nom vdot_c + Cbar_nom v_c + K4 e_c, the initial
                            (nominal) model; no friction compensation, no robust term
 ``computed-torque-oracle`` the same with the true current model (it sees the payload drop)
+``nmpc``                   nonlinear MPC on the nominal reduced dynamics (multiple shooting, RK4 over the
+                           control period, torque bounds; fatrop, IPOPT as the fallback), engine 'solver'
+``nmpc-rti``               the same OCP, one SQP step (qrqp, Gauss-Newton) per control period
+``nmpc-oracle``            ``nmpc`` with the true current model and friction levels (a bound)
 ``kinematic``              tau_bar = K4 e_c: no model knowledge
 ``ideal-kinematic``        the kinematic robot itself: nu = v_c exactly, qdot = S(q) v_c
 ``lqr-kinematic``          ``kinematic`` with k1..k3 designed by LQR per scenario
@@ -84,6 +90,9 @@ class Signals:
     gains: ca.SX
     switches: ca.SX
     params: ca.SX
+    #: the ``settings`` input of a law that has one (``fierro_lewis``: see
+    #: :mod:`toolbox.model.fierro_lewis`), else None
+    settings: ca.SX | None = None
 
 
 @dataclass(frozen=True)
@@ -168,6 +177,8 @@ class Controller:
 
         from toolbox.codegen import functions as F
 
+        if self.engine == "solver":  # an optimisation, not an expression: toolbox.sim.nmpc solves it
+            raise ValueError(f"controller {self.name!r} (engine 'solver') has no symbolic law")
         empty = ca.SX(0, 1)
         if self.family == "nn":
             out = F.symbolic(model, "nn", cache)(q=s.q, nu=s.nu, W=s.W, ref=s.ref, gains=s.gains,
@@ -176,6 +187,13 @@ class Controller:
         if self.family == "nn_literal":
             out = F.symbolic(model, "nn_literal", cache)(q=s.q, nu=s.nu, W=s.W, ref=s.ref, gains=s.gains,
                                                          params=s.params)
+            return Command(out["tau"], out["Wdot"], out["vc"])
+        if self.family == "fierro_lewis":  # n_h is structural: read from the size of the weight state
+            from toolbox.model.fierro_lewis import hidden_size
+
+            purpose = F.fierro_lewis_purpose(hidden_size(s.W.shape[0]))
+            out = F.symbolic(model, purpose, cache)(q=s.q, nu=s.nu, W=s.W, ref=s.ref, gains=s.gains,
+                                                    settings=s.settings, params=s.params)
             return Command(out["tau"], out["Wdot"], out["vc"])
         trk = F.symbolic(model, "tracking", cache)(q=s.q, nu=s.nu, ref=s.ref, gains=s.gains, params=s.params)
         vc = trk["vc"]
@@ -202,10 +220,23 @@ CONTROLLERS: dict[str, Controller] = {c.name: c for c in (
     Controller("nn-literal", "(25), (26), (29), (38) exactly as printed; (29) gamma = -k_d - e'_c read as "
                "-[kd_1, kd_2] - [e4, k1 e5/(k3 k3 v_r)] (k_d is a matrix in the text), Wdot = -Gamma Y^T e_c",
                "nn_literal", -1.0, True, lyapunov=("L",)),
+    Controller("fierro-lewis", "Fierro & Lewis (1998) two-layer NN law: tau_bar = W^T sigma(V^T x) + K4 e_c - gamma, "
+               "x = [1, v_c, vdot_c, nu], gamma = -K_Z (||Z||_F + Z_B) e_c - kappa c_kin, tuning laws with "
+               "e-modification (derivation.fierro_lewis); n_h hidden units, settings in the scenario's "
+               "[fierro_lewis] table", "fierro_lewis", 1.0, True),
     Controller("computed-torque", "tau_bar = Mbar_nom vdot_c + Cbar_nom v_c + K4 e_c with the nominal (initial) "
                "model; no friction compensation, no robust term", "computed_torque"),
     Controller("computed-torque-oracle", "computed torque with the true current model (sees the payload drop)",
                "computed_torque", true_model=True, kind="bound"),
+    Controller("nmpc", "nonlinear MPC on the nominal reduced dynamics (no friction, like computed-torque): multiple "
+               "shooting over N control periods (RK4, zero-order-hold torque), torque bounds, cost on position, "
+               "heading (cos/sin), speed and torque; full NLP every period (fatrop, IPOPT as the fallback), warm "
+               "started; settings in the scenario's [nmpc] table (toolbox.design.nmpc)", "nmpc", engine="solver"),
+    Controller("nmpc-rti", "nmpc as a real-time iteration: one SQP step per control period (sqpmethod + qrqp, "
+               "Gauss-Newton Hessian), warm started from the shifted previous primal-dual solution", "nmpc",
+               engine="solver"),
+    Controller("nmpc-oracle", "nmpc with the true current model (payload after the drop) and the true friction "
+               "levels (smoothed sign) in the prediction", "nmpc", true_model=True, kind="bound", engine="solver"),
     Controller("kinematic", "tau_bar = K4 e_c: velocity-error feedback without model knowledge", "kinematic"),
     Controller("ideal-kinematic", "the kinematic robot itself: nu = v_c exactly, qdot = S(q) v_c (no dynamics, "
                "torques reported as 0)", "ideal_kinematic", output="velocity", kind="bound"),

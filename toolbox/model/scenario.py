@@ -49,6 +49,8 @@ TOML layout (all tables required unless marked optional)::
     [friction]  f1, f2, step = {time, value}      # optional; step optional
     [payload]   time, m, I                        # optional: new m, I from `time` on
     [noise]     std_pose = 0, std_velocity = 0, seed = 0   # optional
+    [fierro_lewis]  n_h, F, G, kappa_e, K_Z, Z_B, kappa, W0, V0_scale, V0_seed  # optional (fierro-lewis)
+    [nmpc]      N, control_period, substeps, q_position, ..., solver, max_iter  # optional (toolbox.model.nmpc_settings)
 """
 from __future__ import annotations
 
@@ -63,6 +65,8 @@ import numpy as np
 from toolbox.core import checks, jsonio
 from toolbox.core.checks import MAX_NESTING, nesting_depth, show
 from toolbox.errors import UsageError
+from toolbox.model import fierro_lewis as FLS
+from toolbox.model import nmpc_settings as NMS
 from toolbox.model.references import Reference, ReferenceSpecError, Waypoints, reference_from_spec
 
 __all__ = [
@@ -226,7 +230,7 @@ class Noise:
 # --------------------------------------------------------------------------- validation helpers
 
 _TOP_REQUIRED = ("T", "dt", "reference", "initial", "params", "gains")
-_TOP_OPTIONAL = ("name", "description", "torque_limit", "friction", "payload", "noise")
+_TOP_OPTIONAL = ("name", "description", "torque_limit", "friction", "payload", "noise", "fierro_lewis", "nmpc")
 _TABLES = {
     "initial": (("x", "y", "theta"), ("v", "omega")),
     "params": (("m", "I", "R", "r"), ("d",)),
@@ -234,9 +238,11 @@ _TABLES = {
     "friction": (("f1", "f2"), ("step",)),
     "payload": (("time", "m", "I"), ()),
     "noise": ((), ("std_pose", "std_velocity", "seed")),
+    "fierro_lewis": ((), FLS.KEYS),  # the fierro-lewis controller's settings (toolbox.model.fierro_lewis)
+    "nmpc": ((), NMS.NMPC_KEYS),  # the NMPC controllers' settings (toolbox.model.nmpc_settings)
 }
 _STEP_KEYS = ("time", "value")
-_OPTIONAL_TABLES = ("friction", "payload", "noise")
+_OPTIONAL_TABLES = ("friction", "payload", "noise", "fierro_lewis", "nmpc")
 
 
 def _is_number(value: Any) -> bool:
@@ -477,12 +483,22 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
         if None not in (sp, sv, seed):
             noise = Noise(sp, sv, seed)
 
+    # the fierro-lewis controller's settings (absent: its defaults, toolbox.model.fierro_lewis.DEFAULTS)
+    fl_tbl = c.table(data, "fierro_lewis")
+    fierro_lewis = None
+    if fl_tbl is not None:  # the table's own check names unknown keys and bad values
+        fierro_lewis = FLS.settings_from_table(fl_tbl, c.problems)
+    # the NMPC controllers' settings (absent: toolbox.model.nmpc_settings.NMPCSettings defaults)
+    nm_tbl = sub("nmpc")
+    nmpc = NMS.parse_nmpc_table(nm_tbl, c.problems) if nm_tbl is not None else None
+
     if c.problems:
         return None, c.problems
     fields = dict(
         name=name, description=description, reference_spec=copy.deepcopy(dict(ref_spec)),
         initial=initial, T=T, dt=dt, params=params, gains=gains, friction=friction,
         payload=payload, noise=noise, torque_limit=torque_limit, extra_params=extra_params,
+        fierro_lewis=fierro_lewis, nmpc=nmpc,
     )
     return {"fields": fields, "notes": tuple(notes), "reference": reference}, []
 
@@ -513,6 +529,10 @@ class Scenario:
     torque_limit: float | None = None
     #: ``[params]`` entries beyond m, I, R, r, d: parameters of a user's robot model
     extra_params: Mapping[str, float] = field(default_factory=dict)
+    #: ``[fierro_lewis]``: settings of the fierro-lewis controller (None: its defaults)
+    fierro_lewis: FLS.FierroLewisSettings | None = None
+    #: ``[nmpc]``: settings of the NMPC controllers (None: their defaults)
+    nmpc: NMS.NMPCSettings | None = None
     notes: tuple[str, ...] = field(default=(), compare=False)
     source: str | None = field(default=None, compare=False)
     reference: Reference = field(init=False, repr=False, compare=False)
@@ -603,6 +623,10 @@ class Scenario:
             "payload": _fields_of(self.payload),
             "noise": _fields_of(self.noise),
         }
+        if self.fierro_lewis is not None:  # only when given: the other scenarios' dicts are unchanged
+            d["fierro_lewis"] = self.fierro_lewis.to_table()
+        if self.nmpc is not None:  # only when given, as [fierro_lewis]
+            d["nmpc"] = self.nmpc.to_table()
         return d
 
     def to_dict(self, *, derived: bool = False) -> dict:

@@ -71,6 +71,36 @@ DESCRIPTIONS: dict[str, tuple[str, str, str, str]] = {
     "noise.std_pose": ("number >= 0", "m, rad", "0", "standard deviation of the pose noise"),
     "noise.std_velocity": ("number >= 0", "m/s, rad/s", "0", "standard deviation of the velocity noise"),
     "noise.seed": ("integer >= 0", "", "0", "random seed"),
+    "fierro_lewis": ("table", "", "defaults below", "settings of the `fierro-lewis` controller (Fierro & Lewis "
+                                                    "1998; read by it only; K4, k1..k3 are `gains`')"),
+    "fierro_lewis.n_h": ("integer 1..64", "", "10", "hidden units (structural: each n_h is its own compiled step)"),
+    "fierro_lewis.F": ("number > 0 or n_h numbers > 0", "", "10", "output-layer tuning gain F = diag(F)"),
+    "fierro_lewis.G": ("number > 0 or 7 numbers > 0", "", "10", "input-layer tuning gain G = diag(G)"),
+    "fierro_lewis.kappa_e": ("number >= 0", "", "0.1", "e-modification gain of the tuning laws"),
+    "fierro_lewis.K_Z": ("number >= 0", "", "0.1", "robust-term gain: gamma = -K_Z (||Z||_F + Z_B) e_c"),
+    "fierro_lewis.Z_B": ("number >= 0", "", "10", "bound on the ideal weights ||Z||_F <= Z_B"),
+    "fierro_lewis.kappa": ("number in [0, 1]", "", "0", "kinematic cross-term cancellation: gamma also has "
+                                                        "-kappa c_kin (0: the law as stated)"),
+    "fierro_lewis.W0": ("number", "", "0", "initial output weights W(0) (every entry)"),
+    "fierro_lewis.V0_scale": ("number >= 0", "", "1", "initial input weights V(0) uniform in [-V0_scale, V0_scale]"),
+    "fierro_lewis.V0_seed": ("integer >= 0", "", "0", "seed of V(0) (numpy.random.default_rng)"),
+    "nmpc": ("table", "", "defaults below", "settings of the `nmpc`, `nmpc-rti`, `nmpc-oracle` controllers "
+                                            "(read by them only; toolbox.model.nmpc_settings)"),
+    "nmpc.N": ("integer 1..1000", "", "20", "prediction horizon in control periods"),
+    "nmpc.control_period": ("number > 0", "s", "0.05", "control period Tc (a multiple of dt; the "
+                                                       "`control_period` option overrides it)"),
+    "nmpc.substeps": ("integer 1..100", "", "1", "RK4 sub-steps per control period in the prediction model"),
+    "nmpc.q_position": ("number >= 0", "m^-2", "10", "weight on the position error |p - p_r|^2"),
+    "nmpc.q_heading": ("number >= 0", "", "1", "weight on 2 (1 - cos(theta - theta_r))"),
+    "nmpc.q_speed": ("2 numbers >= 0", "", "[1, 1]", "weights on (v - v_r)^2, (omega - omega_r)^2"),
+    "nmpc.r_torque": ("number >= 0", "(N m)^-2", "0.01", "weight on the wheel torques |tau|^2"),
+    "nmpc.terminal_weight": ("number >= 0", "", "10", "terminal cost = terminal_weight x the stage's state terms"),
+    "nmpc.solver": ("string", "", '"fatrop"', "NLP solver of nmpc / nmpc-oracle: fatrop (IPOPT if it cannot "
+                                              "be built) | ipopt"),
+    "nmpc.max_iter": ("integer 1..10000", "", "100", "NLP iterations per solve (nmpc-rti: one SQP step)"),
+    "nmpc.tol": ("number > 0", "", "1e-6", "NLP tolerance"),
+    "nmpc.torque_bound": ("number > 0", "N m", "5", "|wheel torque| bound of the OCP when there is no "
+                                                    "torque_limit (else the limit is the bound)"),
     # reference types
     "reference.type": ("string", "", "", "line | circle | ellipse | figure_eight | waypoints"),
     "reference[line].start": ("[x, y]", "m", "", "start point"),

@@ -12,13 +12,18 @@ RK4 stages share)::
                      vc_hold (2)]`` only with a zero-order hold
 ``c`` (per run)      ``[gains (7+p), switches (5), params_nominal (controller model),
                      params_before, params_after (plant model), f1, f2, f_step,
-                     torque_limit, dt]``
+                     torque_limit, dt, settings]`` -- ``settings`` only for a law that has them
+                     (fierro_lewis: ``[K_Z, Z_B, kappa_e, kappa, F (n_h), G (7)]``)
 ``u`` (per step)     ``[ref(t), ref(t+dt/2), ref(t+dt) (3 x 7), s_payload, s_friction,
                      noise (5: x, y, theta, v, omega), sample]``
 ``y`` (per step)     ``[q (nq), nu (2), W (p), tau (2), vc (2), extras...]`` -- the state at the
                      *start* of the step, the RK4-weighted torque ``(tau1 + 2 tau2 + 2 tau3 +
                      tau4) / 6`` that acts over the step, the command, then ``L``, ``L_dot``,
                      ``constraint_drift`` when the plan has them
+
+``p``: the weight count of the plan (:meth:`StepPlan.n_weights`: the model's regressor weights
+for the nn laws, ``9 n_h`` for fierro_lewis, whose hidden size ``n_hidden`` is structural); the
+``gains`` part always has the controller model's layout ``7 + p_model``.
 
 The true parameters of a step are ``params_before + s_payload (params_after -
 params_before)`` (events fall on step boundaries, so they are constant within a
@@ -105,6 +110,7 @@ class StepPlan:
     lyapunov: tuple[str, ...] = ()  # subset of ('L', 'L_dot')
     noise: bool = False  # the controller sees the stream's noise samples (else they are ignored)
     robust: str | None = None  # nn family: 'sign' | 'tanh' | 'none' (fixes rho_sign, rho_tanh)
+    n_hidden: int = 0  # fierro_lewis family: hidden units n_h (structural: the generated law's size), else 0
 
     @property
     def name(self) -> str:
@@ -113,7 +119,8 @@ class StepPlan:
         oracle = "_oracle" if self.true_model else ""
         robust = f"_{self.robust}" if self.robust else ""
         noise = "_noise" if self.noise else ""
-        return (f"step_{self.family}{oracle}{robust}_{F._ident(self.controller_model)}_{self.plant}_"
+        hidden = f"_h{self.n_hidden}" if self.n_hidden else ""
+        return (f"step_{self.family}{hidden}{oracle}{robust}_{F._ident(self.controller_model)}_{self.plant}_"
                 f"{F._ident(self.plant_model)}_{mode}{noise}{lyap}")
 
     def to_dict(self) -> dict:
@@ -123,10 +130,35 @@ class StepPlan:
 
     @classmethod
     def for_controller(cls, controller: Controller, *, controller_model: str, plant: str, plant_model: str,
-                       hold: bool, lyapunov: tuple[str, ...], noise: bool, robust: str | None) -> "StepPlan":
+                       hold: bool, lyapunov: tuple[str, ...], noise: bool, robust: str | None,
+                       n_hidden: int = 0) -> "StepPlan":
+        """``n_hidden``: the hidden units of a ``fierro_lewis`` law (required there, ignored otherwise)."""
+        fl = controller.family == "fierro_lewis"
+        if fl and not (isinstance(n_hidden, int) and n_hidden >= 1):
+            raise ValueError(f"a fierro_lewis plan needs n_hidden >= 1, got {n_hidden!r}")
         return cls(controller.family, controller.output, controller.true_model, controller.learns,
                    controller_model, plant, plant_model, hold, tuple(lyapunov), bool(noise),
-                   robust if controller.robust else None)
+                   robust if controller.robust else None, int(n_hidden) if fl else 0)
+
+    @property
+    def n_settings(self) -> int:
+        """Length of the law's ``settings`` input (0: the law has none)."""
+        if self.family != "fierro_lewis":
+            return 0
+        from toolbox.model.fierro_lewis import n_settings
+
+        return n_settings(self.n_hidden)
+
+    def n_weights(self, cinfo: F.ModelInfo) -> int:
+        """Entries of the weight state: the model's regressor weights for the nn laws, 9 n_h for
+        fierro_lewis (W and V), 0 without learning."""
+        if not self.learns:
+            return 0
+        if self.family == "fierro_lewis":
+            from toolbox.model.fierro_lewis import n_weights
+
+            return n_weights(self.n_hidden)
+        return cinfo.n_weights
 
 
 @dataclass(frozen=True)
@@ -163,13 +195,15 @@ def layout(plan: StepPlan, cinfo: F.ModelInfo, pinfo: F.ModelInfo) -> Layout:
     :mod:`toolbox.sim.simulate` packs the inputs through these names)."""
     plant = Plant(plan.plant, plan.plant_model)
     nq, n_plant = pinfo.nq, plant.state_size(pinfo)
-    p = cinfo.n_weights if plan.learns else 0
+    p = plan.n_weights(cinfo)
     x = [("plant", n_plant), ("W", p)]
     if plan.hold:
         x += [("u_hold", 2), ("Wdot_hold", p), ("vc_hold", 2)]
     c = [("gains", cinfo.n_gains), ("switches", len(F.SWITCH_NAMES)), ("params_nominal", cinfo.n_params),
          ("params_before", pinfo.n_params), ("params_after", pinfo.n_params), ("friction", N_FRICTION),
          ("torque_limit", 1), ("dt", 1)]
+    if plan.n_settings:  # last, so that the other parts keep their places
+        c += [("settings", plan.n_settings)]
     u = list(STREAM_PARTS)
     y = [("q", nq), ("nu", 2), ("W", p), ("tau", 2), ("vc", 2)]
     y += [(name, 1) for name in plan.lyapunov]
@@ -210,6 +244,7 @@ def build_step(plan: StepPlan, controller: Controller, cache=None) -> ca.Functio
     U = lambda name: u[lay.sl("u", name)]  # noqa: E731
 
     gains, switches, dt = Cc("gains"), Cc("switches"), Cc("dt")
+    settings = Cc("settings") if plan.n_settings else None
     if plan.robust is not None:
         # The robust variant is structural: fixing rho_sign, rho_tanh as constants lets
         # CasADi drop the unused term (tanh costs as much as a third of the step).
@@ -234,7 +269,8 @@ def build_step(plan: StepPlan, controller: Controller, cache=None) -> ca.Functio
             if plant.kind != "kinematic" else ca.SX.zeros(2)
         q_m = _coords(q_true, cinfo.nq) + noise_q
         nu_m = nu_true + noise[3:5]
-        cmd = controller.law(plan.controller_model, Signals(q_m, nu_m, W, ref, gains, switches, p_ctrl), cache)
+        cmd = controller.law(plan.controller_model, Signals(q_m, nu_m, W, ref, gains, switches, p_ctrl, settings),
+                             cache)
         uc = cmd.u
         if plan.output == "torque":
             uc = ca.fmin(ca.fmax(uc, -lim), lim)

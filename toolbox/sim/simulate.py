@@ -64,6 +64,7 @@ from toolbox.codegen import functions as F
 from toolbox.codegen.cache import FunctionCache
 from toolbox.core import checks, jsonio
 from toolbox.errors import UsageError
+from toolbox.model import fierro_lewis as FLS
 from toolbox.model import loader as model_loader
 from toolbox.model.controllers import Controller, Signals, get_controller
 from toolbox.model.plant import Plant
@@ -111,9 +112,12 @@ class SimulationSettings:
     step_key: str = ""
     n_instructions: int | None = None
     casadi: str = ca.__version__
+    #: settings of a controller beyond gains/W0 (fierro-lewis: its [fierro_lewis] table), else empty
+    controller_settings: Mapping[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         d = asdict(self)
+        d["controller_settings"] = jsonio.to_jsonable(dict(self.controller_settings))
         for k in ("gamma", "W0", "lyapunov"):
             d[k] = list(d[k])
         d["controller_params"] = dict(self.controller_params)
@@ -176,12 +180,16 @@ def controller_parameters(controller: Controller, model: str, cache=None) -> tup
     ``nn`` laws use only ``d, R, r`` (the network learns the mass terms): a nominal ``m``
     would be ignored.  Memoised per process."""
     key = (controller.name, model, id(cache))
+    if key not in _LAW_PARAMETERS and controller.engine == "solver":  # NMPC predicts with the whole model
+        _LAW_PARAMETERS[key] = F.model_info(model, cache).parameters
     if key not in _LAW_PARAMETERS:
         info = F.model_info(model, cache)
         p = ca.SX.sym("p", info.n_params)
-        sig = Signals(ca.SX.sym("q", info.nq), ca.SX.sym("nu", 2),
-                      ca.SX.sym("W", info.n_weights if controller.learns else 0), ca.SX.sym("ref", 7),
-                      ca.SX.sym("gains", info.n_gains), ca.SX.sym("switches", len(F.SWITCH_NAMES)), p)
+        fl = controller.family == "fierro_lewis"  # the parameters it uses do not depend on n_h: n_h = 1
+        n_w = (FLS.n_weights(1) if fl else info.n_weights) if controller.learns else 0
+        sig = Signals(ca.SX.sym("q", info.nq), ca.SX.sym("nu", 2), ca.SX.sym("W", n_w), ca.SX.sym("ref", 7),
+                      ca.SX.sym("gains", info.n_gains), ca.SX.sym("switches", len(F.SWITCH_NAMES)), p,
+                      ca.SX.sym("settings", FLS.n_settings(1)) if fl else None)
         cmd = controller.law(model, sig, cache)
         out = ca.vertcat(cmd.u, cmd.Wdot, cmd.vc)
         _LAW_PARAMETERS[key] = tuple(n for j, n in enumerate(info.parameters) if ca.depends_on(out, p[j]))
@@ -239,6 +247,7 @@ class _Prepared:
     hold_every: int  # steps per control period (1 = every step / continuous)
     cache: Any = None
     options: _Options | None = None
+    fierro_lewis: FLS.FierroLewisSettings | None = None  # the fierro-lewis controller's settings
 
 
 def _options(controller, sim: SimOptions | None, *, cache=None, problems: list[str]) -> _Options | None:
@@ -299,12 +308,20 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
         scn = scn.with_overrides(mine) if mine else scn
     p = cinfo.n_weights
     g = scn.gains
-    gam = _weights(problems, "gamma", g.Gamma if sim.gamma is None else sim.gamma, p,
-                   source="" if sim.gamma is not None else " (scenario gains.Gamma)")
-    w0 = _weights(problems, "W0", g.W0 if sim.W0 is None else sim.W0, p,
-                  source="" if sim.W0 is not None else " (scenario gains.W0)")
+    fls = None
+    if ctrl.family == "fierro_lewis":  # its own weights (W, V) and tuning gains: the [fierro_lewis] table
+        fls, gam, w0 = _fierro_lewis_weights(problems, scn, sim)
+    else:
+        gam = _weights(problems, "gamma", g.Gamma if sim.gamma is None else sim.gamma, p,
+                       source="" if sim.gamma is not None else " (scenario gains.Gamma)")
+        w0 = _weights(problems, "W0", g.W0 if sim.W0 is None else sim.W0, p,
+                      source="" if sim.W0 is not None else " (scenario gains.W0)")
     hold_every = 1
     period = sim.control_period
+    if period is None and ctrl.engine == "solver":  # NMPC runs at its own period: the [nmpc] table's
+        from toolbox.model.nmpc_settings import NMPCSettings
+
+        period = (scn.nmpc or NMPCSettings()).control_period
     if period is not None:
         ratio = period / scn.dt
         if not period <= scn.t_final:
@@ -338,7 +355,7 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
     noisy = scn.noise is not None and (scn.noise.std_pose > 0 or scn.noise.std_velocity > 0)
     plan = StepPlan.for_controller(ctrl, controller_model=opts.controller_model, plant=opts.plant_kind,
                                    plant_model=opts.plant_model, hold=period is not None, lyapunov=opts.lyapunov,
-                                   noise=noisy, robust=opts.robust)
+                                   noise=noisy, robust=opts.robust, n_hidden=fls.n_h if fls is not None else 0)
     settings = SimulationSettings(
         scenario=scn.name, controller=ctrl.name, controller_model=opts.controller_model, plant=opts.plant_kind,
         plant_model=opts.plant_model, robust=opts.robust if ctrl.robust else None,
@@ -346,8 +363,27 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
         W0=w0 if ctrl.learns else (), control_period=period, dt=scn.dt, n_steps=scn.n_steps,
         t_final=scn.t_final, controller_params=cpar, plant_params=ppar, torque_limit=limit,
         lyapunov=opts.lyapunov, overrides=dict(overrides or {}), record_every=sim.record_every,
-        step_function=plan.name)
-    return _Prepared(scn, ctrl, settings, plan, hold_every, opts.cache, opts)
+        step_function=plan.name, controller_settings=fls.to_table() if fls is not None else {})
+    return _Prepared(scn, ctrl, settings, plan, hold_every, opts.cache, opts, fls)
+
+
+def _fierro_lewis_weights(problems: list[str], scn: Scenario, sim: SimOptions):
+    """``(settings, gamma, W0)`` of the fierro-lewis controller: the scenario's [fierro_lewis]
+    table (absent: its defaults); W0 from the table (W(0) = W0, V(0) seeded), or the ``W0``
+    option (9 n_h entries, or equal entries broadcast); ``gamma`` does not apply (its tuning
+    gains are F and G) and is recorded empty."""
+    fls = scn.fierro_lewis if scn.fierro_lewis is not None else FLS.FierroLewisSettings()
+    if sim.gamma is not None:
+        problems.append("gamma does not apply to controller 'fierro-lewis' (its tuning gains are "
+                        "fierro_lewis.F and fierro_lewis.G: --set fierro_lewis.F=VALUE)")
+    if sim.W0 is not None:
+        w0 = _weights(problems, "W0", sim.W0, fls.n_weights)
+        if w0 is None:
+            problems[-1] = (f"W0 has {len(sim.W0)} entries but controller 'fierro-lewis' with n_h = {fls.n_h} has "
+                            f"{fls.n_weights} weights (W: 2 n_h, then V: 7 n_h; or equal entries to broadcast)")
+    else:
+        w0 = tuple(float(w) for w in fls.initial_weights())
+    return fls, (), w0
 
 
 def _with_overrides(problems: list[str], scn: Scenario | None, overrides) -> Scenario | None:
@@ -457,9 +493,10 @@ def _constants(prep: _Prepared, lay) -> tuple[np.ndarray, np.ndarray]:
             if name in pinfo.parameters:
                 p_after[pinfo.parameters.index(name)] = value
     fr = scn.friction
+    # the gamma part of the gains layout is the model's (fierro-lewis has none: zeros)
+    gamma = st.gamma if prep.controller.learns and prep.fierro_lewis is None else (0.0,) * cinfo.n_weights
     parts_c = {
-        "gains": [g.k1, g.k2, g.k3, *g.K4, *g.kd,
-                  *(st.gamma if prep.controller.learns else (0.0,) * cinfo.n_weights)],
+        "gains": [g.k1, g.k2, g.k3, *g.K4, *g.kd, *gamma],
         "switches": prep.controller.switches(st.robust or "none", st.epsilon or 1.0),
         "params_nominal": [st.controller_params[n] for n in cinfo.parameters],
         "params_before": p_before,
@@ -468,6 +505,8 @@ def _constants(prep: _Prepared, lay) -> tuple[np.ndarray, np.ndarray]:
         "torque_limit": [math.inf if st.torque_limit is None else st.torque_limit],
         "dt": [scn.dt],
     }
+    if prep.fierro_lewis is not None:
+        parts_c["settings"] = prep.fierro_lewis.settings_vector()
     c = _pack(lay, "c", parts_c)
     plant = Plant(st.plant, st.plant_model)
     init = scn.initial
@@ -632,6 +671,10 @@ def simulate(*, scenario, controller: str, plant_model: str = DEFAULTS["plant_mo
     prep = _prepare_options(scenario, controller, sim, cache, problems, _given_overrides(sim, options, kwargs))
     if problems:
         _raise(problems)
+    if prep.controller.engine == "solver":  # NMPC: the solver at its control period (toolbox.sim.nmpc)
+        from toolbox.sim.nmpc import run_nmpc
+
+        return run_nmpc(prep, cache)
     return _run([prep], cache, engine=eng)[0]
 
 
@@ -684,6 +727,10 @@ def simulate_batch(*, scenario, controller: str, variations: Sequence[Mapping[st
                             "noise, or the controller/plant/models)")
     if problems:
         _raise(problems)
+    if preps[0].controller.engine == "solver":  # NMPC: one run after the other (toolbox.sim.nmpc)
+        from toolbox.sim.nmpc import run_nmpc
+
+        return [run_nmpc(prep, cache) for prep in preps]
     return _run(preps, cache, threads=threads, engine=eng)
 
 
