@@ -355,3 +355,34 @@ def test_engines_agree_bit_for_bit(period):
     assert a.settings["engine"] == "c" and b.settings["engine"] == "casadi"
     for name in ("t", "q", "nu", "W", "tau", "vc"):
         assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name, strict=True)
+
+
+@pytest.mark.skipif(not compiler_available(), reason="the compiled metrics engines need gcc")
+def test_streaming_metrics_engines_agree_with_the_reference():
+    """simulate_metrics (the campaign engine) is generic over controllers: its compiled scalar and
+    lane drivers give the metrics of simulate_batch + compute_metrics."""
+    from toolbox.analysis.streaming import simulate_metrics
+
+    over = {**LOOP, "T": 0.4}
+    var = [{"initial.x": 2.0 + 0.1 * i} for i in range(3)]
+    got = {eng: simulate_metrics(scenario="line", controller="fierro-lewis", variations=var, overrides=over,
+                                 metrics_engine=eng) for eng in ("reference", "scalar", "lanes")}
+    assert np.isfinite(got["reference"]["final_position_error"]).all()
+    assert np.isnan(got["reference"]["diverged_at"]).all()
+    for name, a in got["reference"].items():
+        for eng in ("scalar", "lanes"):
+            assert_allclose(got[eng][name], a, rtol=1e-12, atol=1e-14, err_msg=f"{eng}: {name}")
+
+
+def test_a_warm_run_imports_no_sympy():
+    """The warm path (every function in the cache: the test above built them) imports neither
+    SymPy nor the derivation."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from toolbox.sim.simulate import simulate; "
+            f"r = simulate(scenario='line', controller='fierro-lewis', overrides={LOOP!r}); "
+            "print(r.success, sorted(m for m in sys.modules if m.split('.')[0] in ('sympy', 'derivation')))")
+    simulate(scenario="line", controller="fierro-lewis", overrides=LOOP)  # warm in this cache
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "True []", out
