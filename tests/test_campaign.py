@@ -481,3 +481,64 @@ mode = "offset"
                    "--out", tmp_path / "bad"])
     assert bad.code == 2
     assert "nowhere.py" in bad.stderr and "--runs" in bad.stderr
+
+
+# --------------------------------------------------------------------------- solver controllers (NMPC)
+
+SOLVER = {
+    "name": "solver",
+    "scenario": "line",
+    "controllers": ["nn", "nmpc"],
+    "sample": {"method": "random", "seed": 11, "runs": 3, "chunk": 2},
+    "vary": {
+        "T": {"dist": "fixed", "value": 0.5},
+        "friction.step.time": {"dist": "uniform", "low": 0.1, "high": 0.4},
+        "mass": {"keys": ["params.m"], "dist": "uniform", "low": 0.8, "high": 1.2, "mode": "scale"},
+    },
+}
+
+
+@pytest.mark.slow
+def test_a_solver_controller_runs_sample_by_sample_with_the_same_metrics(tmp_path):
+    """A controller with engine "solver" (nmpc) cannot be compiled into the lane engine: its
+    campaign rows come from simulate + compute_metrics of the same samples (checked against
+    simulate() run here), with the progress reported per run, and resume gives the
+    uninterrupted table bit for bit."""
+    from toolbox.analysis.metrics import compute_metrics
+    from toolbox.model.controllers import get_controller
+    from toolbox.sim.simulate import simulate
+
+    assert get_controller("nmpc").engine == "solver" and C.solver_controller("nmpc")
+    assert not C.solver_controller("nn")
+    spec = C.load_spec(SOLVER)
+    fresh = C.run_campaign(spec, work_dir=tmp_path / "fresh")
+    df = fresh.to_pandas()
+    assert len(df) == 6 and set(df["controller"]) == {"nn", "nmpc"}
+    _, values = C.draws(spec, 0)
+    opts = spec.controller_options(0, "nmpc")
+    for s in range(3):
+        over = {k: float(values[k][s]) for k in values}
+        m = compute_metrics(simulate(scenario="line", controller="nmpc", overrides=over, **opts))
+        row = df[(df["sample"] == s) & (df["controller"] == "nmpc")].iloc[0]
+        for name in C.FLOAT_METRICS:
+            if m[name] is None:
+                assert math.isnan(row[name]), name
+            else:
+                assert row[name] == pytest.approx(m[name], rel=1e-12, abs=0), name
+        assert bool(row["diverged"]) == m["diverged"]
+    # per-run progress of a solver task (the compiled tasks report per chunk)
+    task = next(t for t in C.tasks(spec) if t.controller == "nmpc")
+    calls: list[int] = []
+    C.run_chunk(task, calls.append)
+    assert calls == [1] * task.n
+    # the trajectory engine takes the same route for it
+    traj = C.run_campaign(spec, engine="trajectory").to_pandas()
+    sel = traj["controller"] == "nmpc"
+    _frames_equal(traj[sel].reset_index(drop=True), df[df["controller"] == "nmpc"].reset_index(drop=True))
+    # resume after a kill
+    work = tmp_path / "killed"
+    with pytest.raises(RuntimeError, match="injected failure"):
+        C.run_campaign(spec, work_dir=work, _fail_after_chunks=2)
+    resumed = C.run_campaign(spec, work_dir=work, resume=True)
+    assert resumed.timings["chunks_reused"] == 2
+    _frames_equal(resumed.to_pandas(), df)

@@ -40,6 +40,11 @@ Engines (``metrics_engine``)
     group of variations sharing one input stream (the definition the engines are tested
     against; stores the trajectories of one group at a time).
 
+A controller with ``engine == "solver"`` (the NMPC family: an optimisation per control
+period, no law to compile into the step) runs whatever ``metrics_engine`` says, one
+variation at a time, through ``simulate_batch`` + ``compute_metrics`` (slow, the same
+metrics; ``progress=callable`` is called with 1 after each run).
+
 The runs of one engine call share the time grid, the reference and the noise; event
 times (the payload drop, the friction step) are per-run constants of the driver, so
 variations of them run together.  Variations are bound and run in blocks of
@@ -104,12 +109,51 @@ def simulate_metrics(*, scenario, controller: str, variations: Sequence[Mapping[
     if problems:
         raise UsageError(problems)
     engine = options.pop("metrics_engine", None)
+    progress = options.pop("progress", None)
+    if _engine_of(controller) == "solver":  # NMPC: no compiled law to put in the lanes
+        return _per_run_metrics(scenario=scenario, controller=controller, variations=variations,
+                                threads=threads, progress=progress, **options)
     if engine == "reference" or not c_engine_available():
         return _reference_metrics(scenario=scenario, controller=controller, variations=variations,
                                   threads=threads, **options)
     if engine not in (None, "lanes", "scalar"):
         raise UsageError([f"metrics_engine must be 'lanes', 'scalar' or 'reference', got {checks.show(engine)}"])
     return _compiled_metrics(scenario, controller, variations, threads, options, lanes=engine != "scalar")
+
+
+def _engine_of(controller) -> str | None:
+    """``Controller.engine`` of a registered controller name (None for anything else: the
+    binding reports it)."""
+    from toolbox.model.controllers import CONTROLLERS
+
+    ctrl = CONTROLLERS.get(controller) if isinstance(controller, str) else None
+    return getattr(ctrl, "engine", None) if ctrl is not None else None
+
+
+def _per_run_metrics(*, scenario, controller, variations, threads, progress=None, **options
+                     ) -> dict[str, np.ndarray]:
+    """A controller that the compiled step cannot hold (``engine == "solver"``: NMPC solves an
+    optimisation every control period): every variation is validated first (every problem
+    raised at once), then run on its own through
+    :func:`~toolbox.sim.simulate.simulate_batch` and measured by ``compute_metrics`` (the
+    metrics' definition); one trajectory is held at a time.  ``progress(1)`` after each run."""
+    from toolbox.analysis.metrics import compute_metrics
+    from toolbox.sim import simulate as S
+
+    ctx = _Context(scenario, controller, options)
+    _, problems = ctx.bind(variations, 0, len(variations), lambda S_, prep: 0, fast=True)
+    problems = ctx.problems + problems
+    if problems:
+        raise UsageError(list(dict.fromkeys(problems)))
+    out = _empty(len(variations))
+    for i, var in enumerate(variations):
+        (res,) = S.simulate_batch(scenario=scenario, controller=controller, variations=[var], threads=threads,
+                                  **options)
+        _store(out, i, compute_metrics(res))
+        del res
+        if progress is not None:
+            progress(1)
+    return out
 
 
 def _reference_metrics(*, scenario, controller, variations, threads, **options) -> dict[str, np.ndarray]:

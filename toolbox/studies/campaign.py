@@ -560,19 +560,36 @@ def _metrics_by_trajectory(*, scenario, controller, variations, threads, **optio
     return out
 
 
-def run_chunk(task: ChunkTask) -> dict[str, np.ndarray]:
+def solver_controller(name: str) -> bool:
+    """Whether ``name``'s law is an optimisation solved per control period (``Controller.engine
+    == "solver"``, the NMPC family): its runs go one by one through ``simulate_batch`` +
+    ``compute_metrics`` (:func:`toolbox.analysis.streaming.simulate_metrics` routes them),
+    with either campaign engine."""
+    from toolbox.model.controllers import CONTROLLERS  # noqa: PLC0415
+
+    ctrl = CONTROLLERS.get(name)
+    return ctrl is not None and getattr(ctrl, "engine", "step") == "solver"
+
+
+def run_chunk(task: ChunkTask, progress: Callable[[int], Any] | None = None) -> dict[str, np.ndarray]:
     """The metric arrays of one task (runs in a worker: everything it needs is in ``task``;
-    the compiled step is built or loaded from the content-keyed cache of the process)."""
+    the compiled step is built or loaded from the content-keyed cache of the process).
+    ``progress(k)``: called after runs finish (per run for a solver controller), never
+    more than ``task.n`` in all."""
     from toolbox.model.scenario import scenario_from_dict  # noqa: PLC0415
 
     _resolve_models(task.models)
     scn = scenario_from_dict(copy.deepcopy(dict(task.scenario)), source=task.source)
-    if task.engine == "trajectory":
+    extra: dict[str, Any] = {}
+    if task.engine == "trajectory" and not solver_controller(task.controller):
         fn: Callable = _metrics_by_trajectory
     else:
         from toolbox.analysis.streaming import simulate_metrics as fn  # noqa: PLC0415
+
+        if progress is not None and solver_controller(task.controller):
+            extra["progress"] = progress
     out = fn(scenario=scn, controller=task.controller, variations=task.variations, threads=task.threads,
-             **dict(task.options))
+             **dict(task.options), **extra)
     return {m: np.asarray(out[m]) for m in (*METRICS, "status")}
 
 
@@ -752,20 +769,27 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
     n_written = [0]
     bar = _progress(sum(t.n for t in todo), quiet)
     bar.update(sum(t.n for t in todo if t.key in results))
+    shown: dict[str, int] = {}  # runs of a running task already on the bar (a solver controller's, per run)
+
+    def progress_for(task: ChunkTask) -> Callable[[int], None]:
+        def step(k: int) -> None:
+            shown[task.key] = shown.get(task.key, 0) + k
+            bar.update(k)
+        return step
 
     def done(task: ChunkTask, out: Mapping[str, np.ndarray]) -> None:
         results[task.key] = out
         if st is not None:
             st.write(task.key, out)
         n_written[0] += 1
-        bar.update(task.n)
+        bar.update(task.n - shown.pop(task.key, 0))
         if _fail_after_chunks is not None and n_written[0] >= _fail_after_chunks:
             raise RuntimeError(f"injected failure after {n_written[0]} chunks")
 
     t_run = time.perf_counter()
     try:
         if scheduler == "local":
-            _run_local(pending, workers, done)
+            _run_local(pending, workers, done, progress_for)
         else:
             _run_dask(pending, scheduler, workers, dask_processes, done)
     finally:
@@ -784,10 +808,13 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
     return CampaignResult(spec, cols, info, timings)
 
 
-def _run_local(pending: Sequence[ChunkTask], workers: int, done) -> None:
+def _run_local(pending: Sequence[ChunkTask], workers: int, done, progress_for=None) -> None:
+    def run(t: ChunkTask):
+        return run_chunk(t, progress_for(t) if progress_for is not None else None)
+
     if workers == 1:
         for t in pending:
-            done(t, run_chunk(t))
+            done(t, run(t))
         return
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait  # noqa: PLC0415
 
@@ -795,7 +822,7 @@ def _run_local(pending: Sequence[ChunkTask], workers: int, done) -> None:
         it = iter(pending)
         running = {}
         for t in it:  # at most 2 x workers queued: chunk results stay few in memory
-            running[pool.submit(run_chunk, t)] = t
+            running[pool.submit(run, t)] = t
             if len(running) >= 2 * workers:
                 break
         while running:
@@ -805,7 +832,7 @@ def _run_local(pending: Sequence[ChunkTask], workers: int, done) -> None:
                 done(t, f.result())
                 nxt = next(it, None)
                 if nxt is not None:
-                    running[pool.submit(run_chunk, nxt)] = nxt
+                    running[pool.submit(run, nxt)] = nxt
 
 
 def _run_dask(pending: Sequence[ChunkTask], scheduler: str, workers: int, processes: bool, done) -> None:
