@@ -192,6 +192,8 @@ def run(args) -> int:
     metrics = compute_metrics(result)
     doc = {"scenario": result.scenario, "controller": result.controller, "settings": result.settings,
            "metrics": metrics}
+    if result.solver is not None:  # an optimisation-based controller (NMPC): its solves, failures listed
+        doc["solver"] = _solver_record(result)
     if outputs is not None:
         with outputs.staging() as stage:
             npz = stage.path("result.npz")
@@ -201,6 +203,32 @@ def run(args) -> int:
             doc["result"] = {"file": "result.npz", "sha256": _file_digest(npz)}
             stage.write_json("metrics.json", doc, indent=2)
     print(jsonio.dumps(metrics, indent=2))
+    if result.solver is not None:
+        rec = _solver_record(result)
+        print(f"solver: {rec['solver']} ({rec['method']}), {rec['n_solves']} solves, {rec['n_failed']} failed"
+              + (f" (fallbacks: {rec['fallbacks']})" if rec["n_failed"] else "")
+              + f"; solve time median {rec['solve_time_ms']['median']:.3g} ms, p99 {rec['solve_time_ms']['p99']:.3g}"
+              f" ms, max {rec['solve_time_ms']['max']:.3g} ms; iterations median {rec['iterations_median']:g}"
+              + (f"; {rec['note']}" if rec["note"] else ""), file=sys.stderr)
     if not result.success:
         print(f"note: {result.message}", file=sys.stderr)
     return 0
+
+
+def _solver_record(result) -> dict:
+    """The solver summary of an NMPC run and every failed control step (time, status, fallback)."""
+    import numpy as np
+
+    sv = result.solver
+    times = np.asarray(sv["solve_time"], dtype=float) * 1e3
+    ok = np.asarray(sv["success"], dtype=bool)
+    failed = [{"t": float(sv["t"][j]), "status": sv["status"][j], "fallback": sv["fallback"][j]}
+              for j in np.flatnonzero(~ok)]
+    return {"solver": sv["solver"], "method": sv["method"], "note": sv.get("note", ""), "n_solves": int(ok.size),
+            "n_failed": int((~ok).sum()),
+            "fallbacks": {f: sum(1 for x in failed if x["fallback"] == f) for f in {x["fallback"] for x in failed}},
+            "solve_time_ms": {"median": float(np.median(times)) if times.size else float("nan"),
+                              "p99": float(np.percentile(times, 99)) if times.size else float("nan"),
+                              "max": float(times.max()) if times.size else float("nan")},
+            "iterations_median": float(np.median(sv["iterations"])) if ok.size else float("nan"),
+            "failed_steps": failed}

@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -270,12 +271,12 @@ class NMPCSolver:
     # -- construction
     def _nlp(self, solver: str):
         s, n_g = self.ocp.settings, self.ocp.nlp["g"].shape[0]
-        base = {"expand": True, "print_time": False, "error_on_fail": False}
+        base: dict[str, Any] = {"expand": True, "print_time": False, "error_on_fail": False}
         if solver == "fatrop":
             if not ca.has_nlpsol("fatrop"):
                 self.note = "fatrop is not available in this CasADi build: IPOPT is used"
             else:
-                opts = {**base, "structure_detection": "auto", "equality": [True] * n_g, "debug": False,
+                opts: dict[str, Any] = {**base, "structure_detection": "auto", "equality": [True] * n_g, "debug": False,
                         "fatrop": {"print_level": 0, "max_iter": self.max_iter, "tol": s.tol}}
                 try:
                     return "fatrop", ca.nlpsol("nmpc_fatrop", "fatrop", self.ocp.nlp, opts)
@@ -293,7 +294,7 @@ class NMPCSolver:
         lam_g = ca.SX.sym("lam_g", nlp["g"].shape[0])
         H = ca.triu(lam_f * 2 * ca.mtimes(J.T, J))  # Gauss-Newton: the constraints' curvature left out
         hess = ca.Function("nmpc_gn_hess", [w, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["hess"])
-        opts = {"expand": True, "print_time": False, "error_on_fail": False, "qpsol": "qrqp",
+        opts: dict[str, Any] = {"expand": True, "print_time": False, "error_on_fail": False, "qpsol": "qrqp",
                 "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
                                   "error_on_fail": False},
                 "hess_lag": hess, "max_iter": self.max_iter,
@@ -323,7 +324,9 @@ class NMPCSolver:
                                False)
         st = self.function.stats()
         w = np.asarray(sol["x"]).ravel()
-        status = str(st.get("return_status", "unknown"))
+        status = st.get("return_status", "unknown")
+        if not isinstance(status, str):  # fatrop: an integer code, and CasADi's unified status
+            status = f"{self.solver} status {status} ({st.get('unified_return_status', '?')})"
         iters = int(st.get("iter_count", 0) or 0)
         finite = bool(np.all(np.isfinite(w)))
         if self.method == "rti":

@@ -115,9 +115,10 @@ def _problems(values: Mapping[str, Any], where: str) -> list[str]:
         number(name, True)
     for name in ("q_position", "q_heading", "r_torque", "terminal_weight"):
         number(name, False)
-    qs = values.get("q_speed")
-    if isinstance(qs, (str, bytes)) or not hasattr(qs, "__len__") or len(qs) != 2 or any(
-            isinstance(v, bool) or checks.as_float(v) is None or not checks.as_float(v) >= 0 for v in qs):
+    qs: Any = values.get("q_speed")
+    entries = list(qs) if isinstance(qs, (list, tuple)) else []
+    floats = [checks.as_float(v) for v in entries]
+    if len(entries) != 2 or any(f is None or not f >= 0 for f in floats):
         p.append(f"{pre}q_speed must be 2 finite numbers >= 0, got {checks.show(qs)}")
     if values.get("solver") not in NMPC_SOLVERS:
         p.append(f"{pre}solver must be one of {', '.join(NMPC_SOLVERS)}, got {checks.show(values.get('solver'))}")

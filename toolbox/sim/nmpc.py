@@ -9,8 +9,9 @@ Every control period ``Tc = H dt`` (the ``[nmpc]`` table's ``control_period``, o
 2. *solve* the OCP of :mod:`toolbox.design.nmpc` with the reference nodes ``r(t_i + k Tc)``,
    warm-started from the shifted previous solution (the RTI variant also from its shifted
    multipliers);
-3. *hold* the first planned torque (clipped to the scenario's torque limit, as every
-   controller's) over the next ``H`` plant steps.
+3. *hold* the first planned torque (clipped to the OCP's bound, which an interior-point solution
+   may pass by its tolerance, and to the scenario's torque limit, as every controller's) over the
+   next ``H`` plant steps.
 
 The plant is the compiled step's own arithmetic: the SX step function of
 :func:`toolbox.sim.integrator.build_step` for a zero-order-hold plan, whose held input
@@ -154,7 +155,9 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
     success = np.zeros(n_ctrl, dtype=bool)
     status: list[str] = []
     fallback: list[str] = []
-    w_prev = lam_g = lam_x = None
+    w_prev: np.ndarray | None = None
+    lam_g: np.ndarray | None = None
+    lam_x: np.ndarray | None = None
     plan_u = None  # the last successful plan's torques, and how many periods ago it was made
     age = 0
     probe = _segment(step, 1)
@@ -192,7 +195,7 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
         else:
             w0 = ocp.shift(w_prev)
             w0[ocp.x_index(0)] = x_meas
-            if method == "rti":
+            if method == "rti" and lam_g is not None and lam_x is not None:
                 out = solver.solve(p, w0, ocp.shift_constraints(lam_g), ocp.shift(lam_x))
             else:
                 out = solver.solve(p, w0)
@@ -206,11 +209,11 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
             fallback.append("none")
         else:
             age += 1
-            if plan_u is not None:
+            if plan_u is not None and w_prev is not None:
                 tau = plan_u[min(age, ocp.N - 1)]
                 vc = ocp.states(w_prev)[min(age + 1, ocp.N), nq_c:]
                 w_prev = ocp.shift(w_prev)  # the next warm start continues the last good plan
-                if lam_g is not None:
+                if lam_g is not None and lam_x is not None:
                     lam_g, lam_x = ocp.shift_constraints(lam_g), ocp.shift(lam_x)
                 fallback.append("previous-plan")
             elif np.all(np.isfinite(out.w)):
@@ -221,6 +224,7 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
                 tau, vc = np.zeros(2), nu_m
                 fallback.append("zero")
         x = x.copy()
+        tau = np.clip(tau, -bound, bound)  # an interior-point solution may pass the bound by its tolerance
         x[sl_uh] = np.fmin(np.fmax(tau, -limit), limit)  # the saturation every controller gets
         x[sl_vh] = vc
         seg = _segment(step, n)

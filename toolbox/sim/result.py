@@ -123,6 +123,17 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _frozen_any(v: Any) -> Any:
+    """An array of any dtype as a read-only array (float ones as :func:`_frozen`); other values as they are."""
+    if not isinstance(v, np.ndarray):
+        return v
+    if v.dtype == np.float64:
+        return _frozen(v)
+    out = np.array(v, copy=True)
+    out.setflags(write=False)
+    return out
+
+
 def _read_only(a: np.ndarray) -> bool:
     """``a`` and every array it is a view of are read-only numpy arrays.  A view of a
     read-only base cannot be made writeable again; the base itself could be, by whoever
@@ -157,6 +168,10 @@ class SimulationResult:
     success: bool = True
     message: str = ""
     diverged_at: float | None = None
+    #: per-control-step solver record of an optimisation-based controller (NMPC, see
+    #: :mod:`toolbox.sim.nmpc`): ``solve_time`` (s), ``iterations``, ``success`` (bool) as arrays,
+    #: ``status`` (list of str), ...; None for the other controllers
+    solver: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
         problems: list[str] = []
@@ -217,6 +232,8 @@ class SimulationResult:
             problems.append(f"diverged_at must be a finite time or None, got {self.diverged_at!r}")
         if not isinstance(self.settings, Mapping):
             problems.append("settings must be a mapping")
+        if self.solver is not None and not isinstance(self.solver, Mapping):
+            problems.append(f"solver must be a mapping or None, got {type(self.solver).__name__}")
         if problems:
             raise ResultError(problems)
         for name, arr in arrays.items():
@@ -227,6 +244,8 @@ class SimulationResult:
         object.__setattr__(self, "success", bool(self.success))
         if self.diverged_at is not None:
             object.__setattr__(self, "diverged_at", float(self.diverged_at))
+        if self.solver is not None:
+            object.__setattr__(self, "solver", {k: _frozen_any(v) for k, v in self.solver.items()})
 
     # -- sizes
     @property
@@ -335,6 +354,11 @@ class SimulationResult:
         }
         payload = {name: getattr(self, name) for name in _ARRAYS}
         payload.update({f"extra__{k}": v for k, v in self.extras.items()})
+        if self.solver is not None:  # arrays as arrays (no pickle), the rest (str lists, numbers) in the JSON
+            arrays = {k: v for k, v in self.solver.items() if isinstance(v, np.ndarray)}
+            meta["solver"] = {k: v for k, v in self.solver.items() if k not in arrays}
+            meta["solver_arrays"] = sorted(arrays)
+            payload.update({f"solver__{k}": v for k, v in arrays.items()})
         payload["meta"] = np.array(jsonio.dumps(meta, indent=None))
         with path.open("wb") as fh:
             np.savez_compressed(fh, **payload)
@@ -352,9 +376,13 @@ class SimulationResult:
                     raise ResultError([f"{path}: not a simulation result file (format {fmt!r})"])
                 arrays = {name: data[name] for name in _ARRAYS}
                 extras = {k: data[f"extra__{k}"] for k in meta["extras"]}
+                solver = None
+                if meta.get("solver") is not None:
+                    solver = {**meta["solver"], **{k: data[f"solver__{k}"] for k in meta.get("solver_arrays", [])}}
             kw = dict(scenario=meta["scenario"], controller=meta["controller"],
                       events=tuple((t, label) for t, label in meta["events"]), settings=meta["settings"],
-                      success=meta["success"], message=meta["message"], diverged_at=meta["diverged_at"])
+                      success=meta["success"], message=meta["message"], diverged_at=meta["diverged_at"],
+                      solver=solver)
         except ResultError:
             raise
         except (OSError, EOFError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as exc:
