@@ -39,6 +39,9 @@ CASES = {
     "line-nn-noise-seeds": ("line", "nn", {"T": 1.0, "friction.step.time": 0.5, "noise.std_pose": 1e-3,
                                            "noise.std_velocity": 1e-3}, [
         {"noise.seed": 1}, {"noise.seed": 2}, {"noise.seed": 1, "params.m": 11.0}]),  # two streams
+    # a step controller with other weights than nn's (issue 12): the engine follows the layout
+    "line-fierro-lewis": ("line", "fierro-lewis", {"T": 2.0, "friction.step.time": 1.0}, [
+        {}, {"params.m": 12.0}, {"initial.x": 0.3}, {"friction.step.time": 1.5}]),
 }
 #: simulation options of a case besides the overrides
 CASE_OPTIONS = {"ellipse-nn-hold": {"control_period": 0.01}}
