@@ -29,7 +29,7 @@ derivation: $(STAMP)
 study: derivation
 	$(PY) -m toolbox linearize --out reports/control --gains-study
 	$(PY) -m toolbox verify --out reports/lyapunov
-	$(PY) -m toolbox study --out reports/paper-study
+	$(PY) -m toolbox study --out reports/paper-study $(if $(wildcard reports/bench/compute-cost.json),--cost reports/bench/compute-cost.json)
 
 bench: $(STAMP)
 	$(PY) -m toolbox bench --out reports/bench

@@ -2,21 +2,25 @@
 
     python -m toolbox bench [--out DIR] [--repeats N] [--slow-repeats M] [--batch-runs R]
         [--scenario line] [--robust tanh] [--pc-horizon S] [--numpy-horizon S] [--no-profile]
-        [--no-cost | --only-cost]
+        [--model MODEL | --plant-model MODEL --controller-model MODEL]
+        [--only-cost]
 
 Routes (:mod:`toolbox.studies.bench`): the compiled single run (``simulate``), a batch of
 ``--batch-runs`` runs (``simulate_batch``), the same closed loop as a plain NumPy RK4 loop
 (lambdified derivation expressions) and through python-control (``input_output_response``,
-RK45).  Writes ``DIR/bench.json`` and ``DIR/bench.md`` as a pair (default DIR
+RK45).  ``--model`` (and ``--plant-model`` / ``--controller-model``) take a built-in name or a
+user model reference, as for ``simulate``; every route then runs those models (the campaign
+section, which measures the paper's model, is skipped).  Writes ``DIR/bench.json`` and ``DIR/bench.md`` as a pair (default DIR
 ``reports/bench``; other files in DIR are left alone, :mod:`toolbox.report.bench`) and
 prints a table.  Every flag and ``--out`` are checked, together, before measuring
 (upper bounds included: ``--repeats`` <= 1000, ``--batch-runs`` <= 4096, ``--threads``
 <= 256, horizons <= 1e6 s or ``full``).
 
-``compute-cost.json`` (unless ``--no-cost``; ``--only-cost`` writes it alone): the compute cost per
-control step of every controller of the registry (:mod:`toolbox.studies.compute_cost`: a step law
-alone in a C loop of its own at a state of the ``line`` run at t = 1 s; a solver law's solve times
-in a closed-loop run), with the machine and date; the study takes it as ``--cost``.
+``compute-cost.json`` (unless ``--no-profile``, which skips both breakdowns; ``--only-cost`` writes it
+alone, leaving ``bench.json`` and ``bench.md`` as they are): the compute cost per control step of every
+controller of the registry on ``--scenario`` (:mod:`toolbox.studies.compute_cost`: a step law alone
+in a C loop of its own at the state of its run at t = 1 s; a solver law's solve times in a
+closed-loop run), with the machine and the date; the study takes it as ``--cost``.
 
 ``bench.json`` keys: ``scenario``, ``steps``, ``instructions_per_step``, ``routes``
 (``compiled``, ``compiled_batch`` (with ``runs``), ``numpy``, ``python_control``; each with
@@ -76,14 +80,17 @@ def configure(parser) -> None:
     parser.add_argument("--engine", default=None, metavar="ENGINE",
                         help="engine of the compiled routes: c (default with a C compiler) or casadi")
     parser.add_argument("--no-profile", action="store_true",
-                        help="skip the breakdown of the compiled route (both engines side by side, thread "
-                             "scaling, CasADi block and batch calls)")
-    parser.add_argument("--no-cost", action="store_true",
-                        help="skip the compute cost per control step of every controller (compute-cost.json)")
+                        help="skip the breakdowns: the compiled route's (both engines side by side, thread "
+                             "scaling, CasADi block and batch calls) and the compute cost per control step of "
+                             "every controller (compute-cost.json)")
     parser.add_argument("--only-cost", action="store_true",
-                        help="measure only the compute cost per control step of every controller: writes "
-                             "compute-cost.json (the study's --cost input) and leaves bench.json, bench.md alone")
+                        help="measure only the compute cost per control step of every controller (on --scenario): "
+                             "writes compute-cost.json (the study's --cost input) and leaves bench.json, bench.md "
+                             "alone")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    from toolbox.cli.models import add_model_arguments
+
+    add_model_arguments(parser)
 
 
 def _settings(args):
@@ -106,14 +113,17 @@ def _settings(args):
         before = len(checks.problems)
         checks.number(flag, getattr(args, field), low=0, low_open=True, high=MAX_HORIZON_S)
         values[field] = getattr(args, field) if len(checks.problems) == before else defaults[field]
+    from toolbox.cli.models import model_options
+
+    models = model_options(args, checks.problems)  # --model / --plant-model / --controller-model, resolved
     settings = BenchSettings(scenario=args.scenario, robust=args.robust, profile=not args.no_profile,
-                             engine=args.engine, **values)
+                             engine=args.engine, **models, **values)
     try:
         settings.validate()
     except UsageError as exc:
         checks.extend(exc.problems)
-    if getattr(args, "no_cost", False) and getattr(args, "only_cost", False):
-        checks.add("--no-cost and --only-cost exclude each other")
+    if getattr(args, "no_profile", False) and getattr(args, "only_cost", False):
+        checks.add("--no-profile and --only-cost exclude each other (--only-cost measures a breakdown alone)")
     checks.done()
     return outputs, settings
 
@@ -123,7 +133,7 @@ def _compute_cost(args) -> dict:
     from toolbox.studies.compute_cost import measure_compute_cost
 
     progress = None if args.quiet else (lambda msg: print(f"bench: {msg}", file=sys.stderr, flush=True))
-    return measure_compute_cost(progress=progress, errors="record").to_dict()
+    return measure_compute_cost(scenario=args.scenario, progress=progress, errors="record").to_dict()
 
 
 def run(args) -> int:
@@ -140,7 +150,7 @@ def run(args) -> int:
         print(f"wrote {path}")
         return 0
     doc = run_bench(settings, progress=not args.quiet)
-    cost = None if args.no_cost else _compute_cost(args)
+    cost = None if args.no_profile else _compute_cost(args)  # --no-profile: the routes only
     js, md = write_outputs(doc, outputs, cost)
     print(render_table(doc))
     if cost is not None:

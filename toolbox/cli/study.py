@@ -11,7 +11,9 @@ before the first simulation.  Progress goes to stderr, a summary to stdout.
 The report's inputs from the other commands are explicit: ``--errata`` (the
 derivation's ``errata.json``), ``--linearization`` (``linearize``'s
 ``linearization.json``; its ``linearization.md`` / ``gains.md`` beside it are linked)
-and ``--verify-report`` (``verify``'s ``verify.md``, linked).  Left out, each defaults
+and ``--verify-report`` (``verify``'s ``verify.md``, linked); ``--cost`` (the bench's
+``compute-cost.json``: the compute cost per control step of every controller, measured by
+``python -m toolbox bench``; the study times nothing itself) has no default.  Left out, each of the other three defaults
 to the folder layout of ``make study``, *next to* ``--out``: ``OUT/../derivation/errata.json``,
 ``OUT/../control/linearization.json``, ``OUT/../lyapunov/verify.md``, used when present;
 ``none`` leaves an input out.  A path given explicitly must exist.
@@ -38,6 +40,10 @@ def configure(parser) -> None:
                         "OUT/../control/linearization.json when present; 'none': no table)")
     parser.add_argument("--verify-report", metavar="PATH", help="verify's verify.md to link (default: "
                         "OUT/../lyapunov/verify.md when present; 'none': no link)")
+    parser.add_argument("--cost", metavar="PATH",
+                        help="the bench's compute-cost.json (python -m toolbox bench; make study passes "
+                             "reports/bench/compute-cost.json when it exists): the section of tracking error against "
+                             "compute cost per control step (default: none; the study itself times nothing)")
     parser.add_argument("--scenario", action="append", metavar="NAME",
                         help="scenario(s) to run (repeat or comma-separate; default: all)")
     parser.add_argument("--controller", action="append", metavar="NAME",
@@ -65,6 +71,8 @@ def _command(args) -> str:
     if argv[:1] == ["study"]:
         return "python -m toolbox " + " ".join(shlex.quote(a) for a in argv)
     parts = ["python -m toolbox study", f"--out {shlex.quote(str(args.out))}"]
+    if getattr(args, "cost", None):
+        parts.append(f"--cost {shlex.quote(str(args.cost))}")
     for s in args.scenario or []:
         parts.append(f"--scenario {shlex.quote(s)}")
     for c in args.controller or []:
@@ -106,7 +114,7 @@ def resolve_inputs(args, checks) -> dict[str, Path | None]:
 def run(args) -> int:
     from toolbox.cli.args import Checks, selection
     from toolbox.errors import UsageError
-    from toolbox.report.study import load_errata, load_linearization, report_outputs, write_report
+    from toolbox.report.study import load_compute_cost, load_errata, load_linearization, report_outputs, write_report
     from toolbox.studies.study import run_study, study_plan
 
     checks = Checks()
@@ -133,6 +141,15 @@ def run(args) -> int:
                 errata = value
             else:
                 linearization = value
+    cost = None
+    if args.cost is not None:
+        if args.cost == "" or not Path(args.cost).is_file():
+            checks.add(f"--cost {args.cost!r}: no such file (the bench's compute-cost.json: make bench)")
+        else:
+            try:
+                cost = load_compute_cost(args.cost)
+            except UsageError as exc:
+                checks.extend([f"--cost: {p}" for p in exc.problems])
     plan = None
     try:
         plan = study_plan([s for s in scenarios or () if s] or None, [c for c in controllers or () if c] or None,
@@ -152,7 +169,7 @@ def run(args) -> int:
     if not args.quiet:
         print(f"study: simulations done in {study.timings['simulation']:.1f} s; drawing figures", file=sys.stderr)
     data = write_report(study, outputs, command=_command(args), animate=args.animate, workers=args.workers,
-                        errata=errata, linearization=linearization, links=links,
+                        errata=errata, linearization=linearization, links=links, compute_cost=cost,
                         progress=not args.quiet, started=t0, figure_cache=not args.no_figure_cache)
     total = time.perf_counter() - t0
     bad = [r for r in study.records if r.status != "ok"]

@@ -12,6 +12,8 @@ or runs a simulation.
 ``lyapunov_figure(items)``          L(t) on a log axis
 ``metric_bars(panels, ...)``        a metric per run as bars, one panel per scenario (failed runs marked)
 ``tradeoff_figure(panels, ...)``    one metric against another (tracking error against chattering)
+``compute_cost_figure(points, ...)`` tracking error against compute cost per control step, one point
+                                    per controller, bounds apart (hollow grey squares, "(bound)")
 
 Conventions (tests/test_report.py checks them on the Figure objects): every axis is labelled
 with its quantity and its unit in brackets (a categorical axis names its categories); an
@@ -51,6 +53,7 @@ __all__ = [
     "save_figure",
     "study_figure_jobs",
     "tradeoff_figure",
+    "compute_cost_figure",
 ]
 
 MAX_POINTS = 1000  # samples per drawn line (min/max envelope, so chattering stays visible)
@@ -425,6 +428,53 @@ def tradeoff_figure(panels: Mapping[str, Sequence[tuple[str, float | None, float
         ax.set_title(name)
     fig.suptitle(title)
     _layout(fig, top=0.85, bottom=0.15, wspace=0.3)
+    return fig
+
+
+def compute_cost_figure(points: Sequence[tuple[str, float | None, float | None, bool]], *, measured: str,
+                        ylabel: str = "median IAE over the scenarios [m s]",
+                        xlabel: str = "compute cost per control step [ns]", title: str = "") -> Figure:
+    """Tracking error against compute cost: a point ``(x, y)`` per ``(label, x, y, is_bound)``.
+    Controllers are filled circles, bounds hollow grey squares labelled "(bound)"; the x axis
+    is logarithmic when the costs span more than a decade (the y axis likewise).  ``measured``
+    (the machine and the date of the timing) is printed under the axis; points with a missing
+    value are listed as not measured / not completed."""
+    fig = _figure(6.4, 4.2)
+    ax = fig.subplots(1, 1)
+    missing, xs, ys = [], [], []
+    k = n_bounds = 0
+    for label, xv, yv, bound in points:
+        if xv is None or yv is None or not (math.isfinite(xv) and math.isfinite(yv) and xv > 0 and yv > 0):
+            missing.append(label + (" (bound)" if bound else ""))
+            continue
+        xs.append(xv)
+        ys.append(yv)
+        if bound:
+            ax.plot([xv], [yv], "s", mfc="none", mec=BOUND_STYLE["color"], ms=7, mew=1.3,
+                    label="_nolegend_" if n_bounds else "bounds (use what no real controller has)")
+            n_bounds += 1
+            ax.annotate(f"{label} (bound)", (xv, yv), xytext=(5, -9), textcoords="offset points", fontsize=6.5,
+                        color=BOUND_STYLE["color"])
+        else:
+            ax.plot([xv], [yv], "o", color=COLORS[k % len(COLORS)], ms=6,
+                    label="controllers" if k == 0 else "_nolegend_")
+            ax.annotate(label, (xv, yv), xytext=(5, 4), textcoords="offset points", fontsize=6.5)
+            k += 1
+    if xs:
+        if spans_decades(xs):
+            ax.set_xscale("log")
+        if spans_decades(ys):
+            ax.set_yscale("log")
+        ax.margins(x=0.2, y=0.15)
+        ax.legend(loc="best", fontsize=6.5, frameon=False)
+    if missing:
+        ax.text(0.02, 0.02, "no point (not measured or no completed run): " + ", ".join(missing),
+                transform=ax.transAxes, fontsize=6.5, color="#d62728")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    fig.suptitle(title or "Tracking error against compute cost per control step")
+    fig.text(0.5, 0.01, measured, ha="center", va="bottom", fontsize=6.5, color="0.3")
+    _layout(fig, top=0.9, bottom=0.17, left=0.12, right=0.96)
     return fig
 
 

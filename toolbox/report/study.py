@@ -61,6 +61,8 @@ __all__ = [
     "versions",
     "load_errata",
     "load_linearization",
+    "load_compute_cost",
+    "compute_cost_points",
     "relative_links",
     "report_outputs",
     "write_report",
@@ -417,6 +419,7 @@ class ReportData:
     figure_stats: dict = field(default_factory=dict)  # {"drawn": n, "cached": n}
     linearization: list[dict] | None = None  # summary rows of `linearize`'s linearization.json
     linearization_source: str | None = None
+    compute_cost: dict | None = None  # bench's compute-cost.json (study --cost), as read
 
     def metrics_json(self) -> dict:
         """The deterministic record of the study (committed): the same checkout and lock give
@@ -494,9 +497,28 @@ def load_linearization(path: str | os.PathLike) -> list[dict]:
     return linearization_summary(raw)
 
 
+def load_compute_cost(path: str | os.PathLike) -> dict:
+    """The bench's ``compute-cost.json`` (``python -m toolbox bench``; the study's ``--cost``), checked
+    (:func:`toolbox.studies.compute_cost.document_problems`); :class:`~toolbox.errors.UsageError`
+    naming the file when it cannot be read or used."""
+    from toolbox.errors import UsageError  # noqa: PLC0415
+    from toolbox.studies.compute_cost import document_problems  # noqa: PLC0415
+
+    path = Path(path)
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise UsageError(f"compute-cost file {path}: cannot be read ({exc})") from None
+    problems = document_problems(raw)
+    if problems:
+        raise UsageError([f"compute-cost file {path}: {p}" for p in problems])
+    return raw
+
+
 def report_data(study, *, command: str = "", errata: Sequence[Mapping] | str | os.PathLike | None = None,
                 links: Mapping[str, str] | None = None,
-                linearization: Sequence[Mapping] | str | os.PathLike | None = None) -> ReportData:
+                linearization: Sequence[Mapping] | str | os.PathLike | None = None,
+                compute_cost: Mapping | str | os.PathLike | None = None) -> ReportData:
     """Rows and context of a :class:`~toolbox.studies.study.Study` (no figures yet).
 
     The report's inputs from the other commands are explicit arguments (nothing is read
@@ -504,7 +526,8 @@ def report_data(study, *, command: str = "", errata: Sequence[Mapping] | str | o
     path (None: the report says none was given); ``linearization`` -- the summary rows
     (:func:`load_linearization`) or the path of ``linearize``'s ``linearization.json``
     (None: no table); ``links`` -- {name: relative path} of the other reports the text
-    links to (``errata``, ``lyapunov``, ``linearize``, ``gains``)."""
+    links to (``errata``, ``lyapunov``, ``linearize``, ``gains``); ``compute_cost`` -- the bench's
+    ``compute-cost.json`` document or its path (None: the section says how to get it)."""
     from toolbox.model.scenario import scenario_toml_text  # noqa: PLC0415
     from toolbox.studies.study import controller_descriptions  # noqa: PLC0415
 
@@ -527,6 +550,8 @@ def report_data(study, *, command: str = "", errata: Sequence[Mapping] | str | o
         errata_src, errata = str(errata), load_errata(errata)
     if isinstance(linearization, (str, os.PathLike)):
         lin_src, linearization = str(linearization), load_linearization(linearization)
+    if isinstance(compute_cost, (str, os.PathLike)):
+        compute_cost = load_compute_cost(compute_cost)
     return ReportData(
         rows=study.rows(), scenarios=scen, controllers=controller_descriptions(),
         errata=list(errata) if errata is not None else None,
@@ -534,6 +559,7 @@ def report_data(study, *, command: str = "", errata: Sequence[Mapping] | str | o
         command=command, quick=study.quick, timings=dict(study.timings), links=dict(links or {}),
         linearization=list(linearization) if linearization else None,
         linearization_source=lin_src if linearization else None,
+        compute_cost=dict(compute_cost) if compute_cost is not None else None,
     )
 
 
@@ -860,7 +886,7 @@ def build_document(data: ReportData) -> list[Block]:
         B.append(Para("**Quick run**: every scenario at dt = 1e-2 s with a reduced set of ablations. The full "
                       "study is `python -m toolbox study`."))
     sections = ["Headlines", "Findings", "Controllers", *[f"Scenario {s}" for s in scen_names], "Ablations", "Errata",
-                "Stability checks", "Reproducibility", "Performance"]
+                "Stability checks", COST_HEADING, "Reproducibility", "Performance"]
     B.append(Para("Contents: " + " · ".join(f"[{s}](#{_slug(s)})" for s in sections)))
 
     # findings
@@ -1016,6 +1042,9 @@ def build_document(data: ReportData) -> list[Block]:
     if "gains" in data.links:
         B.append(Para(f"The paper's gains against designed ones: [{data.links['gains']}]({data.links['gains']})."))
 
+    # compute cost (measured by the bench, an input of the report: the study times nothing)
+    B += _cost_blocks(data)
+
     # reproducibility
     B.append(Heading(2, "Reproducibility"))
     B.append(Para(f"Command: {_code(data.command)}"))
@@ -1048,6 +1077,89 @@ def build_document(data: ReportData) -> list[Block]:
                   "checkout leaves this report byte-identical. Timings of the engines: `make bench` "
                   "(`reports/bench`, not part of `make study`)."))
     return B
+
+
+COST_HEADING = "Compute cost per control step"
+#: the tracking metric of the compute-cost comparison: the headlines' and the ranking's
+COST_METRIC = "iae_position"
+
+
+def compute_cost_points(rows: Sequence[Mapping], cost: Mapping) -> list[dict]:
+    """One entry per row of the compute-cost document: its timing and counts, and the median over the
+    scenarios of :data:`COST_METRIC` of the controller's main run (``None`` when no main run of it
+    completed; ``completed`` of ``scenarios`` counted)."""
+    scen = _scenario_order(rows)
+    out = []
+    for r in cost.get("rows", []):
+        name = r["controller"]
+        runs = [row for row in (_find(rows, sc, name) for sc in scen) if row is not None and "main" in _tables_of(row)]
+        vals = [v for v in (_metric(row, COST_METRIC) for row in runs) if v is not None]
+        vals.sort()
+        med = None
+        if vals:
+            n = len(vals)
+            med = vals[n // 2] if n % 2 else 0.5 * (vals[n // 2 - 1] + vals[n // 2])
+        out.append({"controller": name, "kind": r.get("kind", "controller"), "engine": r.get("engine", ""),
+                    **{k: r.get(k) for k in ("ns_median", "ns_p10", "ns_p90", "ns_min", "n_instructions", "flops")},
+                    "metric": med, "completed": len(vals), "scenarios": len(runs)})
+    return out
+
+
+def _cost_measured(cost: Mapping) -> str:
+    m = cost.get("machine") or {}
+    load = m.get("loadavg") or {}
+    return (f"measured {cost.get('measured')} on {m.get('cpu')} ({m.get('cpu_count')} CPUs), {m.get('gcc')}, "
+            f"casadi {m.get('casadi')}, load average {load.get('before')} before / {load.get('after')} after")
+
+
+def _cost_blocks(data: ReportData) -> list[Block]:
+    B: list[Block] = [Heading(2, COST_HEADING)]
+    cost = data.compute_cost
+    if not cost:
+        B.append(Para("No compute-cost measurement was given. `make bench` (or `python -m toolbox bench --only-cost "
+                      "--out reports/bench`) measures every controller's cost per control step into "
+                      "`reports/bench/compute-cost.json`; `python -m toolbox study --cost "
+                      "reports/bench/compute-cost.json` (what `make study` passes when that file exists) adds the "
+                      "table and the figure of tracking error against compute cost here. The study itself times "
+                      "nothing, so this report regenerates byte for byte."))
+        return B
+    st = cost.get("settings") or {}
+    B.append(Para(
+        f"From the bench's `compute-cost.json` ({_cost_measured(cost)}). Step laws: the law alone (CasADi-generated "
+        f"C, `{' '.join(st.get('cflags', []))}`), timed in a C loop of its own, {st.get('calls')} calls per sample, "
+        f"{st.get('repeats')} samples, at the state of each controller's own run of `{st.get('scenario')}` at "
+        f"t = {format_value(st.get('t_state'))} s; one control step is one evaluation of the law (continuous "
+        "control evaluates it at each of the four RK4 stages of an integration step). Solver laws (NMPC): the solve "
+        "time of each control step of a closed-loop run. The tracking error is the median over the scenarios of "
+        "the IAE of the position error of the controller's main run (the metric of the headlines and of the "
+        "ranking). Bounds use what no real controller has: they are drawn apart and not compared."))
+    pts = compute_cost_points(data.rows, cost)
+    header = ["controller", "kind", "engine", "ns per control step (median)", "p10 [ns]", "p90 [ns]", "min [ns]",
+              "instructions", "flops", "median IAE [m s]", "scenarios completed"]
+    cols = ["controller", "kind", "engine", "ns_median", "ns_p10", "ns_p90", "ns_min", "n_instructions", "flops",
+            "", ""]
+    body = [[_code(p["controller"]), p["kind"], p["engine"], *[format_value(p[k]) for k in
+                                                              ("ns_median", "ns_p10", "ns_p90", "ns_min")],
+             format_value(p["n_instructions"]), format_value(p["flops"]), format_value(p["metric"]),
+             f"{p['completed']} of {p['scenarios']}"] for p in pts]
+    B.append(Table(header, body, "compute-cost", cols))
+    errors = cost.get("errors") or []
+    if errors:
+        B.append(Bullets([f"{_code(e.get('controller', '?'))}: not measured ({e.get('error', '')})" for e in errors]))
+    B += _fig(data, "cost/tradeoff", f"Tracking error against compute cost per control step ({_cost_measured(cost)})")
+    return B
+
+
+def _cost_figure_job(data: ReportData):
+    """The figure job of the compute-cost section (None without a measurement)."""
+    from toolbox.report import figures  # noqa: PLC0415
+
+    if not data.compute_cost:
+        return None
+    pts = [(p["controller"], p["ns_median"], p["metric"], p["kind"] == "bound")
+           for p in compute_cost_points(data.rows, data.compute_cost)]
+    return figures.FigureJob("cost/tradeoff", "compute-cost-tradeoff", figures.compute_cost_figure, (pts,),
+                             {"measured": _cost_measured(data.compute_cost)})
 
 
 def _bound_names() -> list[str]:
@@ -1274,6 +1386,7 @@ def write_report(study, out, *, command: str = "", animate: bool = False, worker
                  errata: Sequence[Mapping] | str | os.PathLike | None = None,
                  linearization: Sequence[Mapping] | str | os.PathLike | None = None,
                  links: Mapping[str, str | os.PathLike | None] | None = None,
+                 compute_cost: Mapping | str | os.PathLike | None = None,
                  progress: bool = True, started: float | None = None,
                  figure_cache: str | Path | bool | None = True,
                  _fail_after: str | None = None) -> ReportData:
@@ -1287,6 +1400,7 @@ def write_report(study, out, *, command: str = "", animate: bool = False, worker
     read from the source tree).  ``links``: {name: path} of the other commands' documents
     (``errata`` -> errata.md, ``lyapunov`` -> verify.md, ``linearize`` -> linearization.md,
     ``gains`` -> gains.md); those that exist are linked relative to ``out``.
+    ``compute_cost``: the bench's ``compute-cost.json`` (document or path; :func:`load_compute_cost`).
     ``started``: the ``time.perf_counter()`` at the start of the whole command, for the
     "total" time.  ``figure_cache``: see :func:`toolbox.report.figures.render_jobs`
     (True: ``.cache/figures``).
@@ -1299,13 +1413,17 @@ def write_report(study, out, *, command: str = "", animate: bool = False, worker
     outputs = out if isinstance(out, OutputSet) else report_outputs(out)
     outputs.check()
     data = report_data(study, command=command, errata=errata, links=relative_links(outputs.out, links or {}),
-                       linearization=linearization)
+                       linearization=linearization, compute_cost=compute_cost)
 
     with outputs.staging() as stage:
         tmp = stage.root
         t0 = time.perf_counter()
         stats: dict = {}
-        data.figures, errors = figures.render_jobs(figures.study_figure_jobs(study), stage.mkdir("figures"),
+        jobs = figures.study_figure_jobs(study)
+        cost_job = _cost_figure_job(data)
+        if cost_job is not None:
+            jobs.append(cost_job)
+        data.figures, errors = figures.render_jobs(jobs, stage.mkdir("figures"),
                                                    workers=workers, progress=progress, cache=figure_cache,
                                                    stats=stats)
         data.notes += errors
