@@ -47,7 +47,7 @@ Import cost: python-control is imported inside the functions only.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -78,7 +78,10 @@ def _scenario(scenario):
 def _param_vector(names, params, extra=None) -> np.ndarray:
     from toolbox.codegen.functions import EXTRA_PARAM_DEFAULTS
 
-    base = {"m": params.m, "I": params.I, "d": params.d, "R": params.R, "r": params.r, **(extra or {})}
+    if isinstance(params, Mapping):  # every value by name (a user model's parameters)
+        base = {**params, **(extra or {})}
+    else:
+        base = {"m": params.m, "I": params.I, "d": params.d, "R": params.R, "r": params.r, **(extra or {})}
     out = []
     for n in names:
         if n in base:
@@ -158,7 +161,7 @@ def _law_function(controller, model: str):
     }
     cmd = controller.law(model, Signals(**sym))
     names = list(sym)
-    return ca.Function(f"{model.replace('-', '_')}_{controller.family}_iolaw", [sym[n] for n in names],
+    return ca.Function(f"{F._ident(model)}_{controller.family.replace('-', '_')}_iolaw", [sym[n] for n in names],
                        [cmd.u, cmd.Wdot, cmd.vc], names, ["u", "Wdot", "vc"])
 
 
@@ -290,13 +293,15 @@ def robot_block(*, model: str = "paper", params, kind: str = "reduced", name: st
 
 
 def closed_loop(scenario: Any, controller: str = "nn", *, model: str = "paper", robust: str = "sign",
-                epsilon: float = 0.05, plant: str = "reduced", name: str = "fig2"):
+                epsilon: float = 0.05, plant: str = "reduced", name: str = "fig2", plant_model: str | None = None):
     """The closed loop of Fig. 2 for ``scenario`` (a :class:`~toolbox.model.scenario.Scenario` or a
     name) and ``controller``, as a ``control.InterconnectedSystem`` without external inputs.
 
     Outputs: the robot's pose and velocities, the wheel torques (or the velocity command), the
     kinematic block's ``e1..e3, v_c, omega_c``; states: the robot's, then the weights.
-    The robot and the controller use the same ``model``.
+    The robot and the controller use the same ``model`` unless ``plant_model`` names the robot's.
+    Parameter values: the scenario's ``params`` (the controller's) and ``params_at(t)`` (the
+    robot's), a :class:`~toolbox.model.scenario.RobotParams` or a mapping of every parameter.
     """
     import control
 
@@ -320,14 +325,15 @@ def closed_loop(scenario: Any, controller: str = "nn", *, model: str = "paper", 
         problems.append("the I/O model is deterministic: a scenario with measurement noise is not supported")
     if problems:
         raise UsageError(problems)
-    info = F.model_info(model)
+    plant_model = model if plant_model is None else plant_model
+    info = F.model_info(plant_model)
     kind = "kinematic" if ctrl.output == "velocity" else plant
     blocks = [
         reference_block(sc.reference),
         kinematic_block(model=model, gains=sc.gains, params=sc.params),
         torque_block(controller, model=model, gains=sc.gains, params=sc.params, robust=robust, epsilon=epsilon,
                      true_params=sc.params_at, torque_limit=sc.torque_limit),
-        robot_block(model=model, params=sc.params_at, kind=kind),
+        robot_block(model=plant_model, params=sc.params_at, kind=kind),
     ]
     if kind != "kinematic":
         blocks.append(friction_block(sc.friction))
@@ -339,7 +345,7 @@ def closed_loop(scenario: Any, controller: str = "nn", *, model: str = "paper", 
 
 
 def initial_state(scenario: Any, controller: str = "nn", *, model: str = "paper", plant: str = "reduced",
-                  sys=None) -> np.ndarray:
+                  sys=None, plant_model: str | None = None) -> np.ndarray:
     """The interconnection's initial state: the scenario's pose and velocity (wheel angles 0),
     then the initial weights ``W0`` for a learning controller."""
     from toolbox.codegen import functions as F
@@ -347,21 +353,23 @@ def initial_state(scenario: Any, controller: str = "nn", *, model: str = "paper"
 
     sc = _scenario(scenario)
     ctrl = get_controller(controller)
-    info = F.model_info(model)
+    plant_model = model if plant_model is None else plant_model
+    info = F.model_info(plant_model)
+    n_weights = F.model_info(model).n_weights
     q = np.zeros(info.nq)
     q[:3] = [sc.initial.x, sc.initial.y, sc.initial.theta]
     nu = np.array([sc.initial.v, sc.initial.omega])
     if ctrl.output == "velocity":
         xp = q
     elif plant == "full":
-        kin = F.compiled(model, "kinematics")
+        kin = F.compiled(plant_model, "kinematics")
         p = _param_vector(info.parameters, sc.params)
         xp = np.concatenate([q, _flat(kin(q=q, nu=nu, qdot=np.zeros(info.nq), params=p)["qdot_of_nu"])])
     else:
         xp = np.concatenate([q, nu])
     W0 = list(sc.gains.W0) if ctrl.learns else []
-    if ctrl.learns and len(W0) != info.n_weights:
-        W0 = W0[:1] * info.n_weights
+    if ctrl.learns and len(W0) != n_weights:
+        W0 = W0[:1] * n_weights
     x0 = np.concatenate([xp, np.asarray(W0, dtype=float)])
     if sys is None:
         return x0

@@ -1,6 +1,7 @@
 """``python -m toolbox fmu``: the plant and the closed loop of a simulation as FMI 3.0 Model Exchange FMUs.
 
     python -m toolbox fmu --scenario circle --controller nn --out DIR [--set robust=tanh] [--set KEY=VALUE]
+        [--model MODEL | --plant-model MODEL --controller-model MODEL]
 
 Writes, as one set (:class:`toolbox.core.outputs.OutputSet`: ``--out`` checked before
 anything is built, other files in DIR left alone):
@@ -8,7 +9,7 @@ anything is built, other files in DIR left alone):
 ``DIR/plant.fmu``        the robot the simulation integrates: inputs the wheel torques
                          ``tau_r``, ``tau_l`` [N m], outputs ``pose.x``, ``pose.y``,
                          ``pose.theta``, ``speed.v``, ``speed.omega``; parameters ``m``, ``I``,
-                         ``d``, ``R``, ``r`` (start values: the scenario's)
+                         ``d``, ``R``, ``r`` (a user model's: its own; start values: the scenario's)
 ``DIR/closed_loop.fmu``  the robot with the controller in the loop and the reference inside
                          (no inputs): states the plant's and the network weights ``W1`` ...,
                          parameters the gains and physical parameters the law uses, outputs
@@ -20,7 +21,8 @@ anything is built, other files in DIR left alone):
 Both are built from the simulator's own pieces (:mod:`toolbox.sim.fmu`,
 :mod:`toolbox.codegen.fmu`), take the options of ``simulate`` through ``--set`` (the same
 keys: ``robust``, ``epsilon``, ``plant``, ``plant_params.d``, scenario overrides such as
-``gains.k1`` or ``friction=null``), and need a variable-step solver in the importing tool
+``gains.k1`` or ``friction=null``; ``--model`` / ``--plant-model`` / ``--controller-model`` as for
+``simulate``: a built-in model or a user model reference), and need a variable-step solver in the importing tool
 (FMPy's CVode at rtol 1e-10 reproduces ``simulate``'s RK4 run to ~1e-8 in the pose on
 line and circle).  The ``nn`` laws are exported with the ``tanh`` robust term unless
 ``--set robust=none``; ``robust=sign``, Coulomb friction, a zero-order hold, noise and a
@@ -50,6 +52,9 @@ def configure(parser) -> None:
                         help="a simulator option or a scenario override, as for simulate (repeatable)")
     out_argument(parser, required=True,
                  help="write plant.fmu, closed_loop.fmu and fmu.json here (other files in DIR are left alone)")
+    from toolbox.cli.models import add_model_arguments
+
+    add_model_arguments(parser)
 
 
 def _variables(model) -> dict:
@@ -83,6 +88,12 @@ def run(args) -> int:
         checks.extend(exc)
     kwargs, overrides, bad = parse_sets(args.sets, SIMULATE_OPTIONS)
     checks.extend(bad)
+    from toolbox.cli.models import model_options
+
+    for key, name in model_options(args, checks.problems).items():  # --model / --plant-model / ..., as simulate
+        if key in kwargs:
+            checks.add(f"--set {key}= and a model flag both name the {key.split('_')[0]}'s model: give one")
+        kwargs[key] = name
     models = source = None
     try:
         ctrl = get_controller(args.controller)

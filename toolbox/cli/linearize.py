@@ -107,8 +107,16 @@ def run(args) -> int:
                                      n_samples=args.samples, n_lap=args.lap_samples,
                                      **({"model": args.model} if args.model else {})) for sc in scenarios],
     }
-    if args.model:  # a model other than the default: named in the report
+    if args.model:  # a model other than the default: named in the report, with its parameter values
+        from toolbox.design.gains import model_parameter_values
+        from toolbox.model.loader import is_builtin, load_model
+
         report["model"] = args.model
+        if not is_builtin(args.model):  # the model's own parameters (not the paper's m, I, d)
+            own = [str(p) for p in load_model(args.model).parameters]
+            for entry, sc in zip(report["scenarios"], scenarios):
+                values = model_parameter_values(args.model, sc)
+                entry["params"] = {k: float(values[k]) for k in own if k in values}
     text = render_linearization(report)
     outputs = _outputs(args)
     if outputs is not None:
@@ -116,7 +124,8 @@ def run(args) -> int:
         if args.gains_study:
             from toolbox.studies.gain_study import run_gains_study
 
-            study = run_gains_study(epsilon=args.epsilon)
+            study = run_gains_study(epsilon=args.epsilon, scenarios=tuple(names),
+                                    **({"model": args.model} if args.model else {}))
             files["gains.json"] = jsonio.dumps(study, indent=1) + "\n"
             files["gains.md"] = render_gains(study)
         outputs.write(files)  # one set, after everything is computed
@@ -160,9 +169,11 @@ def render_linearization(report: dict) -> str:
              "not by itself a proof of stability of the LTV system.", ""]
     for sc in report["scenarios"]:
         g = sc["gains"]
+        params = sc["params"]
+        shown = ("m", "I", "d") if {"m", "I", "d"} <= set(params) else tuple(params)
         lines += [f"## {sc['scenario']}", "",
                   f"Gains k1 = {g['k1']:g}, k2 = {g['k2']:g}, k3 = {g['k3']:g}, K4 = {g['K4']}, kd = {g['kd']}; "
-                  f"m = {sc['params']['m']:g}, I = {sc['params']['I']:g}, d = {sc['params']['d']:g}.", ""]
+                  + ", ".join(f"{k} = {params[k]:g}" for k in shown) + ".", ""]
         for label, entry in sc["loops"].items():
             lines += [f"### {label}", "", "| t [s] | v_r | omega_r | pole | wn [rad/s] | zeta |",
                       "|---:|---:|---:|---:|---:|---:|"]

@@ -77,6 +77,9 @@ __all__ = [
     "operating_point",
     "lqr_kinematic_overrides",
     "designed_overrides",
+    "kinematic_offset",
+    "design_offset",
+    "model_parameter_values",
     "DesignError",
 ]
 
@@ -529,12 +532,78 @@ def _scenario(scenario):
     return scenario
 
 
+def _is_user_model(model: Any) -> bool:
+    from toolbox.model.loader import is_builtin
+
+    return model is not None and not is_builtin(model)
+
+
+def model_parameter_values(model: str | None, scenario: Any) -> Any:
+    """The physical parameters the design uses for ``model`` on ``scenario``: the scenario's
+    :class:`~toolbox.model.scenario.RobotParams` for a built-in model (or None), a user model's
+    nominal values overridden by the scenario's ``[params]`` otherwise
+    (:func:`toolbox.model.loader.scenario_parameter_values`)."""
+    sc = _scenario(scenario)
+    if not _is_user_model(model):
+        return sc.params
+    from toolbox.model.loader import scenario_parameter_values
+
+    return scenario_parameter_values(model, sc)
+
+
+#: design point of the structure check of :func:`kinematic_offset` (any v_r > 0, omega_r != 0)
+_OFFSET_CHECK_POINT = (1.0, 0.5)
+
+
+def kinematic_offset(model: str, params: Any) -> float:
+    """The distance ``d`` of ``model``'s pose point ahead of its wheel axle, as the posture-error
+    dynamics see it: ``-B0[1, 1]`` of the exact linearisation of the model's derived error
+    dynamics (:func:`toolbox.design.linearize.linearize`, loop ``"error"``) at ``params``.
+
+    The Kanayama design of this module assumes ``A0, B0`` of the module docstring for some
+    ``d``; the model's linearisation is compared with them (at ``v_r = 1, omega_r = 0.5``, to
+    1e-9) and a model whose error dynamics have another structure is a :class:`DesignError`
+    naming the entries that differ.  Kinematic only: masses and inertias do not enter."""
+    from toolbox.design.linearize import linearize
+
+    v_r, w_r = _OFFSET_CHECK_POINT
+    lin = linearize("error", v_r=v_r, omega_r=w_r, params=params, model=model)
+    d = float(-lin.B[1, 1])
+    A0, B0 = error_dynamics_matrices(v_r, w_r, d)
+    bad = [f"{name}[{i}, {j}] = {M[i, j]:.6g} (expected {E[i, j]:.6g})"
+           for name, M, E in (("A0", lin.A, A0), ("B0", lin.B, B0))
+           for i in range(M.shape[0]) for j in range(M.shape[1])
+           if not abs(M[i, j] - E[i, j]) <= 1e-9 * (1.0 + abs(E[i, j]))]
+    if bad or not math.isfinite(d):
+        from toolbox.model.loader import describe
+
+        raise DesignError(f"model {describe(model)}: its linearised posture-error dynamics do not have the "
+                          f"structure the Kanayama gain design assumes (pose point a distance d ahead of the "
+                          f"axle): {'; '.join(bad) or f'd = {d!r}'}")
+    return d
+
+
+def design_offset(sc: Any, model: str | None) -> tuple[float, str]:
+    """``(d, where it comes from)`` for the design on ``sc``: ``params.d`` for a built-in model,
+    :func:`kinematic_offset` of a user model."""
+    if not _is_user_model(model):
+        return float(sc.params.d), f"params.d = {sc.params.d!r}"
+    from toolbox.model.loader import describe
+
+    d = kinematic_offset(model, model_parameter_values(model, sc))
+    return d, f"pose point {d:g} m ahead of the axle of model {describe(model)}"
+
+
 def lqr_kinematic_overrides(scenario: Any, *, Q: Any = None, R: Any = None,
-                            at: tuple[float, float] | None = None) -> dict[str, float]:
+                            at: tuple[float, float] | None = None, model: str | None = None) -> dict[str, float]:
     """Scenario overrides ``{"gains.k1", "gains.k2", "gains.k3"}`` from the LQR design at the
     scenario's :func:`operating_point` (or ``at = (v_r, omega_r)``): what the ``lqr-kinematic``
-    controller runs with."""
+    controller runs with.  ``model``: the controller's model (a resolved name,
+    :func:`toolbox.model.loader.resolve_model`); for a user model the pose point's offset ``d``
+    comes from its own error dynamics (:func:`kinematic_offset`), for a built-in model (and
+    None) from the scenario's ``params.d``."""
     sc = _scenario(scenario)
+    d, d_source = design_offset(sc, model)
     if at is not None:
         v_r, w_r = at
         source = "the given design point"
@@ -542,9 +611,9 @@ def lqr_kinematic_overrides(scenario: Any, *, Q: Any = None, R: Any = None,
         with np.errstate(all="ignore"):
             v_r, w_r = operating_point(sc)
         source = (f"the scenario's operating point (the reference's mean speed and turn rate over a lap, "
-                  f"from {_reference_inputs(sc)}; params.d = {sc.params.d!r})")
+                  f"from {_reference_inputs(sc)}; {d_source})")
     try:
-        return design_kinematic_gains(v_r=v_r, omega_r=w_r, d=sc.params.d, method="lqr", Q=Q, R=R).overrides()
+        return design_kinematic_gains(v_r=v_r, omega_r=w_r, d=d, method="lqr", Q=Q, R=R).overrides()
     except UsageError as exc:
         raise DesignError([f"lqr-kinematic: k1, k2, k3 cannot be designed at {source}: {p}"
                            for p in exc.problems]) from None
@@ -559,15 +628,18 @@ def _reference_inputs(sc: Any) -> str:
 
 def designed_overrides(scenario: Any, *, kinematic: Mapping[str, Any] | None = None,
                        velocity_bandwidth: float | Sequence[float] | None = None,
-                       at: tuple[float, float] | None = None) -> dict[str, Any]:
+                       at: tuple[float, float] | None = None, model: str | None = None) -> dict[str, Any]:
     """Overrides for ``scenario`` from a kinematic design (``kinematic`` = keyword arguments of
     :func:`design_kinematic_gains` other than the design point) and, optionally, a velocity
-    bandwidth (``gains.K4`` from the scenario's nominal ``Mbar``)."""
+    bandwidth (``gains.K4`` from the nominal ``Mbar`` of ``model``, default the paper's, at the
+    scenario's parameters: :func:`model_parameter_values`)."""
     sc = _scenario(scenario)
     v_r, w_r = at if at is not None else operating_point(sc)
     out: dict[str, Any] = {}
     if kinematic is not None:
-        out.update(design_kinematic_gains(v_r=v_r, omega_r=w_r, d=sc.params.d, **dict(kinematic)).overrides())
+        d, _ = design_offset(sc, model)
+        out.update(design_kinematic_gains(v_r=v_r, omega_r=w_r, d=d, **dict(kinematic)).overrides())
     if velocity_bandwidth is not None:
-        out.update(design_velocity_gain(velocity_bandwidth, params=sc.params).overrides())
+        out.update(design_velocity_gain(velocity_bandwidth, params=model_parameter_values(model, sc),
+                                        model=model or "paper").overrides())
     return out

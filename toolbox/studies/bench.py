@@ -115,6 +115,9 @@ class BenchSettings:
     campaign: bool = True  # the campaign section (toolbox.studies.campaign_bench): lanes, C batch, Numba
     memory_runs: tuple[int, ...] = (10_000, 100_000)  # runs of the campaign memory probes (() for none)
     memory_T: float = 0.02  # seconds per run of the memory probes
+    #: resolved model names (toolbox.model.loader.resolve_model; None: the simulator's default, the paper's)
+    plant_model: str | None = None
+    controller_model: str | None = None
 
     def validate(self) -> "BenchSettings":
         problems = []
@@ -150,6 +153,15 @@ class BenchSettings:
 
             if self.engine not in ENGINES:
                 problems.append(f"unknown engine {self.engine!r}; valid: {', '.join(ENGINES)}")
+        for name in ("plant_model", "controller_model"):
+            ref = getattr(self, name)
+            if ref is not None:
+                from toolbox.model.loader import ModelReferenceError, resolve_model
+
+                try:
+                    resolve_model(ref)
+                except ModelReferenceError as exc:
+                    problems.extend(f"{name}: {p}" for p in exc.problems)
         if self.controller not in ("nn", "nn-printed"):
             problems.append(f"the bench runs the nn law: controller must be 'nn' or 'nn-printed', got "
                             f"{self.controller!r}")
@@ -210,11 +222,31 @@ def _gains(scn, n_weights: int) -> np.ndarray:
     return np.array([g.k1, g.k2, g.k3, *g.K4, *g.kd, *gamma], dtype=float)
 
 
-def _params(names, params) -> np.ndarray:
+def _params(names, params, values: dict | None = None) -> np.ndarray:
+    """The parameter vector of a model: ``values`` (a user model's, see
+    :func:`model_values`) or the scenario's m, I, d, R, r and the defaults of the extra ones."""
     from toolbox.codegen.functions import EXTRA_PARAM_DEFAULTS
 
-    base = {"m": params.m, "I": params.I, "d": params.d, "R": params.R, "r": params.r}
+    base = {"m": params.m, "I": params.I, "d": params.d, "R": params.R, "r": params.r, **(values or {})}
     return np.array([base[n] if n in base else EXTRA_PARAM_DEFAULTS[n] for n in names], dtype=float)
+
+
+def model_values(model: str, scn) -> dict:
+    """A user model's parameter values on ``scn`` (its nominal values < the scenario's ``[params]``,
+    as the simulator takes them); empty for a built-in model."""
+    from toolbox.model.loader import is_builtin, scenario_parameter_values
+
+    return {} if is_builtin(model) else dict(scenario_parameter_values(model, scn))
+
+
+def model_kwargs(settings: "BenchSettings") -> dict:
+    """``plant_model`` / ``controller_model`` keywords of the simulator for the models given."""
+    return {k: getattr(settings, k) for k in ("plant_model", "controller_model") if getattr(settings, k) is not None}
+
+
+def _models(settings: "BenchSettings") -> tuple[str, str]:
+    """(controller model, plant model) of the routes (the simulator's default: the paper's)."""
+    return settings.controller_model or "paper", settings.plant_model or "paper"
 
 
 def compiled_states(result) -> np.ndarray:
@@ -226,7 +258,8 @@ def _simulate(settings: BenchSettings, scn, **extra):
     from toolbox.sim.simulate import simulate
 
     return simulate(scenario=scn, controller=settings.controller, robust=settings.robust,
-                    epsilon=settings.epsilon, lyapunov=False, **{"engine": settings.engine, **extra})
+                    epsilon=settings.epsilon, lyapunov=False,
+                    **{"engine": settings.engine, **model_kwargs(settings), **extra})
 
 
 def batch_variations(scn, n: int) -> list[dict]:
@@ -247,7 +280,7 @@ class NumpyLoop:
     NumPy (see the module docstring).  Set-up (SymPy expressions, lambdify) happens here."""
 
     def __init__(self, scenario, *, controller: str = "nn", robust: str = "tanh", epsilon: float = 0.05,
-                 model: str = "paper"):
+                 model: str = "paper", plant_model: str | None = None):
         import sympy as sp
 
         from toolbox.codegen import functions as F
@@ -255,15 +288,18 @@ class NumpyLoop:
 
         t0 = time.perf_counter()
         self.scenario = scn = _scenario(scenario)
+        plant_model = model if plant_model is None else plant_model
         ctrl = get_controller(controller)
         info = F.model_info(model)
-        if info.nq != 3:
-            raise UsageError(f"the NumPy loop covers models with the pose as coordinates (nq = 3), not {model!r}")
+        pinfo = F.model_info(plant_model)
         ins, outs = F.expressions(model, "nn")
         outs = dict(outs)
         self._nn_inputs = [name for name, _ in ins]
+        # the coordinates q: the plant's (the pose first, then e.g. wheel angles, which start at 0);
+        # the controller sees the first nq of them (the pose), padded with zeros if it has more
+        self.nq, self.nq_ctrl = int(pinfo.nq), int(len(list(dict(ins)["q"])))
         self._nn = sp.lambdify([list(s) for _, s in ins], [outs["tau"], outs["Wdot"]], modules="numpy", cse=True)
-        ins, outs = F.expressions(model, "plant")
+        ins, outs = F.expressions(plant_model, "plant")
         outs = dict(outs)
         self._plant_inputs = [name for name, _ in ins]
         self._plant = sp.lambdify([list(s) for _, s in ins], [outs["qdot"], outs["nudot"]], modules="numpy",
@@ -274,13 +310,14 @@ class NumpyLoop:
         self.n_weights = info.n_weights
         self.gains = _gains(scn, info.n_weights)
         self.switches = np.array(ctrl.switches(robust, epsilon), dtype=float)
-        self.p_nominal = _params(info.parameters, scn.params)
-        self.p_before = self.p_nominal.copy()
+        self.p_nominal = _params(info.parameters, scn.params, model_values(model, scn))
+        self.p_before = _params(pinfo.parameters, scn.params, model_values(plant_model, scn))
         self.p_after = self.p_before.copy()
         self.k_payload = None
         if scn.payload is not None:
             for name, value in (("m", scn.payload.m), ("I", scn.payload.I)):
-                self.p_after[info.parameters.index(name)] = value
+                if name in pinfo.parameters:
+                    self.p_after[list(pinfo.parameters).index(name)] = value
             self.k_payload = scn.step_index(scn.payload.time)
         fr = scn.friction
         self.f_base = np.array([fr.f1, fr.f2]) if fr is not None else np.zeros(2)
@@ -291,13 +328,15 @@ class NumpyLoop:
         if len(W0) != info.n_weights:
             W0 = W0[:1] * info.n_weights
         init = scn.initial
-        self.x0 = np.array([init.x, init.y, init.theta, init.v, init.omega], dtype=float)
+        self.x0 = np.array([init.x, init.y, init.theta, *([0.0] * (self.nq - 3)), init.v, init.omega], dtype=float)
         self.W0 = np.array(W0, dtype=float)
         self.setup_s = time.perf_counter() - t0
 
     def _f(self, x, W, ref, levels, p_true):
-        q, nu = x[:3], x[3:5]
-        tau, Wdot = self._nn(q, nu, W, ref, self.gains, self.switches, self.p_nominal)
+        n = self.nq
+        q, nu = x[:n], x[n:n + 2]
+        qc = q[:self.nq_ctrl] if n >= self.nq_ctrl else np.concatenate([q, np.zeros(self.nq_ctrl - n)])
+        tau, Wdot = self._nn(qc, nu, W, ref, self.gains, self.switches, self.p_nominal)
         tau = np.clip(tau[:, 0], -self.limit, self.limit)
         qdot, nudot = self._plant(q, nu, tau, p_true, levels * np.sign(nu))
         return np.concatenate([qdot[:, 0], nudot[:, 0]]), Wdot[:, 0]
@@ -312,8 +351,9 @@ class NumpyLoop:
         refh = scn.reference.sample(t + dt / 2)
         ref1 = scn.reference.sample(t + dt)
         out = np.empty((n + 1, 5 + self.n_weights))
+        pose_nu = np.r_[0:3, self.nq:self.nq + 2]  # [x, y, theta, v, omega] of the state
         x, W = self.x0.copy(), self.W0.copy()
-        out[0, :5], out[0, 5:] = x, W
+        out[0, :5], out[0, 5:] = x[pose_nu], W
         f = self._f
         for k in range(n):
             levels = self.f_base + (self.f_step if self.k_friction is not None and k >= self.k_friction else 0.0)
@@ -326,8 +366,31 @@ class NumpyLoop:
             W = W + h / 6 * (w1 + 2 * w2 + 2 * w3 + w4)
             if not np.all(np.abs(x) <= 1e6) or not np.all(np.abs(W) <= 1e6):  # the simulator's divergence rule
                 x, W = x * np.nan, W * np.nan
-            out[k + 1, :5], out[k + 1, 5:] = x, W
+            out[k + 1, :5], out[k + 1, 5:] = x[pose_nu], W
         return out
+
+
+class _UserModelScenario:
+    """A scenario as :mod:`toolbox.analysis.iosys` reads it, with the parameter values of user
+    models by name: ``params`` the controller model's, ``params_at(t)`` the plant model's (a payload
+    change replaces m and I where the model has them).  Every other attribute is the scenario's."""
+
+    def __init__(self, scn, model: str, plant_model: str):
+        self._scn = scn
+        self.params = _values_by_name(model, scn, scn.params)
+        self._plant = plant_model
+
+    def params_at(self, t: float):
+        return _values_by_name(self._plant, self._scn, self._scn.params_at(t))
+
+    def __getattr__(self, name):
+        return getattr(self._scn, name)
+
+
+def _values_by_name(model: str, scn, params) -> dict:
+    """Every parameter value of ``model`` by name: the user model's values with the scenario's
+    (possibly payload-changed) m, I, R, r, d."""
+    return {**model_values(model, scn), "m": params.m, "I": params.I, "d": params.d, "R": params.R, "r": params.r}
 
 
 class PythonControlLoop:
@@ -336,15 +399,20 @@ class PythonControlLoop:
     building the blocks) happens here."""
 
     def __init__(self, scenario, *, controller: str = "nn", robust: str = "tanh", epsilon: float = 0.05,
-                 rtol: float = 1e-8, atol: float = 1e-10, max_step: float = 0.01, method: str = "RK45"):
+                 rtol: float = 1e-8, atol: float = 1e-10, max_step: float = 0.01, method: str = "RK45",
+                 model: str = "paper", plant_model: str | None = None):
         t0 = time.perf_counter()
         import control  # noqa: F401  (about 1 s: part of the set-up)
 
         from toolbox.analysis import iosys
 
         self.scenario = scn = _scenario(scenario)
-        self.sys = iosys.closed_loop(scn, controller, robust=robust, epsilon=epsilon)
-        self.x0 = iosys.initial_state(scn, controller, sys=self.sys)
+        plant_model = model if plant_model is None else plant_model
+        blocks_scn = _UserModelScenario(scn, model, plant_model) if (model_values(model, scn) or
+                                                                      model_values(plant_model, scn)) else scn
+        models = {"model": model, "plant_model": plant_model}
+        self.sys = iosys.closed_loop(blocks_scn, controller, robust=robust, epsilon=epsilon, **models)
+        self.x0 = iosys.initial_state(blocks_scn, controller, sys=self.sys, **models)
         labels = list(self.sys.state_labels)
         n_w = sum(1 for s in labels if s.startswith("torque_W"))
         names = [f"robot_{s}" for s in STATE_NAMES] + [f"torque_W{i + 1}" for i in range(n_w)]
@@ -382,7 +450,8 @@ def _agreement(name: str, states: np.ndarray, ref: np.ndarray, dt: float) -> dic
 
 def compare_routes(scenario="line", *, horizon: float = 0.5, batch_runs: int = 4, controller: str = "nn",
                    robust: str = "tanh", epsilon: float = 0.05, rtol: float = 1e-8, atol: float = 1e-10,
-                   max_step: float = 0.01) -> dict:
+                   max_step: float = 0.01, plant_model: str | None = None,
+                   controller_model: str | None = None) -> dict:
     """Agreement of the routes with ``compiled`` over the first ``horizon`` seconds (no timing):
     ``{route: {max_state_difference, per_state, tolerance, horizon_s, ok}}``.
 
@@ -390,19 +459,21 @@ def compare_routes(scenario="line", *, horizon: float = 0.5, batch_runs: int = 4
     changed); only their first ``horizon`` seconds are compared."""
     from toolbox.sim.simulate import simulate_batch
 
-    settings = BenchSettings(scenario=scenario, controller=controller, robust=robust, epsilon=epsilon)
+    settings = BenchSettings(scenario=scenario, controller=controller, robust=robust, epsilon=epsilon,
+                             plant_model=plant_model, controller_model=controller_model).validate()
+    ctrl_model, pl_model = _models(settings)
     scn = _scenario(scenario)
     n = _steps(scn, horizon)
     first = _simulate(settings, scn)
     require_complete(first, scenario)
     ref = compiled_states(first)[: n + 1]
     batch = simulate_batch(scenario=scn, controller=controller, robust=robust, epsilon=epsilon, lyapunov=False,
-                           variations=batch_variations(scn, batch_runs))
+                           variations=batch_variations(scn, batch_runs), **model_kwargs(settings))
     out = {"compiled_batch": _agreement("compiled_batch", compiled_states(batch[0])[: n + 1], ref, scn.dt)}
-    out["numpy"] = _agreement("numpy", NumpyLoop(scn, controller=controller, robust=robust, epsilon=epsilon).run(n),
-                              ref, scn.dt)
+    out["numpy"] = _agreement("numpy", NumpyLoop(scn, controller=controller, robust=robust, epsilon=epsilon,
+                                                 model=ctrl_model, plant_model=pl_model).run(n), ref, scn.dt)
     pc = PythonControlLoop(scn, controller=controller, robust=robust, epsilon=epsilon, rtol=rtol, atol=atol,
-                           max_step=max_step)
+                           max_step=max_step, model=ctrl_model, plant_model=pl_model)
     out["python_control"] = _agreement("python_control", pc.run(n), ref, scn.dt)
     return out
 
@@ -482,7 +553,9 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
     # -- batch
     variations = batch_variations(scn, settings.batch_runs)
     kw = dict(scenario=scn, controller=settings.controller, robust=settings.robust, epsilon=settings.epsilon,
-              lyapunov=False, variations=variations, threads=settings.threads, engine=settings.engine)
+              lyapunov=False, variations=variations, threads=settings.threads, engine=settings.engine,
+              **model_kwargs(settings))
+    ctrl_model, pl_model = _models(settings)
     _progress(f"compiled_batch: warm-up ({settings.batch_runs} runs)", progress)
     t0 = time.perf_counter()
     batch = simulate_batch(**kw)
@@ -511,7 +584,10 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
 
     # -- the campaign engine beside the C batch and a Numba loop (toolbox.studies.campaign_bench)
     campaign: dict[str, Any] = {}
-    if settings.campaign:
+    if settings.campaign and model_kwargs(settings):
+        campaign = {"error": "skipped: the campaign engines are measured on the paper's model (with --model the "
+                             "other routes run the models given)"}
+    elif settings.campaign:
         from toolbox.studies.campaign_bench import campaign_routes
 
         try:
@@ -524,7 +600,8 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
     # -- numpy
     n_np = _steps(scn, settings.numpy_horizon)
     _progress("numpy: set-up (SymPy expressions, lambdify)", progress)
-    loop = NumpyLoop(scn, controller=settings.controller, robust=settings.robust, epsilon=settings.epsilon)
+    loop = NumpyLoop(scn, controller=settings.controller, robust=settings.robust, epsilon=settings.epsilon,
+                     model=ctrl_model, plant_model=pl_model)
     t0 = time.perf_counter()
     loop.run(min(10, n_np))
     warmup["numpy_s"] = time.perf_counter() - t0
@@ -538,7 +615,8 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
     n_pc = _steps(scn, settings.pc_horizon)
     _progress("python_control: set-up (import control, build the blocks)", progress)
     pc = PythonControlLoop(scn, controller=settings.controller, robust=settings.robust, epsilon=settings.epsilon,
-                           rtol=settings.pc_rtol, atol=settings.pc_atol, max_step=settings.pc_max_step)
+                           rtol=settings.pc_rtol, atol=settings.pc_atol, max_step=settings.pc_max_step,
+                           model=ctrl_model, plant_model=pl_model)
     t0 = time.perf_counter()
     pc.run(min(10, n_pc))
     warmup["python_control_s"] = time.perf_counter() - t0
@@ -574,6 +652,7 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
     notes += _notes(settings, scn, routes, n_np, n_pc)
     doc = {
         "scenario": scn.name,
+        **({"models": {"controller": ctrl_model, "plant": pl_model}} if model_kwargs(settings) else {}),
         "controller": settings.controller,
         "robust": settings.robust,
         "epsilon": settings.epsilon,
@@ -694,7 +773,7 @@ def profile_compiled(settings: BenchSettings, scn, *, ref: np.ndarray | None = N
 
     prep = S._prepare(scn, settings.controller, **{**S._defaults(), "robust": settings.robust,
                                                     "epsilon": settings.epsilon, "lyapunov": False,
-                                                    "overrides": None})
+                                                    "overrides": None, **model_kwargs(settings)})
     chunk, meta = S.step_function(prep.plan, prep.controller)
     lay = layout(prep.plan, prep.options.cinfo, prep.options.pinfo)
     U = S._stream(prep.scenario, prep.hold_every)
@@ -712,7 +791,7 @@ def profile_compiled(settings: BenchSettings, scn, *, ref: np.ndarray | None = N
 
     # -- both engines through the public API
     kw = dict(scenario=scn, controller=settings.controller, robust=settings.robust, epsilon=settings.epsilon,
-              lyapunov=False)
+              lyapunov=False, **model_kwargs(settings))
     variations = batch_variations(scn, R)
     engines: dict[str, Any] = {}
     agreement: dict[str, dict] = {}
