@@ -14,8 +14,11 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
+from tests.conftest import examples
 from toolbox.analysis import reference_fierro_lewis as ref
 from toolbox.codegen import functions as F
 from toolbox.codegen.cache import compiler_available
@@ -95,6 +98,32 @@ def test_bad_settings_name_each_problem():
         simulate(scenario="line", controller="fierro-lewis", gamma=[1.0], W0=[1.0, 2.0])
     text = "\n".join(exc.value.problems)
     assert "gamma does not apply" in text and "W0 has 2 entries" in text and "90 weights" in text
+
+
+_HOSTILE = st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70), st.floats(allow_nan=True),
+                    st.text(max_size=5), st.lists(st.floats(allow_nan=True), max_size=12),
+                    st.lists(st.lists(st.integers(), max_size=2), max_size=2),
+                    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+
+
+@settings(max_examples=examples(200), deadline=None)
+@given(values=st.dictionaries(st.sampled_from([*FLS.KEYS, "bogus"]), _HOSTILE, min_size=1, max_size=4))
+def test_hostile_settings_are_accepted_or_named(values):
+    """Any values: a valid scenario whose settings are those values, or a ScenarioError whose
+    problems name every key that was refused (never another exception)."""
+    sc = load_scenario("line")
+    try:
+        out = sc.with_overrides({f"fierro_lewis.{k}": v for k, v in values.items()})
+    except ScenarioError as exc:
+        text = "\n".join(exc.problems)
+        assert all(p.startswith(("fierro_lewis.", "unknown key fierro_lewis.")) for p in exc.problems), text
+        return
+    fls = out.fierro_lewis
+    for k, v in values.items():
+        if v is not None:  # None removes the key: its default
+            got = getattr(fls, k)
+            assert (list(got) if isinstance(got, tuple) else [got]) == (list(v) if isinstance(v, list) else [v])
+    assert fls.settings_vector().shape == (FLS.n_settings(fls.n_h),)
 
 
 # --------------------------------------------------------------------------- (a) the law
