@@ -234,3 +234,65 @@ def test_result_validation_lists_every_problem():
     with pytest.raises(ResultError, match="strictly increasing"):
         SimulationResult(scenario="s", controller="c", t=good.t[::-1], q=good.q, nu=good.nu, W=good.W,
                          tau=good.tau, reference=good.reference, vc=good.vc)
+
+
+# --------------------------------------------------------------------------- the quick finiteness check
+
+
+def _views_of_one_base(bad_row=None, bad_col=None, value=np.nan, big=False):
+    """A result whose arrays are views of one (N+1, 13) block, as the simulator's are:
+    q 0:3, nu 3:5, W 5:8, vc 8:10, tau 10:12 (rows 0..N-1), column 12 unused."""
+    base = np.zeros((N + 1, 13))
+    base[:, 0] = T_GRID
+    base[:, 3] = base[:, 8] = 1.0
+    if big:
+        base[:, 5] = 1e308  # finite entries whose sum overflows
+    if bad_row is not None:
+        base[bad_row, bad_col] = value
+    base.setflags(write=False)  # read-only views are kept as they are (not copied)
+    ref = np.zeros((N + 1, 7))
+    ref[:, 0] = T_GRID
+    ref[:, 3] = 1.0
+    res = SimulationResult(scenario="synthetic", controller="none", t=T_GRID, q=base[:, 0:3], nu=base[:, 3:5],
+                           W=base[:, 5:8], tau=base[:N, 10:12], reference=ref, vc=base[:, 8:10])
+    from toolbox.analysis.metrics import _root
+
+    assert {id(_root(a)) for a in (res.q, res.nu, res.W, res.vc, res.tau)} == {id(base)}  # the one-block case
+    return res
+
+
+@pytest.mark.parametrize("row,col,expected", [
+    (None, None, None),   # all finite
+    (6, 1, 0.6),          # q
+    (4, 6, 0.4),          # W
+    (2, 11, 0.3),         # tau of step 2 acts from t_2 to t_3: diverges at t_3
+    (N, 10, None),        # tau's row N is not a step (outside the result's tau)
+    (5, 12, None),        # a column of the block that no signal uses
+])
+def test_divergence_of_views_of_one_block(row, col, expected):
+    res = _views_of_one_base(row, col)
+    m = compute_metrics(res)
+    if expected is None:
+        assert m["diverged"] is False and m["diverged_at"] is None and m["iae_position"] == 0.0
+    else:
+        assert m["diverged"] is True and m["diverged_at"] == pytest.approx(expected)
+        assert m["iae_position"] is None
+
+
+def test_huge_finite_values_are_not_divergence():
+    m = compute_metrics(_views_of_one_base(big=True))
+    assert m["diverged"] is False and m["weights_final"] == [1e308, 0.0, 0.0]
+
+
+def test_compute_metrics_equals_the_metric_functions_on_simulator_results():
+    from toolbox.sim.simulate import simulate
+
+    fns = {"final_position_error": final_position_error, "iae_position": iae_position,
+           "max_position_error_after_event": max_position_error_after_event, "rms_wheel_torque": rms_wheel_torque,
+           "torque_variation_rate": torque_variation_rate, "diverged": diverged, "diverged_at": diverged_at,
+           "weights_final": weights_final}
+    for over in ({}, {"gains.k1": 1e5}):  # a complete run, and one that diverges
+        res = simulate(scenario="ellipse", controller="nn", overrides={"T": 2.0, "payload.time": 1.0, **over})
+        m = compute_metrics(res)
+        assert m == {k: f(res) for k, f in fns.items()}
+    assert m["diverged"] is True

@@ -66,7 +66,32 @@ def _time_tol(result: SimulationResult) -> float:
     return 1e-9 * (span / result.n_steps if result.n_steps else 1.0)
 
 
+def _all_finite(result: SimulationResult) -> bool:
+    """True when no recorded array of ``result`` holds a non-finite entry, by one sum per array
+    (a NaN or an infinity anywhere makes the sum non-finite); False means "maybe": a sum can
+    also overflow, so :func:`divergence_index` decides then.  Every array the divergence rule
+    looks at is among these, so True implies ``divergence_index(result) is None``."""
+    arrays = [a for a in (result.q, result.nu, result.W, result.vc, result.tau, *result.extras.values())
+              if np.size(a)]
+    roots = {id(r): r for r in map(_root, arrays)}
+    if len(roots) == 1:  # views of one engine output (the simulator's results): one contiguous sum
+        arrays = list(roots.values())
+    with np.errstate(over="ignore", invalid="ignore"):
+        return all(math.isfinite(float(np.sum(a))) for a in arrays)
+
+
+def _root(a) -> np.ndarray:
+    """The array that ``a`` is a view of (``a`` itself if it owns its data); a superset of
+    ``a``'s entries, so a finite sum of it implies a finite ``a``."""
+    a = np.asarray(a)
+    while isinstance(a.base, np.ndarray):
+        a = a.base
+    return a
+
+
 def _first_nonfinite_time(result: SimulationResult) -> float | None:
+    if _all_finite(result):
+        return None
     k = divergence_index(result)
     return None if k is None else float(result.t[k])
 
@@ -98,14 +123,21 @@ def final_position_error(result: SimulationResult) -> float | None:
     """``||(x_r - x, y_r - y)||`` at the final time (None for an incomplete run)."""
     if not is_complete(result):
         return None
-    return _finite(float(result.position_error[-1]))
+    return _final(result.position_error)
+
+
+def _final(e: np.ndarray) -> float | None:
+    return _finite(float(e[-1]))
 
 
 def iae_position(result: SimulationResult) -> float | None:
     """Integral of the position error over the run, trapezoid rule on the sample times."""
     if not is_complete(result):
         return None
-    e, t = result.position_error, result.t
+    return _iae(result.position_error, result.t)
+
+
+def _iae(e: np.ndarray, t: np.ndarray) -> float | None:
     with np.errstate(over="ignore"):
         return _finite(float(np.sum(0.5 * (e[1:] + e[:-1]) * np.diff(t))))
 
@@ -115,19 +147,29 @@ def max_position_error_after_event(result: SimulationResult) -> float | None:
     run has no event (or is incomplete)."""
     if not is_complete(result):
         return None
+    return _max_after_event(result, result.position_error)
+
+
+def _max_after_event(result: SimulationResult, e: np.ndarray) -> float | None:
     t_ev = result.event_time
     if t_ev is None:
         return None
     mask = result.t >= t_ev - _time_tol(result)
     if not mask.any():
         return None
-    return _finite(float(result.position_error[mask].max()))
+    return _finite(float(e[mask].max()))
 
 
 def rms_wheel_torque(result: SimulationResult) -> float | None:
     """``sqrt(mean over steps of (tau_r^2 + tau_l^2) / 2)``, the RMS of one wheel torque,
     using the torque acting over each step (None for a run without steps)."""
-    if not is_complete(result) or result.n_steps == 0:
+    if not is_complete(result):
+        return None
+    return _rms(result)
+
+
+def _rms(result: SimulationResult) -> float | None:
+    if result.n_steps == 0:
         return None
     tau = result.tau
     with np.errstate(over="ignore"):
@@ -148,14 +190,23 @@ def torque_variation_rate(result: SimulationResult) -> float | None:
     included), divided by the time those steps cover, ``t_N - t_first``.
     A measure of chattering: 0 for constant torques.
     """
-    if not is_complete(result) or result.n_steps == 0:
+    if not is_complete(result):
+        return None
+    return _variation_rate(result)
+
+
+def _variation_rate(result: SimulationResult) -> float | None:
+    if result.n_steps == 0:
         return None
     t = result.t
     half = t[0] + (t[-1] - t[0]) / 2
     steps = np.flatnonzero(t[:-1] >= half - _time_tol(result))
     if steps.size == 0:
         return None
-    tau = result.tau[steps]
+    first, last = int(steps[0]), int(steps[-1])
+    # the counted steps are one range on a sorted time grid: a slice (np.diff makes a new
+    # contiguous array either way, so the sum runs over the same numbers in the same order)
+    tau = result.tau[first:last + 1] if last - first + 1 == steps.size else result.tau[steps]
     with np.errstate(over="ignore", invalid="ignore"):
         variation = float(np.abs(np.diff(tau, axis=0)).sum())
         return _finite(variation / float(t[-1] - t[steps[0]]))
@@ -169,14 +220,22 @@ def weights_final(result: SimulationResult) -> list[float] | None:
 
 
 def compute_metrics(result: SimulationResult) -> dict:
-    """All metrics, keyed by :data:`METRIC_NAMES` (JSON-able: floats or None, bool, list)."""
+    """All metrics, keyed by :data:`METRIC_NAMES` (JSON-able: floats or None, bool, list):
+    the values of the functions above, with the divergence check and the position error
+    computed once for all of them."""
+    at = diverged_at(result)
+    if not (bool(result.success) and at is None):
+        return {"final_position_error": None, "iae_position": None, "max_position_error_after_event": None,
+                "rms_wheel_torque": None, "torque_variation_rate": None, "diverged": at is not None,
+                "diverged_at": at, "weights_final": None}
+    e = result.position_error
     return {
-        "final_position_error": final_position_error(result),
-        "iae_position": iae_position(result),
-        "max_position_error_after_event": max_position_error_after_event(result),
-        "rms_wheel_torque": rms_wheel_torque(result),
-        "torque_variation_rate": torque_variation_rate(result),
-        "diverged": diverged(result),
-        "diverged_at": diverged_at(result),
-        "weights_final": weights_final(result),
+        "final_position_error": _final(e),
+        "iae_position": _iae(e, result.t),
+        "max_position_error_after_event": _max_after_event(result, e),
+        "rms_wheel_torque": _rms(result),
+        "torque_variation_rate": _variation_rate(result),
+        "diverged": False,
+        "diverged_at": None,
+        "weights_final": [float(w) for w in result.W[-1]],
     }
