@@ -131,6 +131,7 @@ def test_numpy_model_matches_the_generated_plant():
         np.testing.assert_allclose(_rhs(x, u, lev), want, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow  # >= 1 s: finite differences / subprocesses / compiling C
 @pytest.mark.parametrize("solver,levels,substeps", [("fatrop", (0.0, 0.0), 1), ("ipopt", (0.0, 0.0), 1),
                                                     ("fatrop", (0.5, 0.7), 2)])
 def test_optimality_conditions_at_sampled_steps(solver, levels, substeps):
@@ -285,6 +286,7 @@ def _cli(*args, cwd=REPO):
                           env=env, timeout=300)
 
 
+@pytest.mark.slow  # >= 1 s: finite differences / subprocesses / compiling C
 def test_cli_simulate_writes_the_solver_record(tmp_path):
     out = tmp_path / "run"
     p = _cli("simulate", "--scenario", "line", "--controller", "nmpc-rti", "--set", "T=2",
@@ -299,3 +301,42 @@ def test_cli_simulate_writes_the_solver_record(tmp_path):
     assert bad.returncode == 2, bad.stderr
     for key in ("nmpc.N", "nmpc.solver", "nmpc.tol"):
         assert key in bad.stderr
+
+
+@pytest.mark.slow  # >= 1 s: finite differences / subprocesses / compiling C
+def test_codegen_exports_the_rti_solver_and_the_nlp_functions(tmp_path):
+    import casadi as ca
+
+    s = NMPCSettings()
+    ocp = build_ocp("paper", s)
+    x_meas = np.array([2.0, 1.0, 0.0, 0.0, 0.0])
+    refs, lev = _problem(0.0, x_meas, np.zeros(2), s)
+    p = ocp.pack_parameters(x_meas, refs, P_VEC, lev)
+    args = dict(x0=ocp.initial_guess(x_meas), p=p, lbx=ocp.lbx, ubx=ocp.ubx, lbg=ocp.lbg, ubg=ocp.ubg)
+    # nmpc-rti: the whole SQP step as C; compiled and called, it takes the in-process solver's step
+    out = tmp_path / "rti"
+    r = _cli("codegen", "--controller", "nmpc-rti", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    c_file = out / "paper_nmpc_rti_law.c"
+    so = tmp_path / "rti.so"
+    subprocess.run(["gcc", "-O0", "-fPIC", "-shared", str(c_file), "-o", str(so), "-lm"], check=True)
+    ext = ca.external("nmpc_rti", str(so))
+    mine = NMPCSolver(ocp, "rti").function(**args)
+    theirs = ext(**args)
+    np.testing.assert_allclose(np.asarray(theirs["x"]).ravel(), np.asarray(mine["x"]).ravel(), rtol=0, atol=1e-10)
+    # nmpc: the solver does not export (said so); the NLP functions do, and they are the NumPy route's
+    out = tmp_path / "nlp"
+    r = _cli("codegen", "--controller", "nmpc", "--out", str(out))
+    assert r.returncode == 0 and "not exported" in r.stderr, r.stderr
+    readme = (out / "README.txt").read_text()
+    assert "NOT exported" in readme and "fatrop" in readme
+    from toolbox.design.nmpc import export_functions
+
+    fns = {f.name(): f for f in export_functions("nmpc", "paper")[0]}
+    w = np.random.default_rng(2).normal(size=ocp.n_w)
+    np.testing.assert_allclose(np.asarray(fns["paper_nmpc_nlp_g"](w, p)).ravel(),
+                               _constraints(w, x_meas, lev, s), atol=1e-10)
+    np.testing.assert_allclose(float(fns["paper_nmpc_nlp_f"](w, p)), _cost(w, refs, s), rtol=1e-12)
+    header = (out / "paper_nmpc_law.h").read_text()
+    for name in fns:
+        assert f"int {name}(" in header

@@ -128,6 +128,7 @@ def _readme_fierro_lewis(fn, ctrl, info, n_h: int | None) -> str:
 
 def run(args) -> int:
     import re
+    import sys
 
     from toolbox.cli.args import Checks
     from toolbox.codegen import functions as F
@@ -158,6 +159,16 @@ def run(args) -> int:
     checks.output(outputs)
     checks.done()  # before any code is generated
     ctrl = get_controller(args.controller)
+    if ctrl.engine == "solver":  # NMPC: the RTI solver, or the NLP's functions (fatrop/IPOPT do not export)
+        from toolbox.design.nmpc import export_functions
+
+        fns, text = export_functions(args.controller, model)
+        c_path, h_path, readme = outputs.write({**standalone_sources(fns, stem), "README.txt": text})
+        print(f"wrote {c_path}, {h_path}, {readme} ({', '.join(f.name() for f in fns)})")
+        if ctrl.name != "nmpc-rti":
+            print(f"note: the {ctrl.name} solver itself is not exported (fatrop/IPOPT); its NLP functions are; "
+                  "nmpc-rti exports a self-contained solver", file=sys.stderr)
+        return 0
     fn = law_function(args.controller, model, n_h=n_h)
     files = standalone_sources([fn], stem)
     files["README.txt"] = _readme(fn, ctrl, F.model_info(model), args.robust, n_h)

@@ -58,7 +58,7 @@ from toolbox.errors import UsageError
 from toolbox.model.nmpc_settings import NMPC_SOLVERS, NMPCSettings
 
 __all__ = ["NMPCSettings", "NMPC_SOLVERS", "FRICTION_EPS", "N_REF_NODE", "OCP", "build_ocp", "NMPCSolver",
-           "SolveOutput", "METHODS"]
+           "SolveOutput", "METHODS", "NOT_EXPORTABLE", "export_functions"]
 
 #: smoothing speed of the friction sign in the prediction model (oracle), m/s and rad/s.
 # choice: 1e-2: the sign is reached within 3 % at 2 cm/s, far below the reference speeds
@@ -337,3 +337,61 @@ class NMPCSolver:
             ok = finite and bool(st.get("success", False))
         return SolveOutput(w, np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel(),
                            float(sol["f"]), status, iters, dt, ok)
+
+
+# --------------------------------------------------------------------------- C export
+
+#: why the full-NLP variants' solvers are not exported
+NOT_EXPORTABLE = ("fatrop and IPOPT are compiled libraries behind CasADi's plugin interface: CasADi generates C for "
+                  "the functions they evaluate, not for the solvers themselves")
+
+
+def export_functions(controller_name: str, model, settings: NMPCSettings | None = None, cache=None
+                     ) -> tuple[list[ca.Function], str]:
+    """The CasADi functions to export as standalone C for an NMPC controller, and the README text.
+
+    ``nmpc-rti``: the whole real-time-iteration solver (``sqpmethod`` + ``qrqp`` with its
+    Gauss-Newton Hessian) as one function, plus the prediction model.  ``nmpc``, ``nmpc-oracle``:
+    the solver cannot be exported (:data:`NOT_EXPORTABLE`); exported are the prediction model and
+    the NLP functions an NLP solver calls (cost, its gradient, constraints, their Jacobian, the
+    Hessian of the Lagrangian), to be linked with a fatrop or IPOPT build."""
+    settings = NMPCSettings() if settings is None else settings
+    ocp = build_ocp(model, settings, cache=cache)
+    stem = f"{F._ident(model)}_{controller_name.replace('-', '_')}"
+    dyn = ocp.dynamics
+    dyn = ca.Function(f"{stem}_dynamics", [dyn.sx_in(i) for i in range(dyn.n_in())], dyn.call(
+        [dyn.sx_in(i) for i in range(dyn.n_in())]), dyn.name_in(), dyn.name_out())
+    w, p, f, g = ocp.nlp["x"], ocp.nlp["p"], ocp.nlp["f"], ocp.nlp["g"]
+    layout = [
+        f"Settings: {settings.to_table()} (the defaults of the scenario's [nmpc] table); torque bound +-{ocp.bound:g} "
+        "N m (the lbx/ubx of the torques).",
+        f"w (decision variables, {ocp.n_w}): [x_0, u_0, x_1, u_1, ..., u_{ocp.N - 1}, x_{ocp.N}], x = [q ({ocp.nq}), "
+        f"v, omega], u = [tau_r, tau_l]",
+        f"p (parameters, {p.shape[0]}): [x_meas ({ocp.nx}), r_0..r_{ocp.N} (x_r, y_r, theta_r, v_r, omega_r each), "
+        f"params ({', '.join(F.model_info(model, cache).parameters)}), friction levels (2)]",
+        f"g ({g.shape[0]}, all = 0): [x_0 - x_meas, then x_(k+1) - F(x_k, u_k) for k = 0..{ocp.N - 1}]",
+        f"{dyn.name()}(x, u, params, levels) -> x_next: RK4 ({settings.substeps} sub-step(s)) over "
+        f"Tc = {settings.control_period:g} s with the torque held",
+    ]
+    if controller_name.endswith("-rti"):
+        fn = NMPCSolver(ocp, "rti").function  # the nlpsol Function itself: CasADi generates sqpmethod + qrqp
+        text = [f"{stem}: the real-time iteration of controller {controller_name!r} on model {model!r} as standalone "
+                "C: one SQP step (sqpmethod, QP solver qrqp, Gauss-Newton Hessian, full step) per call.",
+                f"  {fn.name()}(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0) -> (x, f, g, lam_x, lam_g, lam_p), the "
+                "nlpsol calling convention; warm start: x0, lam_x0, lam_g0 = the previous solution shifted by one "
+                "stage, x_0 block = the measurement.", *layout]
+        return [fn, dyn], "\n".join(text) + "\n"
+    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
+    fns = [dyn,
+           ca.Function(f"{stem}_nlp_f", [w, p], [f], ["w", "p"], ["f"]),
+           ca.Function(f"{stem}_nlp_grad_f", [w, p], [ca.gradient(f, w)], ["w", "p"], ["grad_f"]),
+           ca.Function(f"{stem}_nlp_g", [w, p], [g], ["w", "p"], ["g"]),
+           ca.Function(f"{stem}_nlp_jac_g", [w, p], [ca.jacobian(g, w)], ["w", "p"], ["jac_g"]),
+           ca.Function(f"{stem}_nlp_hess_l", [w, p, lam_f, lam_g],
+                       [ca.triu(ca.hessian(lam_f * f + ca.dot(lam_g, g), w)[0])], ["w", "p", "lam_f", "lam_g"],
+                       ["hess_l_upper"])]
+    text = [f"{stem}: the NLP of controller {controller_name!r} on model {model!r}.",
+            f"NOT exported: the solver ({settings.solver}, IPOPT as the fallback): {NOT_EXPORTABLE}.  Exported: the "
+            "prediction model and the NLP functions such a solver calls; solve min f(w, p) s.t. g(w, p) = 0, "
+            "lbx <= w <= ubx with them (or export nmpc-rti for a self-contained solver).", *layout]
+    return fns, "\n".join(text) + "\n"
