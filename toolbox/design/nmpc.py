@@ -330,9 +330,12 @@ class NMPCSolver:
         iters = int(st.get("iter_count", 0) or 0)
         finite = bool(np.all(np.isfinite(w)))
         if self.method == "rti":
-            # one SQP step is the design: a step that reached the iteration cap is a success if the
-            # QP was solved and the step is finite
-            ok = finite and status in ("Maximum_Iterations_Exceeded", "Solve_Succeeded", "Maximum_Iter_Exceeded")
+            # one SQP step is the design: reaching the cap of 1 is a success when the QP was solved and the
+            # step is finite (a tiny step: converged); with more iterations allowed the cap is a failure
+            good = {"Solve_Succeeded", "Search_Direction_Becomes_Too_Small"}
+            if self.max_iter == 1:
+                good.add("Maximum_Iterations_Exceeded")
+            ok = finite and status in good
         else:
             ok = finite and bool(st.get("success", False))
         return SolveOutput(w, np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel(),

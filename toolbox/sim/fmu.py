@@ -117,7 +117,11 @@ def unsupported(prep) -> list[str]:
                    "in the velocities; where the law holds a velocity at 0 the solution slides on the "
                    "discontinuity and a variable-step solver stalls (CVode: mxstep at t ~ 5.7 s on 'line'); it "
                    "needs a stick-slip model with events; export without it: --set friction=null")
-    if st.control_period is not None:
+    if ctrl.engine == "solver":  # NMPC: no expression to export, and always sampled
+        out.append(f"controller {ctrl.name!r} solves an optimal control problem at its control period (engine "
+                   "'solver'): not an ODE, and its NLP solver (fatrop/IPOPT) cannot be generated into an FMU; "
+                   f"'python -m toolbox codegen --controller {ctrl.name}' exports what can be exported")
+    elif st.control_period is not None:
         out.append(f"control_period = {st.control_period!r} (zero-order hold): a sampled-data controller is not "
                    "an ODE (it needs a clocked partition or co-simulation); export the continuous controller "
                    "(leave control_period unset)")
