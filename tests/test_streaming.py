@@ -220,6 +220,7 @@ def test_fast_binding_equals_the_validated_scenario_copy(scenario, controller):
     variations = []
     for i in range(120):
         var = {k: float(rng.uniform(0.5, 9.0)) for k in keys}
+        var["T"] = 12.0 if i % 5 else 11.0  # a key beyond FAST_KEYS: fast only with the template's value
         if i % 7 == 3:  # one value out of its rule
             k = keys[int(rng.integers(len(keys)))]
             var[k] = float(rng.choice([-1.0, 0.0, 1e3, -0.3, np.nan]))

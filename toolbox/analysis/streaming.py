@@ -219,8 +219,8 @@ class _Context:
         self.opts = S._options(controller, self.sim, cache=options.get("cache"), problems=self.problems)
         self.base = S._load(self.problems, scenario)
         self.base_over = dict(S._given_overrides(self.sim, given, options) or {})
-        #: per set of variation keys, the first fully bound variation: (prep, group key)
-        self.templates: dict[frozenset, tuple[Any, Any]] = {}
+        #: per set of variation keys, the first fully bound variation: (prep, group key, variation)
+        self.templates: dict[frozenset, tuple[Any, Any, Mapping[str, Any]]] = {}
         # the designed gains of lqr-kinematic depend on the scenario: always the full route
         self.fast_ok = self.opts is not None and self.opts.controller.gain_design != "lqr"
 
@@ -243,14 +243,18 @@ class _Context:
             var = dict(variations[i])
             over = {**self.base_over, **var}
             prep, k = None, None
-            tkey = frozenset(var) if fast and self.fast_ok and var and all(
-                isinstance(n, str) and n in FAST_KEYS for n in var) else None
+            tkey = frozenset(var) if fast and self.fast_ok and var and all(isinstance(n, str) for n in var) \
+                else None
             tmpl = self.templates.get(tkey) if tkey is not None else None
             if tmpl is not None:
-                scn = _fast_scenario(tmpl[0].scenario, var)
-                if scn is not None:
-                    prep = S._bind(self.opts, scn, overrides=over, problems=mine)
-                    k = tmpl[1]
+                # keys beyond FAST_KEYS only with the template's very value (a fixed draw such as T)
+                same = tmpl[2]
+                todo = {n: v for n, v in var.items() if not _same_value(v, same[n])}
+                if all(n in FAST_KEYS for n in todo):
+                    scn = _fast_scenario(tmpl[0].scenario, todo) if todo else tmpl[0].scenario
+                    if scn is not None:
+                        prep = S._bind(self.opts, scn, overrides=over, problems=mine)
+                        k = tmpl[1]
             if prep is None and not mine:
                 scn = S._with_overrides(mine, self.base, over)
                 prep = (S._bind(self.opts, scn, overrides=over, problems=mine)
@@ -258,7 +262,7 @@ class _Context:
                 if prep is not None:
                     k = key(S, prep)
                     if tkey is not None and tmpl is None:
-                        self.templates[tkey] = (prep, k)
+                        self.templates[tkey] = (prep, k, var)
             problems.extend(f"variation {i}: {p}" for p in mine)
             if prep is not None:
                 entry = keys.setdefault(k, ([], []))
@@ -284,6 +288,11 @@ FAST_KEYS: dict[str, tuple[str, str, str, str]] = {
     "payload.I": ("payload", "", "I", ">0"),
     "payload.time": ("payload", "", "time", "event"),
 }
+
+
+def _same_value(a, b) -> bool:
+    """``a`` is ``b``'s value exactly (same type, equal; a NaN is never the same)."""
+    return type(a) is type(b) and isinstance(a, (int, float, str, bool)) and a == b
 
 
 def _fast_scenario(tmpl, var: Mapping[str, Any]):
