@@ -37,6 +37,7 @@ import dataclasses
 import functools
 import math
 import time
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -83,12 +84,12 @@ def solver_for(model: str, settings: NMPCSettings, bound: float, method: str, ma
     return _solver(model, settings, float(bound), method, max_iter)
 
 
-@functools.lru_cache(maxsize=32)
 def _segment(step: ca.Function, n: int) -> ca.Function:
     """``seg(x, c, U[nu x n]) -> (x_n, Y[ny x n])``: ``n`` steps of ``step``."""
     xs, cs, us = (ca.SX.sym(name, step.size1_in(i)) for i, name in enumerate(("x", "c", "u")))
     x_next, _, y = step(xs, cs, us)
-    body = ca.Function(f"{step.name()}_body", [xs, cs, us], [x_next, y], ["x", "c", "u"], ["x_next", "y"])
+    name = f"{step.name()}_body" if n > 1 else f"{step.name()}_seg1"
+    body = ca.Function(name, [xs, cs, us], [x_next, y], ["x", "c", "u"], ["x_next", "y"])
     if n == 1:
         return body
     acc = body.mapaccum(f"{step.name()}_seg{n}", n)
@@ -99,6 +100,33 @@ def _segment(step: ca.Function, n: int) -> ca.Function:
     return ca.Function(f"{step.name()}_seg{n}", [x, c, U], [X[:, -1], Y], ["x", "c", "U"], ["x_next", "Y"])
 
 
+_SEGMENT_MEMO: dict[tuple[str, str, str], ca.Function] = {}
+_SOURCE = Path(__file__).resolve()
+
+
+def segment_function(pplan: StepPlan, n: int, cache=None, stats: dict | None = None) -> ca.Function:
+    """``n`` plant steps of the plan ``pplan`` as one compiled function, through the verified
+    content-keyed cache with the step's own compile flags (the same generated C of the step as
+    every other controller's run; CasADi's VM without a compiler).  Key: the step key, ``n`` and
+    this module's source.  Memoised per process."""
+    from toolbox.codegen import keys  # noqa: PLC0415
+    from toolbox.codegen.cache import FunctionCache, content_hash  # noqa: PLC0415
+    from toolbox.sim.steps import STEP_CFLAGS, _directory, step_key, symbolic_step  # noqa: PLC0415
+
+    directory = _directory(cache)
+    key = content_hash(step_key(pplan, cache), f"nmpc-segment/{n}", keys.module_digest(_SOURCE))
+    memo = (str(directory), pplan.name, f"{key}/{n}")
+    if memo not in _SEGMENT_MEMO:
+        fc = FunctionCache(directory, cflags=STEP_CFLAGS)
+        _SEGMENT_MEMO[memo] = fc.get(f"{pplan.name}_seg{n}", key,
+                                     lambda: _segment(symbolic_step(pplan, get_controller("kinematic"), cache), n),
+                                     inputs={"plan": pplan.to_dict(), "steps": n})
+        if stats is not None:
+            for k, v in fc.stats.items():
+                stats[k] = stats.get(k, 0) + v
+    return _SEGMENT_MEMO[memo]
+
+
 def _coords(q: np.ndarray, n_to: int) -> np.ndarray:
     return q[:n_to] if n_to <= q.size else np.concatenate([q, np.zeros(n_to - q.size)])
 
@@ -107,8 +135,6 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
     """One prepared run (:func:`toolbox.sim.simulate._bind` of an ``engine = 'solver'``
     controller) in the NMPC loop of the module docstring."""
     from toolbox.sim import simulate as S  # noqa: PLC0415 - the same layer; simulate imports this lazily
-    from toolbox.sim.steps import symbolic_step  # noqa: PLC0415
-
     scn, st, ctrl, opts = prep.scenario, prep.settings, prep.controller, prep.options
     sim = opts.sim
     cinfo, pinfo = opts.cinfo, opts.pinfo
@@ -129,7 +155,8 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
 
     t0 = time.perf_counter()
     stats: dict = {}
-    step = symbolic_step(pplan, get_controller("kinematic"), cache, stats)
+    seg_full = segment_function(pplan, H, cache, stats)
+    probe = segment_function(pplan, 1, cache, stats)
     solver = solver_for(opts.controller_model, settings, bound, method)
     first = solver if method == "nlp" else solver_for(opts.controller_model, settings, bound, method,
                                                       settings.max_iter)
@@ -160,7 +187,6 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
     lam_x: np.ndarray | None = None
     plan_u = None  # the last successful plan's torques, and how many periods ago it was made
     age = 0
-    probe = _segment(step, 1)
     sl_uh, sl_vh = lay.sl("x", "u_hold"), lay.sl("x", "vc_hold")
     nq_c = cinfo.nq
     t0 = time.perf_counter()
@@ -227,7 +253,7 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
         tau = np.clip(tau, -bound, bound)  # an interior-point solution may pass the bound by its tolerance
         x[sl_uh] = np.fmin(np.fmax(tau, -limit), limit)  # the saturation every controller gets
         x[sl_vh] = vc
-        seg = _segment(step, n)
+        seg = seg_full if n == H else segment_function(pplan, n, cache, stats)
         x_next, Yseg = call_buffered(seg, [x, c, U[i:i + n]])
         Y[i:i + n] = Yseg.reshape(n, -1)
         x = x_next.ravel()
@@ -239,7 +265,7 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
     Yk = Y if kept is None else Y[kept]
     t_k = t_grid if kept is None else t_grid[kept]
     ref = U[:, S._u("ref0")] if kept is None else U[kept, S._u("ref0")]
-    meta = {"key": "", "n_instructions": step.n_instructions(), "engine": "casadi"}
+    meta = {"key": "", "n_instructions": None, "engine": "casadi"}
     timing = {"step_function_s": round(t_build, 6), "inputs_s": round(t_inputs, 6), "run_s": round(t_run, 6),
               "solve_s": round(float(np.nansum(solve_time)), 6), "runs_in_call": 1, "steps_per_run": n_total,
               "threads": 1, "engine": "nmpc", "cache": dict(stats)}
