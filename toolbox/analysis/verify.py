@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -133,12 +133,32 @@ class Condition:
         return d
 
 
-def default_conditions(epsilon: float = 0.05, kd_min: float = 1.0) -> tuple[Condition, ...]:
-    """The checks of the report (the brief's list, plus v_r outside its assumption)."""
-    return (
-        Condition("derived law, d = 0", "nn", expect="verified: left-over 0 (derived laws, d = 0)"),
-        Condition("printed law (38), d = 0", "nn-printed", expect="counterexample: left-over 2 phit^T Y^T e_c"),
-        Condition("derived law, d = 0.1", "nn", d=0.1, expect="counterexample: left-over -2 k1 d e2 (...)"),
+def default_conditions(epsilon: float = 0.05, kd_min: float = 1.0, *,
+                       leftover: Mapping[str, Any] | None = None) -> tuple[Condition, ...]:
+    """The checks of the report (the brief's list, plus v_r outside its assumption).
+
+    ``leftover``: :func:`leftover_summary` of a model without the paper's offset ``d`` (a user
+    model): the first check is then the derived law at the model's own parameters, expected
+    from that model's left-over of L_dot, and the ``d = 0.1`` check (a paper parameter) is left
+    out."""
+    if leftover is not None:
+        name = leftover["model_name"]
+        expect = ("verified: left-over 0 (derived law)" if leftover["zero"] else
+                  f"the left-over of L_dot for {name!r} is not zero: {leftover['factored']} (in "
+                  f"{', '.join(leftover['parameters']) or 'no parameter'}): decrease fails where it outweighs the "
+                  "non-positive terms")
+        head: tuple[Condition, ...] = (
+            Condition(f"derived law, {name}'s parameters", "nn", expect=expect),
+            Condition(f"printed law (38), {name}'s parameters", "nn-printed",
+                      expect="counterexample: left-over 2 phit^T Y^T e_c"),
+        )
+    else:
+        head = (
+            Condition("derived law, d = 0", "nn", expect="verified: left-over 0 (derived laws, d = 0)"),
+            Condition("printed law (38), d = 0", "nn-printed", expect="counterexample: left-over 2 phit^T Y^T e_c"),
+            Condition("derived law, d = 0.1", "nn", d=0.1, expect="counterexample: left-over -2 k1 d e2 (...)"),
+        )
+    return head + (
         Condition(f"derived law, tanh layer eps = {epsilon:g}", "nn", robust="tanh", epsilon=epsilon,
                   expect="counterexample inside the layer |e_c,i| < eps atanh(b_d / k_d,i)"),
         Condition(f"derived law, b_d = {1.5 * kd_min:g} > k_d (outside (30))", "nn", b_d=1.5 * kd_min,
@@ -255,6 +275,35 @@ def _layer_analysis(cond: Condition, region: Region, gains, Z, viol, best_val) -
     return out
 
 
+def has_offset(fns: LyapunovFunctions) -> bool:
+    """Whether the model has the paper's parameter ``d`` (the conditions vary it)."""
+    return "d" in fns.param_names
+
+
+def leftover_summary(fns: LyapunovFunctions) -> dict:
+    """The left-over term of L_dot for the derived law (sigma_W = 1, kappa = 1) of ``fns``'s
+    model, from the derivation (``L_dot_leftover_derived``): the expression, its factored form
+    (SymPy ``factor``: e.g. ``(a m_b - l_c m_c)`` for a mass centre off the axle), the model
+    parameters it contains and whether it is zero."""
+    import sympy as sp  # noqa: PLC0415 - the report's text only
+
+    from toolbox.model.loader import is_builtin, load_model  # noqa: PLC0415
+
+    text = str(fns.meta.get("leftover_derived", ""))
+    expr = sp.sympify(text) if text else sp.Integer(0)
+    names = {str(x) for x in expr.free_symbols}
+    params = [p for p in fns.param_names if p in names]
+    model_name = fns.model if is_builtin(fns.model) else load_model(fns.model).name
+    try:
+        factored = str(sp.factor(expr))
+    except (sp.PolynomialError, NotImplementedError, ValueError):  # pragma: no cover - kept as derived
+        factored = text
+    return {"model": fns.model, "model_name": model_name, "expression": text, "factored": factored,
+            "parameters": params, "zero": bool(expr == 0),
+            "source": "derivation.control (key 'L_dot_leftover_derived' of derive()): what is left of L_dot "
+                      "after the non-positive terms and the robust group, for the derived law"}
+
+
 def _backing(fns: LyapunovFunctions, cond: Condition, region: Region) -> dict:
     """Which symbolic result supports a decrease verdict for this condition (if any)."""
     sw = cond.switches()
@@ -269,8 +318,11 @@ def _backing(fns: LyapunovFunctions, cond: Condition, region: Region) -> dict:
             reasons.append("sigma_W = -1: left-over 2 phit^T Y^T e_c")
         if sw.rho_tanh != 0:
             reasons.append("tanh robust term: e_c^T (taud - k_d tanh(e_c/eps)) is not <= 0 near e_c = 0")
-        if cond.d != 0 and not zero_any:
+        if cond.d != 0 and not zero_any and has_offset(fns):
             reasons.append(f"d = {cond.d:g}: left-over {fns.meta.get('leftover_derived')}")
+        elif not zero_any and not (cond.d == 0 and zero_d0):
+            reasons.append(f"the left-over of L_dot for model {fns.model!r} is not zero: "
+                           f"{fns.meta.get('leftover_derived')}")
         if not region.within_assumptions:
             reasons.append("region outside the assumptions: " + "; ".join(region.outside))
         return {"symbolic": False, "reasons": reasons}
@@ -597,10 +649,12 @@ class VerifyRun:
     meta: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
+    leftover: dict = field(default_factory=dict)  # leftover_summary() for a model without the paper's d
 
     def to_json(self) -> dict:
         s = self.settings
-        return {
+        extra = {"leftover": self.leftover} if self.leftover else {}
+        return {**extra,
             "format": "nhbot-lyapunov-verify/1",
             "region": {**self.region.to_dict(self.meta.get("n_weights")),
                        "coordinates": list(point_names(self.meta.get("n_weights", 0))),
@@ -647,7 +701,10 @@ def run_verify(settings: VerifySettings, *, simulate: Callable | None = None,
     run = VerifyRun(settings, region, meta={**fns.meta, "key": fns.key,
                                              "functions": [fns.errors.name(), fns.orthant.name(), fns.state.name()]})
     run.timings["load_functions"] = t_fns
-    conditions = settings.conditions or default_conditions(settings.epsilon, min(gscen.gains.kd))
+    if not has_offset(fns):  # a user model: its own left-over term of L_dot, its own parameters
+        run.leftover = leftover_summary(fns)
+    conditions = settings.conditions or default_conditions(settings.epsilon, min(gscen.gains.kd),
+                                                           leftover=run.leftover or None)
     if settings.region_checks:
         for cond in conditions:
             if cond.controller not in settings.controllers:

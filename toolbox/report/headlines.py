@@ -337,6 +337,20 @@ def study_headlines(rows: Sequence[Mapping]) -> list[Headline]:
 
 VERIFY_HEADINGS = {"checks": "Region checks", "trajectories": "Along the paper's trajectories"}
 VERIFY_ANCHORS = {k: "#" + slug(v) for k, v in VERIFY_HEADINGS.items()}
+#: the trajectory section's heading when the runs are not the paper's three on the paper's robot
+VERIFY_OTHER_TRAJECTORIES = "Along the trajectories"
+_PAPER_SCENARIOS = ("line", "circle", "ellipse")
+
+
+def _paper_runs(data: Mapping) -> bool:
+    settings = data.get("settings") or {}
+    return not data.get("leftover") and set(settings.get("scenarios") or _PAPER_SCENARIOS) == set(_PAPER_SCENARIOS)
+
+
+def verify_trajectory_heading(data: Mapping) -> str:
+    """``verify.md``'s trajectory heading: the paper's trajectories, or (a user model, other
+    scenarios) just the trajectories."""
+    return VERIFY_HEADINGS["trajectories"] if _paper_runs(data) else VERIFY_OTHER_TRAJECTORIES
 VERDICT_OK = "decrease-verified-on-region"
 
 
@@ -375,8 +389,16 @@ def verify_headlines(data: Mapping) -> list[Headline]:
     trs = [t for t in data.get("trajectories") or [] if t.get("fraction_L_dot_positive") is not None]
     if trs:
         worst = max(trs, key=lambda t: t["fraction_L_dot_positive"])
-        out.append(Headline(f"Along the paper's {len(trs)} trajectory runs, L_dot exceeds the tolerance on at most "
+        runs = f"the paper's {len(trs)}" if _paper_runs(data) else f"{len(trs)}"
+        out.append(Headline(f"Along {runs} trajectory runs, L_dot exceeds the tolerance on at most "
                             f"{percent(worst['fraction_L_dot_positive'])} of the samples (`{worst['scenario']}` / "
                             f"`{worst['controller']}`).", worst["fraction_L_dot_positive"],
-                            VERIFY_ANCHORS["trajectories"], "trajectory table", "trajectories"))
+                            "#" + slug(verify_trajectory_heading(data)), "trajectory table", "trajectories"))
+    lo = data.get("leftover") or {}
+    if lo and not lo.get("zero"):
+        params = ", ".join(f"`{p}`" for p in lo.get("parameters") or []) or "none of its parameters"
+        out.insert(0, Headline(f"For model `{lo.get('model_name')}`, L_dot of the derived law keeps a left-over term "
+                            f"in {params}: `{lo.get('factored')}` (not covered by the proof).", len(lo.get("parameters") or []),
+                            "#" + slug(f"Left-over of L_dot for model {lo.get('model_name')}"), "left-over",
+                            "leftover"))
     return select(out)
