@@ -128,12 +128,16 @@ def _settings(args):
     return outputs, settings
 
 
-def _compute_cost(args) -> dict:
-    """The compute-cost document (:mod:`toolbox.studies.compute_cost`: every controller of the registry)."""
+def _compute_cost(args, settings) -> dict:
+    """The compute-cost document (:mod:`toolbox.studies.compute_cost`: every controller of the registry, on the
+    bench's scenario and models)."""
     from toolbox.studies.compute_cost import measure_compute_cost
 
     progress = None if args.quiet else (lambda msg: print(f"bench: {msg}", file=sys.stderr, flush=True))
-    return measure_compute_cost(scenario=args.scenario, progress=progress, errors="record").to_dict()
+    model = getattr(settings, "controller_model", None) or "paper"
+    plant_model = getattr(settings, "plant_model", None) or "paper"
+    return measure_compute_cost(scenario=args.scenario, model=model, plant_model=plant_model, progress=progress,
+                                errors="record").to_dict()
 
 
 def run(args) -> int:
@@ -144,13 +148,13 @@ def run(args) -> int:
     if args.only_cost:
         from toolbox.report.bench import cost_table, write_cost
 
-        cost = _compute_cost(args)
+        cost = _compute_cost(args, settings)
         path = write_cost(cost, outputs)
         print("\n".join(cost_table(cost)[1:]))
         print(f"wrote {path}")
         return 0
     doc = run_bench(settings, progress=not args.quiet)
-    cost = None if args.no_profile else _compute_cost(args)  # --no-profile: the routes only
+    cost = None if args.no_profile else _compute_cost(args, settings)  # --no-profile: the routes only
     js, md = write_outputs(doc, outputs, cost)
     print(render_table(doc))
     if cost is not None:

@@ -214,12 +214,13 @@ class LawInputs:
         return int(np.asarray(self.values["settings"]).size) if "settings" in self.values else 0
 
 
-def _prepared(scn, controller: str, robust: str, model: str):
+def _prepared(scn, controller: str, robust: str, model: str, plant_model: str):
     from toolbox.sim import simulate as S  # noqa: PLC0415
     from toolbox.sim.integrator import layout  # noqa: PLC0415
 
     prep = S._prepare(scn, controller, **{**S._defaults(), "robust": robust, "lyapunov": False,
-                                          "overrides": None, "controller_model": model, "plant_model": model})
+                                          "overrides": None, "controller_model": model,
+                                          "plant_model": plant_model})
     assert prep.options is not None  # _prepare binds the options
     lay = layout(prep.plan, prep.options.cinfo, prep.options.pinfo)
     _, c = S._constants(prep, lay)
@@ -227,16 +228,19 @@ def _prepared(scn, controller: str, robust: str, model: str):
 
 
 def law_inputs(controller: str, scenario="line", *, t_state: float = 1.0, robust: str = "sign",
-               model: str = "paper", result=None, control_period: float | None = None) -> LawInputs:
+               model: str = "paper", plant_model: str | None = None, result=None,
+               control_period: float | None = None) -> LawInputs:
     """The law's inputs at ``t_state`` of ``controller``'s own closed-loop run of ``scenario``
     (``result``: that run, if already simulated).  Gains, switches and parameters are the ones the
     simulator packs for the run (its private ``_prepare`` / ``_constants``, read-only); an oracle
     gets the true parameters of that step (the payload change included).  The measured state is
-    the recorded one (no noise); the kinematic robot's law sees ``nu = 0``, as in the step."""
+    the recorded one (no noise); the kinematic robot's law sees ``nu = 0``, as in the step.
+    ``model`` / ``plant_model``: the controller's and the simulated robot's models (default: the same)."""
     from toolbox.sim.simulate import simulate  # noqa: PLC0415
 
     scn = _scenario(scenario)
-    prep, lay, c = _prepared(scn, controller, robust, model)
+    plant_model = model if plant_model is None else plant_model
+    prep, lay, c = _prepared(scn, controller, robust, model, plant_model)
     assert prep.options is not None
     cinfo, pinfo = prep.options.cinfo, prep.options.pinfo
     k = int(round(t_state / scn.dt))
@@ -244,7 +248,7 @@ def law_inputs(controller: str, scenario="line", *, t_state: float = 1.0, robust
         raise UsageError(f"t_state = {t_state:g} s is outside the scenario's horizon [0, {scn.t_final:g}] s")
     if result is None:
         result = simulate(scenario=scn, controller=controller, robust=robust, lyapunov=False,
-                          controller_model=model, plant_model=model, control_period=control_period)
+                          controller_model=model, plant_model=plant_model, control_period=control_period)
     if not result.success and result.diverged_at is not None and result.diverged_at <= k * scn.dt:
         raise UsageError(f"{controller}: the run of {scn.name!r} diverges before t = {t_state:g} s "
                          f"({result.message}); choose another state")
@@ -284,8 +288,8 @@ def _stats(samples: Sequence[float]) -> dict:
 
 
 def measure_step(controller: str, scenario="line", *, t_state: float = 1.0, robust: str = "sign",
-                 model: str = "paper", calls: int = DEFAULT_CALLS, repeats: int = DEFAULT_REPEATS,
-                 cache_dir=None) -> ComputeCost:
+                 model: str = "paper", plant_model: str | None = None, calls: int = DEFAULT_CALLS,
+                 repeats: int = DEFAULT_REPEATS, cache_dir=None) -> ComputeCost:
     """The :class:`ComputeCost` of a step law (module docstring)."""
     from toolbox.codegen.cache import default_cache_dir  # noqa: PLC0415
     from toolbox.codegen.harness import (build_harness, flop_count, library_calls, op_counts,  # noqa: PLC0415
@@ -295,7 +299,7 @@ def measure_step(controller: str, scenario="line", *, t_state: float = 1.0, robu
 
     c = get_controller(controller)
     scn = _scenario(scenario)
-    inputs = law_inputs(controller, scn, t_state=t_state, robust=robust, model=model)
+    inputs = law_inputs(controller, scn, t_state=t_state, robust=robust, model=model, plant_model=plant_model)
     fn = law_function(c, model, robust=robust, n_weights=inputs.n_weights, n_settings=inputs.n_settings)
     exe, _key = build_harness(fn, cache_dir if cache_dir is not None else default_cache_dir(), cflags=STEP_CFLAGS)
     run = run_harness(exe, inputs.arrays(), calls=calls, repeats=repeats)
@@ -308,8 +312,8 @@ def measure_step(controller: str, scenario="line", *, t_state: float = 1.0, robu
         op_counts=counts, **_stats(run.samples))
 
 
-def measure_solver(controller: str, scenario="line", *, model: str = "paper", simulate: Callable | None = None,
-                   **options) -> ComputeCost:
+def measure_solver(controller: str, scenario="line", *, model: str = "paper", plant_model: str | None = None,
+                   simulate: Callable | None = None, **options) -> ComputeCost:
     """The :class:`ComputeCost` of an optimisation-based law: the solve time per control step of a
     closed-loop run (``simulate`` defaults to :func:`toolbox.sim.simulate.simulate`; ``options``
     go to it).  The result must carry ``solver = {"solve_time": s per control step,
@@ -322,7 +326,8 @@ def measure_solver(controller: str, scenario="line", *, model: str = "paper", si
     else:
         run = simulate
     scn = _scenario(scenario)
-    res = run(scenario=scn, controller=controller, controller_model=model, plant_model=model,
+    res = run(scenario=scn, controller=controller, controller_model=model,
+              plant_model=model if plant_model is None else plant_model,
                    lyapunov=False, **options)
     solver = getattr(res, "solver", None)
     if not isinstance(solver, Mapping) or "solve_time" not in solver:
@@ -357,7 +362,8 @@ def machine_facts(load_before: Sequence[float] | None = None) -> dict:
 
 
 def measure_compute_cost(controllers: Sequence[str] | None = None, *, scenario="line", t_state: float = 1.0,
-                         robust: str = "sign", model: str = "paper", calls: int = DEFAULT_CALLS,
+                         robust: str = "sign", model: str = "paper", plant_model: str | None = None,
+                         calls: int = DEFAULT_CALLS,
                          repeats: int = DEFAULT_REPEATS, solver_options: Mapping[str, Any] | None = None,
                          simulate: Callable | None = None, cache_dir=None,
                          progress: Callable[[str], None] | None = None, errors: str = "raise") -> ComputeCostResult:
@@ -396,10 +402,11 @@ def measure_compute_cost(controllers: Sequence[str] | None = None, *, scenario="
             progress(f"compute cost: {n} ({c.engine})")
         try:
             if c.engine == "step":
-                rows.append(measure_step(n, scn, t_state=t_state, robust=robust, model=model, calls=calls,
-                                         repeats=repeats, cache_dir=cache_dir))
+                rows.append(measure_step(n, scn, t_state=t_state, robust=robust, model=model, plant_model=plant_model,
+                                         calls=calls, repeats=repeats, cache_dir=cache_dir))
             else:
-                rows.append(measure_solver(n, scn, model=model, simulate=simulate, **dict(solver_options or {})))
+                rows.append(measure_solver(n, scn, model=model, plant_model=plant_model, simulate=simulate,
+                                           **dict(solver_options or {})))
         except Exception as exc:  # noqa: BLE001 - errors="record": the bench lists what could not be measured
             if errors == "raise":
                 raise
@@ -418,7 +425,8 @@ def measure_compute_cost(controllers: Sequence[str] | None = None, *, scenario="
                      f"{scn.name!r} (samples = control steps).")
     if steps:
         notes.append("Speed is measured on a shared machine: see machine.loadavg; ns_min is the least noisy figure.")
-    settings = {"scenario": scn.name, "t_state": t_state, "robust": robust, "model": model, "calls": calls,
+    settings = {"scenario": scn.name, "t_state": t_state, "robust": robust, "model": model,
+                "plant_model": model if plant_model is None else plant_model, "calls": calls,
                 "repeats": repeats, "cflags": list(_cflags()), "controllers": names,
                 "solver_options": {k: v for k, v in dict(solver_options or {}).items()
                                    if isinstance(v, (int, float, str, bool, type(None)))}}
