@@ -170,6 +170,26 @@ def test_generated_law_matches_the_numpy_reference(model):
     assert checked == 20
 
 
+@pytest.mark.slow  # derives the paper model and the Fierro & Lewis stage (SymPy, ~2 s)
+def test_structured_form_is_proved_and_the_proof_can_fail():
+    """The generator's structured law (shared intermediates) is used only when SymPy proves it
+    equal to the derivation's; a derivation with one sign flipped is not matched."""
+    import dataclasses
+
+    import sympy as sp
+
+    from derivation import fierro_lewis as FLd
+    from derivation import symbols as S
+
+    fl = F._fierro_lewis("paper", 2)
+    assert F._fierro_lewis_structured(fl) is not None
+    e_c, norm_ec = sp.Matrix(S.e_c), sp.sqrt(S.e4**2 + S.e5**2)
+    flipped = FLd.tuning_laws(fl.sigma, fl.sigma_prime, fl.x, e_c, fl.W, fl.V, fl.F, fl.G, norm_ec, {"W_emod": +1})
+    assert not (flipped[0] - fl.W_dot).is_zero_matrix  # the flip changes the derivation's law
+    bad = dataclasses.replace(fl, W_dot=flipped[0])
+    assert F._fierro_lewis_structured(bad) is None
+
+
 def test_the_law_comparison_can_fail():
     """A flipped sign of the e-modification term of the reference is seen (rtol 1e-10)."""
     fn = F.symbolic("paper", F.fierro_lewis_purpose(N_H))

@@ -492,10 +492,64 @@ def _fierro_lewis(model, n_h: int):
     return _FL_MEMO[key]
 
 
+def _fierro_lewis_structured(fl):
+    """The Fierro & Lewis law in its own structure, on intermediates computed once per
+    evaluation: ``z = V^T x``, ``s = sigma(z)``, ``s' = s (1 - s)``, ``a = s - s' z``,
+    ``||e_c||``, ``kappa_e ||e_c||``, ``||Z||_F``, ``b = s' (W e_c)``; then
+    ``tau_bar = W^T s + K4 e_c - gamma`` (the derivation's :func:`torque_law`, :func:`robust_term`),
+    ``Wdot_ij = F_i (a_i e_j - kappa_e ||e_c|| W_ij)``, ``Vdot_ki = G_k (x_k b_i - kappa_e ||e_c|| V_ki)``.
+
+    Returns ``(intermediates, tau_bar, weight rates)`` when SymPy proves them identical to the
+    derivation's ``tau_bar``, ``W_dot``, ``V_dot`` (both sides as polynomials in the sigmoid
+    outputs and the two norms: the difference expands to zero), else None (the derivation's
+    expressions are then used as they are).  About half the instructions of the expanded form
+    (n_h = 10: the step of the closed loop 7560 -> ~4000)."""
+    import sympy as sp
+
+    from derivation import fierro_lewis as FLd
+    from derivation import symbols as S
+
+    n_h, W, V, F, G = fl.n_h, fl.W, fl.V, fl.F, fl.G
+    x = fl.x
+    e_c = sp.Matrix(S.e_c)
+    z = sp.Matrix(sp.symbols(f"flz_1:{n_h + 1}", real=True))
+    sg = sp.Matrix(sp.symbols(f"fls_1:{n_h + 1}", real=True))
+    ds = sp.Matrix(sp.symbols(f"flds_1:{n_h + 1}", real=True))
+    a = sp.Matrix(sp.symbols(f"fla_1:{n_h + 1}", real=True))
+    b = sp.Matrix(sp.symbols(f"flb_1:{n_h + 1}", real=True))
+    nec, ke, nZ = sp.symbols("fl_norm_ec fl_ke fl_norm_Z", nonnegative=True)
+    zx = V.T * x
+    norm_ec = sp.sqrt(S.e4**2 + S.e5**2)
+    norm_Z = sp.sqrt(sum((w**2 for w in (*W, *V)), sp.Integer(0)))
+    defs = [*zip(z, zx), *zip(sg, z.applyfunc(FLd.sigmoid)), *zip(ds, [si * (1 - si) for si in sg]),
+            *zip(a, [sg[i] - ds[i] * z[i] for i in range(n_h)]), (nec, norm_ec), (ke, FLd.kappa_e * nec),
+            (nZ, norm_Z), *zip(b, [ds[i] * (W[i, 0] * S.e4 + W[i, 1] * S.e5) for i in range(n_h)])]
+    tau_bar = FLd.torque_law(sg, W, e_c, FLd.robust_term(e_c, nZ, fl.c_kin))
+    W_dot = sp.Matrix(n_h, 2, lambda i, j: F[i, i] * (a[i] * e_c[j] - ke * W[i, j]))
+    V_dot = sp.Matrix(FLd.N_IN, n_h, lambda k, i: G[k, k] * (x[k] * b[i] - ke * V[k, i]))
+    # the proof: both sides in the atoms s_i, ||e_c||, ||Z||_F (the rest is polynomial)
+    atoms = {**{fl.sigma[i]: sg[i] for i in range(n_h)}, norm_ec: nec, norm_Z: nZ}
+    poly = {z[i]: zx[i] for i in range(n_h)}
+    poly.update({ds[i]: sg[i] * (1 - sg[i]) for i in range(n_h)})
+    poly.update({a[i]: sg[i] - sg[i] * (1 - sg[i]) * zx[i] for i in range(n_h)})
+    poly.update({b[i]: sg[i] * (1 - sg[i]) * (W[i, 0] * S.e4 + W[i, 1] * S.e5) for i in range(n_h)})
+    poly[ke] = FLd.kappa_e * nec
+    mine = [*tau_bar, *FLd.flat(W_dot, V_dot)]
+    theirs = [*fl.tau_bar, *fl.weight_rates]
+    for m_expr, t_expr in zip(mine, theirs):
+        t_expr = t_expr.xreplace(atoms)
+        if t_expr.has(sp.exp) or any(p.exp == sp.Rational(1, 2) for p in t_expr.atoms(sp.Pow)):
+            return None  # the derivation's expression is not in these atoms: use it as it is
+        if sp.expand(m_expr.xreplace(poly) - t_expr) != 0:
+            return None
+    return defs, tau_bar, FLd.flat(W_dot, V_dot)
+
+
 def _fierro_lewis_law(model, D, n_h: int):
     """``(inputs, intermediates, outputs)`` of ``fierro_lewis_h<n_h>``: the derivation's
     ``tau_bar``, ``W_dot``, ``V_dot`` (in e, e_c, vc, vcdot, nu, weights, gains) on the
-    intermediates of :func:`_command_definitions` (the same vc_i, vcdot_i symbols)."""
+    intermediates of :func:`_command_definitions` (the same vc_i, vcdot_i symbols), in the
+    structure of :func:`_fierro_lewis_structured` when proved identical, else as derived."""
     import sympy as sp
 
     from derivation import fierro_lewis as FLd
@@ -509,9 +563,14 @@ def _fierro_lewis_law(model, D, n_h: int):
     settings = [FLd.K_Z, FLd.Z_B, FLd.kappa_e, S.kappa, *fl.F.diagonal(), *fl.G.diagonal()]
     inputs = [("q", sym["q"]), ("nu", sym["nu"]), ("W", list(fl.weights)), ("ref", sym["ref"]),
               ("gains", sym["gains"]), ("settings", settings), ("params", sym["params"])]
-    tau_w = D.dynamics.Bbar.LUsolve(sp.Matrix(fl.tau_bar))
-    outputs = [("tau", tau_w), ("Wdot", sp.Matrix(fl.weight_rates)), ("vc", D.tracking.vc),
-               ("ec", sp.Matrix(S.e_c))]
+    structured = _fierro_lewis_structured(fl)
+    if structured is not None:
+        fl_defs, tau_bar, rates = structured
+        defs = defs + fl_defs
+    else:  # pragma: no cover - the structured form is proved for every built-in model
+        tau_bar, rates = fl.tau_bar, fl.weight_rates
+    tau_w = D.dynamics.Bbar.LUsolve(sp.Matrix(tau_bar))
+    outputs = [("tau", tau_w), ("Wdot", sp.Matrix(rates)), ("vc", D.tracking.vc), ("ec", sp.Matrix(S.e_c))]
     return inputs, defs, outputs
 
 
