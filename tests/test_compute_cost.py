@@ -348,3 +348,29 @@ def test_bench_json_numbers_are_the_table_numbers():
         scale = {"ns": 1.0, "us": 1e3, "ms": 1e6, "s": 1e9}[unit]
         assert float(value) * scale == pytest.approx(r["ns_median"], rel=5e-3)
         assert re.fullmatch(r"\S+ \w+ - \S+ \w+", cells[4])
+
+
+def test_solver_cost_of_a_real_nmpc_run():
+    """The registry's real-time-iteration NMPC (helper H2's): the row's statistics are those of the
+    run's own result.solver arrays (recomputed here with NumPy)."""
+    from toolbox.model.controllers import CONTROLLERS
+    from toolbox.sim.simulate import simulate
+
+    if "nmpc-rti" not in CONTROLLERS or CONTROLLERS["nmpc-rti"].engine != "solver":
+        pytest.fail("the registry has no solver controller nmpc-rti (issue 12)")
+    kept = []
+
+    def recording(**kw):
+        kept.append(simulate(**kw))
+        return kept[-1]
+
+    row = CC.measure_solver("nmpc-rti", "line", simulate=recording)
+    solver = kept[0].solver
+    st = np.asarray(solver["solve_time"], dtype=float)
+    st = st[np.isfinite(st)]
+    assert row.control_steps == st.size > 10
+    assert row.ns_median == pytest.approx(np.median(st) * 1e9, rel=1e-12)
+    assert row.ns_max == pytest.approx(st.max() * 1e9, rel=1e-12)
+    assert row.failures == int((~np.asarray(solver["success"], dtype=bool)).sum())
+    assert row.iterations_max == int(np.max(solver["iterations"]))
+    assert row.kind == "controller" and row.engine == "solver" and row.ns_min > 0
