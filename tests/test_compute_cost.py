@@ -107,7 +107,7 @@ def test_harness_output_parser_refuses_garbage():
 # --------------------------------------------------------------------------- the law alone vs the simulator
 
 
-@pytest.mark.parametrize("name", ["nn", "kinematic", "computed-torque-oracle"])
+@pytest.mark.parametrize("name", ["nn", "kinematic", "computed-torque-oracle", "fierro-lewis"])
 def test_law_alone_equals_the_simulators_step(name):
     """With a zero-order hold of one step the simulator records tau[k] = the law at the start of step k
     (its own compiled step): the law alone, evaluated on the recorded state, gives the same torque."""
@@ -118,7 +118,7 @@ def test_law_alone_equals_the_simulators_step(name):
     res = simulate(scenario="line", controller=name, control_period=scn.dt, lyapunov=False)
     assert res.success
     inputs = CC.law_inputs(name, "line", t_state=1.0, result=res, control_period=scn.dt)
-    fn = CC.law_function(name, "paper", n_weights=inputs.n_weights)
+    fn = CC.law_function(name, "paper", n_weights=inputs.n_weights, n_settings=inputs.n_settings)
     u = np.asarray(fn(*inputs.arrays())[0]).ravel()
     k = inputs.k
     assert k == 1000
