@@ -374,3 +374,17 @@ def test_solver_cost_of_a_real_nmpc_run():
     assert row.failures == int((~np.asarray(solver["success"], dtype=bool)).sum())
     assert row.iterations_max == int(np.max(solver["iterations"]))
     assert row.kind == "controller" and row.engine == "solver" and row.ns_min > 0
+
+
+def test_bench_writes_the_cost_beside_bench_json_as_one_set(tmp_path):
+    from toolbox.report import bench as RB
+
+    doc = json.loads((ROOT / "reports" / "bench" / "bench.json").read_text())  # a real bench document
+    cost = _cost_doc()
+    js, md = RB.write_outputs(doc, tmp_path, cost)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bench.json", "bench.md", "compute-cost.json"]
+    assert json.loads((tmp_path / "compute-cost.json").read_text()) == cost
+    text = md.read_text()
+    assert "## Compute cost per control step" in text and "| nmpc | controller | solver | 1.23 ms |" in text
+    RB.write_outputs(doc, tmp_path / "plain")
+    assert "Compute cost" not in (tmp_path / "plain" / "bench.md").read_text()
