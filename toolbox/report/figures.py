@@ -441,7 +441,7 @@ def compute_cost_figure(points: Sequence[tuple[str, float | None, float | None, 
     value are listed as not measured / not completed."""
     fig = _figure(6.4, 4.2)
     ax = fig.subplots(1, 1)
-    missing, xs, ys = [], [], []
+    missing, xs, ys, notes = [], [], [], []
     k = n_bounds = 0
     for label, xv, yv, bound in points:
         if xv is None or yv is None or not (math.isfinite(xv) and math.isfinite(yv) and xv > 0 and yv > 0):
@@ -453,12 +453,12 @@ def compute_cost_figure(points: Sequence[tuple[str, float | None, float | None, 
             ax.plot([xv], [yv], "s", mfc="none", mec=BOUND_STYLE["color"], ms=7, mew=1.3,
                     label="_nolegend_" if n_bounds else "bounds (use what no real controller has)")
             n_bounds += 1
-            ax.annotate(f"{label} (bound)", (xv, yv), xytext=(5, -9), textcoords="offset points", fontsize=6.5,
-                        color=BOUND_STYLE["color"])
+            notes.append(ax.annotate(f"{label} (bound)", (xv, yv), xytext=(5, -9), textcoords="offset points",
+                                     fontsize=6.5, color=BOUND_STYLE["color"]))
         else:
             ax.plot([xv], [yv], "o", color=COLORS[k % len(COLORS)], ms=6,
                     label="controllers" if k == 0 else "_nolegend_")
-            ax.annotate(label, (xv, yv), xytext=(5, 4), textcoords="offset points", fontsize=6.5)
+            notes.append(ax.annotate(label, (xv, yv), xytext=(5, 4), textcoords="offset points", fontsize=6.5))
             k += 1
     if xs:
         if spans_decades(xs):
@@ -467,13 +467,23 @@ def compute_cost_figure(points: Sequence[tuple[str, float | None, float | None, 
             ax.set_yscale("log")
         ax.margins(x=0.2, y=0.15)
         ax.legend(loc="best", fontsize=6.5, frameon=False)
+        ax.autoscale_view()
+        for note in notes:  # labels of points in the right quarter go to their left (inside the axes)
+            fx = ax.transAxes.inverted().transform(ax.transData.transform(note.xy))[0]
+            if fx > 0.75:
+                note.set_ha("right")
+                dx, dy = note.xyann
+                note.xyann = (-dx, dy)
     if missing:
         ax.text(0.02, 0.02, "no point (not measured or no completed run): " + ", ".join(missing),
                 transform=ax.transAxes, fontsize=6.5, color="#d62728")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     fig.suptitle(title or "Tracking error against compute cost per control step")
-    fig.text(0.5, 0.01, measured, ha="center", va="bottom", fontsize=6.5, color="0.3")
+    import textwrap  # noqa: PLC0415
+
+    fig.text(0.5, 0.01, "\n".join(textwrap.wrap(measured, 120)), ha="center", va="bottom", fontsize=6,
+             color="0.3")
     _layout(fig, top=0.9, bottom=0.17, left=0.12, right=0.96)
     return fig
 

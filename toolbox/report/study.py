@@ -1141,7 +1141,7 @@ def _cost_blocks(data: ReportData) -> list[Block]:
     body = [[_code(p["controller"]), p["kind"], p["engine"], *[format_value(p[k]) for k in
                                                               ("ns_median", "ns_p10", "ns_p90", "ns_min")],
              format_value(p["n_instructions"]), format_value(p["flops"]), format_value(p["metric"]),
-             f"{p['completed']} of {p['scenarios']}"] for p in pts]
+             f"{p['completed']} of {p['scenarios']}" if p["scenarios"] else "not in this study"] for p in pts]
     B.append(Table(header, body, "compute-cost", cols))
     errors = cost.get("errors") or []
     if errors:
