@@ -34,7 +34,6 @@ from __future__ import annotations
 import math
 import os
 import platform
-import statistics
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Mapping, Sequence
@@ -476,8 +475,3 @@ def document_problems(doc: Any) -> list[str]:
             problems.append("... (further problems not listed)")
             break
     return problems
-
-
-def median_or_none(values: Sequence[float]) -> float | None:
-    vals = [v for v in values if v is not None and math.isfinite(v)]
-    return float(statistics.median(vals)) if vals else None
