@@ -117,7 +117,10 @@ class SimulationSettings:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["controller_settings"] = jsonio.to_jsonable(dict(self.controller_settings))
+        if self.controller_settings:  # only for a controller that has them: other runs' settings are unchanged
+            d["controller_settings"] = jsonio.to_jsonable(dict(self.controller_settings))
+        else:
+            d.pop("controller_settings")
         for k in ("gamma", "W0", "lyapunov"):
             d[k] = list(d[k])
         d["controller_params"] = dict(self.controller_params)
