@@ -343,7 +343,7 @@ def test_study_controllers_are_the_registry_in_the_committed_report_order():
 
 def test_registry_entries_state_kind_and_dynamics():
     bounds = {n for n, c in CONTROLLERS.items() if c.kind == "bound"}
-    assert bounds == {"computed-torque-oracle", "ideal-kinematic"}
+    assert bounds == {"computed-torque-oracle", "nmpc-oracle", "ideal-kinematic"}
     assert {n for n, c in CONTROLLERS.items() if not c.needs_dynamics} == {"ideal-kinematic"}
     assert all(c.kind in ("controller", "bound") and c.description for c in CONTROLLERS.values())
     assert get_controller("nn") is CONTROLLERS["nn"] and not get_controller("nn").is_bound
