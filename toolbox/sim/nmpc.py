@@ -21,6 +21,10 @@ reduced or full plant and the divergence rule are therefore identical to every o
 controller's; the ``H`` steps of a period run as one CasADi ``mapaccum`` call (in CasADi's
 virtual machine: the same expression as the compiled C, possibly differing in the last bits).
 
+The first period of ``nmpc-rti`` has no previous solution to start from: it iterates the SQP
+method to convergence (up to ``max_iter``) from the cold guess, every later period does one
+step (the usual RTI initialisation; its solve time is the first entry of ``solve_time``).
+
 ``vc`` (the result's command) is the speed the plan predicts at the end of the period
 (``nu`` of ``x_1``): the NMPC's analogue of a velocity command.
 
