@@ -340,3 +340,27 @@ def test_codegen_exports_the_rti_solver_and_the_nlp_functions(tmp_path):
     header = (out / "paper_nmpc_law.h").read_text()
     for name in fns:
         assert f"int {name}(" in header
+
+
+def test_fatrop_falls_back_to_ipopt(monkeypatch):
+    import casadi as ca
+
+    ocp = build_ocp("paper", NMPCSettings())
+    monkeypatch.setattr(ca, "has_nlpsol", lambda name: name != "fatrop")
+    sv = NMPCSolver(ocp, "nlp")
+    assert sv.solver == "ipopt" and "not available" in sv.note
+    monkeypatch.undo()
+    real = ca.nlpsol
+
+    def broken(name, plugin, *args):
+        if plugin == "fatrop":
+            raise RuntimeError("Error in Function::Function for 'x'\nHPIPM: specified structure of A does not ...")
+        return real(name, plugin, *args)
+
+    monkeypatch.setattr(ca, "nlpsol", broken)
+    sv = NMPCSolver(ocp, "nlp")
+    assert sv.solver == "ipopt" and "did not build" in sv.note and "HPIPM" in sv.note
+    x_meas = np.array([1.3, 1.9, 0.3, 0.2, 0.0])
+    refs, lev = _problem(0.0, x_meas, np.zeros(2), NMPCSettings())
+    out = sv.solve(ocp.pack_parameters(x_meas, refs, P_VEC, lev), ocp.initial_guess(x_meas))
+    assert out.success and out.status == "Solve_Succeeded"
