@@ -71,3 +71,15 @@ def test_numba_step_source_is_the_instruction_list():
     np.testing.assert_array_equal(out, np.asarray(fn([0.5, -2.0])).ravel())
     with pytest.raises(ValueError, match="does not know"):
         NL.step_source(ca.Function("g", [x], [ca.erfinv(x[0])]))
+
+
+@needs_gcc
+@pytest.mark.slow
+def test_campaign_memory_probe_runs_the_campaign_in_its_own_process():
+    got = CB.campaign_memory((8,), 0.02)
+    small, large = got["probes"]
+    assert (small["runs"], small["rows"], large["runs"], large["rows"]) == (8, 8, 80, 80)
+    for p in (small, large):
+        assert p["peak_rss_bytes"] >= p["baseline_bytes"] > 0 and p["diverged"] == 0
+        assert p["peak_MiB"] == pytest.approx(p["peak_rss_bytes"] / 2 ** 20)
+    assert got["largest"] is large and isinstance(got["MiB_per_1e5_rows"], float)

@@ -20,7 +20,9 @@ Ratios ``c_batch / lanes`` and ``numba / lanes`` (> 1: the campaign engine is fa
 per minute of the scenario, the targets of issue 11 (reported, not asserted:
 :data:`CAMPAIGN_TARGETS`), the agreement of the engines' IAE with the scalar driver's,
 and the peak memory of metrics-only campaigns of growing size (:func:`memory_probe`, each
-in a fresh interpreter).  The machine's load (``os.getloadavg``) before and after.
+in a fresh interpreter), and of ``run_campaign`` itself at the largest of them and 10x it
+(:func:`campaign_memory`: 10^5 and 10^6 runs with the bench's defaults; issue 11's target
+is <= 300 MiB at 10^6).  The machine's load (``os.getloadavg``) before and after.
 """
 from __future__ import annotations
 
@@ -34,10 +36,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CAMPAIGN_TARGETS", "TRACE_RUNS", "campaign_routes", "memory_probe"]
+__all__ = ["CAMPAIGN_TARGETS", "TRACE_RUNS", "campaign_routes", "memory_probe", "campaign_memory_probe",
+           "campaign_memory"]
 
-#: issue 11's figures (not asserted): the campaign engine's call per run-step, and its lead on Numba
-CAMPAIGN_TARGETS = {"lanes_seconds_per_step": 100e-9, "numba_over_lanes": 1.5}
+#: issue 11's figures (not asserted): the campaign engine's call per run-step, its lead on Numba,
+#: and the peak resident set of a 10^6-run metrics-only campaign (run_campaign, in its own process)
+CAMPAIGN_TARGETS = {"lanes_seconds_per_step": 100e-9, "numba_over_lanes": 1.5, "campaign_peak_MiB": 300.0}
 
 
 def _loadavg():
@@ -146,6 +150,12 @@ def campaign_routes(settings, scn, *, repeats: int = 5, memory_runs: tuple[int, 
         targets["numba_over_lanes"] = {"target": CAMPAIGN_TARGETS["numba_over_lanes"],
                                        "measured": ratios["numba_over_lanes"],
                                        "met": ratios["numba_over_lanes"] >= CAMPAIGN_TARGETS["numba_over_lanes"]}
+    campaign_mem = campaign_memory(memory_runs, memory_T, say) if memory_runs else None
+    if campaign_mem is not None and "peak_MiB" in campaign_mem.get("largest", {}):
+        targets["campaign_peak_MiB"] = {"target": CAMPAIGN_TARGETS["campaign_peak_MiB"],
+                                        "measured": campaign_mem["largest"]["peak_MiB"],
+                                        "runs": campaign_mem["largest"]["runs"],
+                                        "met": campaign_mem["largest"]["peak_MiB"] <= CAMPAIGN_TARGETS["campaign_peak_MiB"]}
     memory = []
     for n in memory_runs:
         say(f"campaign: peak memory of a metrics-only campaign of {n} runs (T = {memory_T:g} s)")
@@ -156,7 +166,8 @@ def campaign_routes(settings, scn, *, repeats: int = 5, memory_runs: tuple[int, 
     return {"runs": R, "threads": th, "rows_per_run": rows, "steps": N, "routes": routes, "ratios": ratios,
             "runs_per_minute": {"lanes_call": 60.0 / (lanes_step * rows),
                                 "simulate_metrics": 60.0 / (routes["simulate_metrics"]["seconds_per_step"] * rows)},
-            "targets": targets, "agreement": agreement, "memory": memory, "step_function": prep.plan.name,
+            "targets": targets, "agreement": agreement, "memory": memory, "campaign_memory": campaign_mem,
+            "step_function": prep.plan.name,
             "loadavg": {"before": load_before, "after": _loadavg()}}
 
 
@@ -215,3 +226,62 @@ def memory_probe(runs: int, T: float, settings) -> dict:
         return {"runs": runs, "T": T, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip()
                 else f"exit {proc.returncode}"}
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+_CAMPAIGN_CHILD = r"""
+import json, sys, time
+from toolbox.studies import campaign as C
+n, T = int(sys.argv[1]), float(sys.argv[2])
+def hwm():  # peak resident set of this process, bytes (VmHWM; ru_maxrss would include the forking parent's peak)
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+spec = {"name": "memory", "scenario": "line", "controllers": ["nn"],
+        "sample": {"method": "random", "seed": 1, "runs": n, "chunk": 2048},
+        "vary": {"T": {"dist": "fixed", "value": T}, "friction.step.time": {"dist": "fixed", "value": T / 2},
+                 "mass": {"keys": ["params.m"], "dist": "uniform", "low": 0.7, "high": 1.3, "mode": "scale"},
+                 "initial.x": {"dist": "uniform", "low": -0.2, "high": 0.2, "mode": "offset"}}}
+C.run_campaign(C.load_spec({**spec, "sample": {**spec["sample"], "runs": 4}}))  # load the engine
+base = hwm()
+t0 = time.perf_counter()
+res = C.run_campaign(C.load_spec(spec))
+wall = time.perf_counter() - t0
+peak = hwm()
+print(json.dumps({"runs": n, "T": T, "rows": res.n_rows, "seconds": wall, "baseline_bytes": base, "peak_rss_bytes": peak,
+                  "diverged": int(res.columns["diverged"].sum())}))
+"""
+
+
+def campaign_memory_probe(runs: int, T: float) -> dict:
+    """Peak resident set of ``run_campaign`` (metrics only, no files) of ``runs`` samples of the
+    line scenario cut to ``T`` seconds under ``nn``, in a fresh interpreter: its ``VmHWM`` (the
+    whole process: interpreter, NumPy/CasADi/SciPy, the compiled engine, the table), and the
+    baseline after a 4-run campaign loaded the engine; MiB = 2^20 bytes."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")]))}
+    proc = subprocess.run([sys.executable, "-c", _CAMPAIGN_CHILD, str(runs), repr(float(T))], capture_output=True,
+                          text=True, env=env, timeout=7200)
+    if proc.returncode != 0:
+        return {"runs": runs, "T": T, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip()
+                else f"exit {proc.returncode}"}
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out["peak_MiB"] = out["peak_rss_bytes"] / 2 ** 20
+    out["baseline_MiB"] = out["baseline_bytes"] / 2 ** 20
+    return out
+
+
+def campaign_memory(memory_runs, T: float, say=lambda msg: None) -> dict:
+    """:func:`campaign_memory_probe` at the largest of ``memory_runs`` and at 10x it (the bench's
+    defaults: 10^5 and 10^6 runs), and the growth of the peak per 10^5 rows between the two."""
+    top = max(memory_runs)
+    probes = []
+    for n in (top, 10 * top):
+        say(f"campaign: peak memory of run_campaign with {n} runs (T = {T:g} s, metrics only)")
+        probes.append(campaign_memory_probe(n, T))
+    out: dict[str, Any] = {"probes": probes, "largest": probes[-1]}
+    if all("peak_rss_bytes" in p for p in probes):
+        a, b = probes
+        out["MiB_per_1e5_rows"] = (b["peak_MiB"] - a["peak_MiB"]) / ((b["rows"] - a["rows"]) / 1e5)
+    return out
