@@ -263,3 +263,53 @@ def test_a_saturated_loop_exports_its_torque_limit(tmp_path):
     r = fmpy.simulate_fmu(str(path), output_interval=ref.settings["dt"], relative_tolerance=RTOL,
                           output=["pose.x", "pose.y", "pose.theta"])
     np.testing.assert_allclose(_pose(r), ref.q, rtol=0, atol=CLOSED_LOOP_ATOL)
+
+
+# ------------------------------------------------------------------------------------ fierro-lewis
+
+@pytest.mark.slow
+def test_fierro_lewis_closed_loop_fmu_reproduces_simulate(tmp_path):
+    """fierro-lewis (n_h = 3 to keep the build small): its weights W, V are states started at the
+    [fierro_lewis] table's initial weights (checked against NumPy's seeded draw), its settings are
+    parameters, and CVode on the FMU reproduces simulate()'s RK4 within CLOSED_LOOP_ATOL (measured on
+    the default n_h = 10 line: pose 6e-10, weights 1.5e-8); a 10 % change of the tuning gain F_1 moves
+    the weights far beyond it (so the comparison can fail)."""
+    from tests.conftest import run_cli
+
+    over = {"friction": None, "fierro_lewis.n_h": 3, "fierro_lewis.V0_seed": 7, "fierro_lewis.F": 20.0,
+            "T": 5.0}
+    n_h = 3
+    run = run_cli(["fmu", "--scenario", "line", "--controller", "fierro-lewis", *_sets(over), "--out", tmp_path])
+    assert run.code == 0, run.stderr
+    path = str(tmp_path / "closed_loop.fmu")
+    assert validate_fmu(path) == []
+    md = fmpy.read_model_description(path)
+    var = {v.name: v for v in md.modelVariables}
+    w_names = [f"W_{i}_{j}" for i in range(1, n_h + 1) for j in (1, 2)]
+    v_names = [f"V_{i}_{j}" for i in range(1, 8) for j in range(1, n_h + 1)]
+    states = [v.derivative.name for v in md.modelVariables if v.derivative is not None]
+    assert states == ["x", "y", "theta", "v", "omega", *w_names, *v_names]
+    V0 = np.random.default_rng(7).uniform(-1.0, 1.0, size=(7, n_h))  # V(0) of the table: seeded, row-major
+    assert [float(var[n].start) for n in w_names] == [0.0] * (2 * n_h)
+    np.testing.assert_array_equal([float(var[n].start) for n in v_names], V0.reshape(-1))
+    params = {v.name: float(v.start) for v in md.modelVariables if v.causality == "parameter"}
+    fl = {k: v for k, v in params.items() if k.startswith("fierro_lewis.")}
+    expected = {"fierro_lewis.K_Z": 0.1, "fierro_lewis.Z_B": 10.0, "fierro_lewis.kappa_e": 0.1,
+                "fierro_lewis.kappa": 0.0, **{f"fierro_lewis.F_{j}": 20.0 for j in range(1, n_h + 1)},
+                **{f"fierro_lewis.G_{j}": 10.0 for j in range(1, 8)}}
+    assert fl == expected  # the [fierro_lewis] table's defaults, F overridden
+    assert "gamma_1" not in params  # the nn learning rates do not apply
+    ref = simulate(scenario="line", controller="fierro-lewis", overrides=over)
+    assert ref.W.shape[1] == 9 * n_h
+    out = ["pose.x", "pose.y", "pose.theta", "speed.v", "speed.omega", *w_names, *v_names]
+    r = fmpy.simulate_fmu(path, output_interval=ref.settings["dt"], relative_tolerance=RTOL, output=out)
+    assert len(r) == len(ref.t)
+    np.testing.assert_allclose(_pose(r), ref.q, rtol=0, atol=CLOSED_LOOP_ATOL)
+    np.testing.assert_allclose(np.column_stack([r["speed.v"], r["speed.omega"]]), ref.nu, rtol=0,
+                               atol=CLOSED_LOOP_ATOL)
+    W = np.column_stack([r[n] for n in w_names + v_names])
+    assert np.abs(ref.W - ref.W[0]).max() > 1e3 * CLOSED_LOOP_ATOL  # the weights do move
+    np.testing.assert_allclose(W, ref.W, rtol=0, atol=CLOSED_LOOP_ATOL)
+    r2 = fmpy.simulate_fmu(path, output_interval=ref.settings["dt"], relative_tolerance=RTOL,
+                           start_values={"fierro_lewis.F_1": 22.0}, output=w_names)
+    assert np.abs(np.column_stack([r2[n] for n in w_names]) - ref.W[:, :2 * n_h]).max() > 100 * CLOSED_LOOP_ATOL

@@ -41,7 +41,9 @@ Choices, each for a fact seen with CasADi 3.8.2 and FMPy 0.3.32:
 """
 from __future__ import annotations
 
+import html
 import os
+import re
 import tempfile
 import threading
 from dataclasses import dataclass
@@ -152,6 +154,20 @@ def _dae(model: OdeModel) -> ca.DaeBuilder:
     return dae
 
 
+def _exact_starts(text: str, model: OdeModel) -> str:
+    """The model description with every start value written exactly (``repr``): ``export_fmu``
+    prints them with 6 significant digits (``0.273923`` for ``0.27392337464290861``), while the
+    binary holds the exact values; an importer that sets the description's starts would otherwise
+    perturb them (by up to 5e-7 for a seeded weight)."""
+    starts = {v.name: repr(float(v.start)) for v in (*model.states, *model.parameters, *model.inputs)}
+
+    def exact(m: re.Match) -> str:
+        value = starts.get(html.unescape(m.group(2)))
+        return m.group(0) if value is None else f'{m.group(1)}{value}"'
+
+    return re.sub(r'(name="([^"]*)" start=")[^"]*"', exact, text)
+
+
 def build_fmu(model: OdeModel, *, include_dir: Path | None = None) -> bytes:
     """The ``.fmu`` archive of ``model`` (FMI 3.0 Model Exchange, binary for this platform and
     C sources) as bytes.  The headers come from :func:`fmi3_include_dir` unless given; a
@@ -165,8 +181,8 @@ def build_fmu(model: OdeModel, *, include_dir: Path | None = None) -> bytes:
             files = dae.export_fmu({"no_warning": True, "with_serialization": False})
             md = Path("modelDescription.xml")
             text = md.read_text(encoding="utf-8")
-            md.write_text(text.replace('variableNamingConvention="structured"', 'variableNamingConvention="flat"'),
-                          encoding="utf-8")
+            text = text.replace('variableNamingConvention="structured"', 'variableNamingConvention="flat"')
+            md.write_text(_exact_starts(text, model), encoding="utf-8")
             files = dae.compile_fmu(files, {"include_dirs": [str(include)]})
             archive = dae.pack_fmu(files, {"path": f"{model.name}.fmu"})
             return Path(archive).read_bytes()

@@ -22,11 +22,14 @@ Variables (``description`` gives each one's meaning and unit):
 
 * states (start values = the scenario's initial state): the plant's (``x``, ``y``,
   ``theta``, ``v``, ``omega``; the full plant ``xdot``, ``ydot``, ``thetadot``; a
-  model's wheel angles), then the network weights ``W1`` ... (closed loop, ``nn`` laws);
+  model's wheel angles), then the network weights ``W1`` ... (closed loop, ``nn`` laws; for
+  ``fierro-lewis`` ``W_i_j`` (n_h x 2) then ``V_i_j`` (7 x n_h), its weight state's order);
 * parameters (start values = the scenario's): the true physical parameters (``m``,
   ``I``, ``d``, ``R``, ``r``), the nominal ones the law uses (``nominal.d`` ...), the
   gains the law uses (``k1`` ... ``gamma_3``), ``epsilon`` (``tanh`` robust term) and
-  ``torque_limit`` when the scenario saturates;
+  ``torque_limit`` when the scenario saturates; for ``fierro-lewis`` its ``[fierro_lewis]``
+  settings ``fierro_lewis.K_Z``, ``.Z_B``, ``.kappa_e``, ``.kappa`` (when used), ``.F_1`` ... ``.F_n_h``,
+  ``.G_1`` ... ``.G_7`` (``n_h`` is structural: a different ``n_h`` is a different FMU);
 * inputs (plant only): the wheel torques ``tau_r``, ``tau_l`` [N m] (the velocity
   command ``v_cmd``, ``omega_cmd`` for the kinematic robot of ``ideal-kinematic``);
 * outputs: ``pose.x``, ``pose.y``, ``pose.theta``, ``speed.v``, ``speed.omega``; the closed
@@ -161,12 +164,39 @@ def _state_variables(prep, lay, x0: np.ndarray) -> list[Variable]:
         unit = _UNITS.get(base, "rad")
         unit = unit + "/s" if base != n else unit
         text.append(f"state {n} [{unit}]")
-    if lay.p:
+    if lay.p and prep.plan.family == "fierro_lewis":
+        w_names, w_text = _fierro_lewis_weights(prep.plan.n_hidden)
+        names += w_names
+        text += w_text
+    elif lay.p:
         names += list(prep.options.cinfo.weights)
         text += [f"network weight {w} (estimate of {phi})" for w, phi in
                  zip(prep.options.cinfo.weights, prep.options.cinfo.phi)]
     xs = x0[: len(names)]
     return [Variable(n, float(v), d) for n, v, d in zip(names, xs, text)]
+
+
+#: the Fierro & Lewis network's inputs, in the order of x = [1, v_c, vdot_c, nu] (toolbox.model.fierro_lewis)
+_FL_INPUTS = ("bias", "v_c", "omega_c", "vdot_c", "omegadot_c", "v", "omega")
+_FL_SETTING_TEXT = {"K_Z": "robust gain K_Z of gamma = -K_Z (||Z||_F + Z_B) e_c [1]",
+                    "Z_B": "bound Z_B on the ideal weights' norm in gamma [1]",
+                    "kappa_e": "e-modification gain kappa_e of the tuning laws [1]",
+                    "kappa": "weight kappa of the kinematic coupling term c_kin in gamma [1]"}
+
+
+def _fierro_lewis_weights(n_h: int) -> tuple[list[str], list[str]]:
+    """Names and descriptions of the fierro-lewis weight state ``[W row-major (n_h x 2), V row-major
+    (7 x n_h)]``: ``W_i_j`` (hidden unit i to wheel j's torque), ``V_i_j`` (NN input i to hidden unit j)."""
+    names, text = [], []
+    for i in range(n_h):
+        for j, wheel in enumerate(("tau_bar_1", "tau_bar_2")):
+            names.append(f"W_{i + 1}_{j + 1}")
+            text.append(f"output-layer weight from hidden unit {i + 1} to {wheel} (Fierro & Lewis)")
+    for i, inp in enumerate(_FL_INPUTS):
+        for j in range(n_h):
+            names.append(f"V_{i + 1}_{j + 1}")
+            text.append(f"input-layer weight from NN input {i + 1} ({inp}) to hidden unit {j + 1} (Fierro & Lewis)")
+    return names, text
 
 
 def _tunable(prep, lay) -> dict[int, tuple[str, str]]:
@@ -187,6 +217,19 @@ def _tunable(prep, lay) -> dict[int, tuple[str, str]]:
     for j, name in enumerate(pinfo.parameters):
         out[b0 + j] = (name, f"{_PARAM_TEXT.get(name, name)} of the robot [{_UNITS.get(name, '1')}]")
     out[lay.c["torque_limit"][0]] = ("torque_limit", "each wheel torque is clipped to +- this [N m]")
+    if prep.plan.n_settings:  # fierro-lewis: [K_Z, Z_B, kappa_e, kappa, F (n_h), G (7)], the [fierro_lewis] table
+        from toolbox.model.fierro_lewis import SETTING_NAMES
+
+        k0 = lay.c["settings"][0]
+        n_h = prep.plan.n_hidden
+        for j, name in enumerate(SETTING_NAMES):
+            out[k0 + j] = (f"fierro_lewis.{name}", _FL_SETTING_TEXT[name])
+        for j in range(n_h):
+            out[k0 + len(SETTING_NAMES) + j] = (f"fierro_lewis.F_{j + 1}",
+                                                f"output-layer tuning gain F[{j + 1}, {j + 1}] (hidden unit {j + 1}) [1]")
+        for j, inp in enumerate(_FL_INPUTS):
+            out[k0 + len(SETTING_NAMES) + n_h + j] = (f"fierro_lewis.G_{j + 1}",
+                                                      f"input-layer tuning gain G[{j + 1}, {j + 1}] (NN input {inp}) [1]")
     return out
 
 
@@ -281,10 +324,12 @@ def _closed_loop(prep) -> OdeModel:
     p_true_ctrl = _param_map(pinfo.parameters, p_true, cinfo.parameters, C("params_nominal"))
     p_ctrl = p_true_ctrl if plan.true_model else C("params_nominal")
     xp, W = X("plant"), X("W")
+    settings = C("settings") if plan.n_settings else None  # fierro-lewis's settings input, as in build_step
     q = plant.coordinates(xp, pinfo)
     nu = plant.velocities(xp, pinfo, p_true, u=ca.SX.zeros(2), cache=cache) if plant.kind != "kinematic" \
         else ca.SX.zeros(2)
-    cmd = ctrl.law(plan.controller_model, Signals(_coords(q, cinfo.nq), nu, W, ref, gains, switches, p_ctrl), cache)
+    sig = Signals(_coords(q, cinfo.nq), nu, W, ref, gains, switches, p_ctrl, settings)
+    cmd = ctrl.law(plan.controller_model, sig, cache)
     u = cmd.u
     limited = plan.output == "torque" and math.isfinite(c0[lay.sl("c", "torque_limit")][0])
     if limited:
