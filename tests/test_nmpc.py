@@ -276,7 +276,7 @@ def test_settings_validation_names_every_problem():
         load_scenario("line").with_overrides({"nmpc.N": 2.5, "nmpc.max_iter": 0, "nmpc.colour": 1})
     text = str(exc.value)
     assert "nmpc.N" in text and "nmpc.max_iter" in text and "nmpc.colour" in text
-    with pytest.raises(UsageError, match="multiple of dt"):
+    with pytest.raises(UsageError, match="nmpc.control_period = 0.0015 must be a multiple of dt"):
         simulate(scenario="line", controller="nmpc", overrides={**SHORT, "nmpc.control_period": 0.0015})
 
 

@@ -321,18 +321,20 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
                       source="" if sim.W0 is not None else " (scenario gains.W0)")
     hold_every = 1
     period = sim.control_period
+    what = "control_period"
     if period is None and ctrl.engine == "solver":  # NMPC runs at its own period: the [nmpc] table's
         from toolbox.model.nmpc_settings import NMPCSettings
 
         period = (scn.nmpc or NMPCSettings()).control_period
+        what = "nmpc.control_period" if scn.nmpc is not None else "nmpc.control_period (default)"
     if period is not None:
         ratio = period / scn.dt
         if not period <= scn.t_final:
-            problems.append(f"control_period = {period!r} must not exceed the run's length T = {scn.t_final!r}")
+            problems.append(f"{what} = {period!r} must not exceed the run's length T = {scn.t_final!r}")
         else:
             hold_every = int(round(ratio))
             if hold_every < 1 or abs(ratio - hold_every) > 1e-9 * max(1.0, ratio):
-                problems.append(f"control_period = {period!r} must be a multiple of dt = {scn.dt!r}")
+                problems.append(f"{what} = {period!r} must be a multiple of dt = {scn.dt!r}")
     limit = scn.torque_limit if sim.torque_limit is None else sim.torque_limit
     base = {"m": scn.params.m, "I": scn.params.I, "d": scn.params.d, "R": scn.params.R, "r": scn.params.r,
             **dict(scn.extra_params)}
