@@ -611,16 +611,19 @@ def _resolve_models(models: Mapping[str, str]) -> None:
                              "campaign was started: the model file or its nominal values differ between machines")
 
 
-def tasks(spec: CampaignSpec, *, threads: int = 2, engine: str = "streaming") -> list[ChunkTask]:
-    """Every task of the campaign, in a fixed order (scenario, chunk, controller)."""
+def tasks(spec: CampaignSpec, *, threads: int = 2, engine: str = "streaming",
+          drawn: Sequence[tuple[dict, dict]] | None = None) -> list[ChunkTask]:
+    """Every task of the campaign, in a fixed order (scenario, chunk, controller).  ``drawn``:
+    :func:`draws` of every scenario, when the caller has them (the tasks' values are read-only
+    views of those columns, not copies)."""
     out = []
     for j, plan in enumerate(spec.scenarios):
-        _, values = draws(spec, j)
+        _, values = drawn[j] if drawn is not None else draws(spec, j)
         opts = {ctrl: spec.controller_options(j, ctrl) for ctrl in spec.controllers}
         models = {h: ref for ref, h in spec.models.values()}
         for c in range(-(-spec.runs // spec.chunk)):
             rows = range(c * spec.chunk, min((c + 1) * spec.chunk, spec.runs))
-            part = {k: _frozen(col[rows.start:rows.stop].copy()) for k, col in values.items()}
+            part = {k: _frozen(col[rows.start:rows.stop]) for k, col in values.items()}
             for ctrl in spec.controllers:
                 key = f"{j:02d}-{plan.label}/{ctrl}/{c:06d}"
                 out.append(ChunkTask(key, j, c, ctrl, plan.data, plan.source, part, opts[ctrl], threads, engine,
@@ -669,39 +672,63 @@ class CampaignResult:
 STATUS_NAMES = {0: "ok", 1: "diverged"}
 
 
-def _assemble(spec: CampaignSpec, results: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    """The table from the chunk results (keyed by task key), in (scenario, sample, controller) order."""
-    cols: dict[str, list] = {}
+def _assemble(spec: CampaignSpec, results: dict[str, Mapping[str, np.ndarray]],
+              drawn: Sequence[tuple[dict, dict]] | None = None, *, consume: bool = False) -> dict[str, np.ndarray]:
+    """The table from the chunk results (keyed by task key), in (scenario, sample, controller)
+    order: every column allocated once at its final size and filled in place (memory: the
+    table, plus the chunk results not yet copied; with ``consume`` each chunk's entry is
+    removed from ``results`` once copied).  ``drawn``: :func:`draws` of every scenario, if at hand."""
     all_draws = list(dict.fromkeys(v.name for p in spec.scenarios for v in p.vary))
     all_keys = list(dict.fromkeys(k for p in spec.scenarios for v in p.vary for k in v.keys))
-    parts = []
     nc = len(spec.controllers)
+    n = spec.runs
+    total = n * nc * len(spec.scenarios)
+    metric_dtypes = None
+    cols: dict[str, np.ndarray] = {"scenario": np.empty(total, dtype=object), "sample": np.empty(total, dtype=np.int64),
+                                   "controller": np.empty(total, dtype=object)}
+    for name in all_draws:
+        cols[f"draw.{name}"] = np.full(total, np.nan)
+    for key in all_keys:
+        cols[f"value.{key}"] = np.full(total, np.nan)
+    status = np.empty(total, dtype=np.int64)
+    n_chunks = -(-n // spec.chunk)
     for j, plan in enumerate(spec.scenarios):
-        drawn, values = draws(spec, j)
-        n = spec.runs
-        per = {}
-        for ctrl in spec.controllers:
-            chunks = [results[f"{j:02d}-{plan.label}/{ctrl}/{c:06d}"] for c in range(-(-n // spec.chunk))]
-            per[ctrl] = {m: np.concatenate([ch[m] for ch in chunks]) for m in (*METRICS, "status")}
-        # rows: sample-major, controllers in spec order
-        part = {"scenario": np.repeat(np.array([plan.label] * n, dtype=object), nc),
-                "sample": np.repeat(np.arange(n), nc),
-                "controller": np.tile(np.array(spec.controllers, dtype=object), n)}
-        for name in all_draws:
-            col = drawn.get(name, np.full(n, np.nan))
-            part[f"draw.{name}"] = np.repeat(col, nc)
-        for key in all_keys:
-            col = values.get(key, np.full(n, np.nan))
-            part[f"value.{key}"] = np.repeat(col, nc)
-        for m in (*METRICS, "status"):
-            stacked = np.stack([per[c][m] for c in spec.controllers], axis=1).reshape(-1)
-            part[m] = stacked
-        part["status"] = np.array([STATUS_NAMES.get(int(s), str(int(s))) for s in part["status"]], dtype=object)
-        parts.append(part)
-    for part in parts:
-        for k, v in part.items():
-            cols.setdefault(k, []).append(v)
-    return {k: _frozen(np.concatenate(v)) for k, v in cols.items()}
+        got, values = drawn[j] if drawn is not None else draws(spec, j)
+        off = j * n * nc
+        block = slice(off, off + n * nc)
+        cols["scenario"][block] = plan.label
+        cols["sample"][block] = np.repeat(np.arange(n), nc)
+        for ci, ctrl in enumerate(spec.controllers):  # rows: sample-major, controllers in spec order
+            rows = slice(off + ci, off + n * nc, nc)
+            cols["controller"][rows] = ctrl
+            for name in all_draws:
+                if name in got:
+                    cols[f"draw.{name}"][rows] = got[name]
+            for key in all_keys:
+                if key in values:
+                    cols[f"value.{key}"][rows] = values[key]
+            for c in range(n_chunks):
+                key = f"{j:02d}-{plan.label}/{ctrl}/{c:06d}"
+                ch = results.pop(key) if consume else results[key]
+                if metric_dtypes is None:
+                    metric_dtypes = {m: np.asarray(ch[m]).dtype for m in METRICS}
+                    for m in METRICS:
+                        cols[m] = np.empty(total, dtype=metric_dtypes[m])
+                a = off + c * spec.chunk * nc + ci
+                b = off + min((c + 1) * spec.chunk, n) * nc
+                for m in METRICS:
+                    cols[m][a:b:nc] = ch[m]
+                status[a:b:nc] = ch["status"]
+                del ch
+    names = np.array([STATUS_NAMES.get(int(s), str(int(s))) for s in range(int(status.max(initial=0)) + 1)],
+                     dtype=object) if total else np.array([], dtype=object)
+    if total and status.min() < 0:  # pragma: no cover - the engines give 0 or 1
+        raise RuntimeError(f"unknown run status {int(status.min())}")
+    cols["status"] = names[status] if total else np.array([], dtype=object)
+    del status
+    order = ["scenario", "sample", "controller", *[f"draw.{d}" for d in all_draws],
+             *[f"value.{k}" for k in all_keys], *METRICS, "status"]
+    return {k: _frozen(cols[k]) for k in order}
 
 
 # =========================================================================== running
@@ -755,7 +782,8 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
         problems.append("resume needs a work directory (--out DIR) holding the chunks of the earlier run")
     if problems:
         raise UsageError(problems)
-    todo = tasks(spec, threads=threads, engine=engine)
+    drawn = [draws(spec, j) for j in range(len(spec.scenarios))]  # once: the tasks hold views of them
+    todo = tasks(spec, threads=threads, engine=engine, drawn=drawn)
     results: dict[str, Mapping[str, np.ndarray]] = {}
     st = None
     if work_dir is not None:
@@ -795,16 +823,19 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
     finally:
         bar.close()
     t_run = time.perf_counter() - t_run
-    cols = _assemble(spec, results)
+    n_todo, n_pending, pending_runs = len(todo), len(pending), sum(t.n for t in pending)
+    del todo, pending  # the tasks' views of the draws
+    cols = _assemble(spec, results, drawn, consume=True)
+    del drawn
     n_runs = spec.runs * len(spec.scenarios) * len(spec.controllers)
     info = {"name": spec.name, "spec": spec.to_dict(), "spec_sha256": spec.digest, "seed": spec.seed,
             "method": spec.method, "runs_per_scenario": spec.runs, "rows": n_runs, "engine": engine,
             "chunk": spec.chunk, "controllers": list(spec.controllers),
             "scenarios": [p.label for p in spec.scenarios]}
     timings = {"total_s": time.perf_counter() - t_start, "run_s": t_run, "scheduler": scheduler,
-               "workers": workers, "threads": threads, "chunks_run": len(pending),
-               "chunks_reused": len(todo) - len(pending),
-               "runs_per_s": (sum(t.n for t in pending) / t_run) if t_run > 0 else None}
+               "workers": workers, "threads": threads, "chunks_run": n_pending,
+               "chunks_reused": n_todo - n_pending,
+               "runs_per_s": (pending_runs / t_run) if t_run > 0 else None}
     return CampaignResult(spec, cols, info, timings)
 
 
