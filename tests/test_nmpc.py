@@ -301,6 +301,23 @@ def test_cli_simulate_writes_the_solver_record(tmp_path):
     assert bad.returncode == 2, bad.stderr
     for key in ("nmpc.N", "nmpc.solver", "nmpc.tol"):
         assert key in bad.stderr
+    # the [nmpc] table of a scenario file: used when valid, every problem named when not
+    base = (REPO / "toolbox" / "scenarios" / "line.toml").read_text()
+    good = tmp_path / "good.toml"
+    good.write_text(base + "\n[nmpc]\nN = 10\ncontrol_period = 0.1\n")
+    out2 = tmp_path / "run2"
+    p = _cli("simulate", "--scenario", str(good), "--controller", "nmpc", "--set", "T=2", "--set",
+             "friction.step.time=1", "--out", str(out2))
+    assert p.returncode == 0, p.stderr
+    doc = json.loads((out2 / "metrics.json").read_text())
+    assert doc["settings"]["nmpc"]["N"] == 10 and doc["solver"]["n_solves"] == 21
+    assert doc["settings"]["control_period"] == 0.1
+    broken = tmp_path / "broken.toml"
+    broken.write_text(base + '\n[nmpc]\nN = -3\nsolver = "x"\nhorizon = 5\nq_speed = [1]\n')
+    bad = _cli("simulate", "--scenario", str(broken), "--controller", "nmpc")
+    assert bad.returncode == 2, bad.stderr
+    for key in ("nmpc.N", "nmpc.solver", "nmpc.horizon", "nmpc.q_speed"):
+        assert key in bad.stderr, key
 
 
 @pytest.mark.slow  # >= 1 s: finite differences / subprocesses / compiling C
