@@ -79,3 +79,42 @@ def test_bad_input():
     noisy = load_scenario("circle").with_overrides({"noise": {"std_pose": 0.01}})
     with pytest.raises(UsageError, match="noise"):
         iosys.closed_loop(noisy, "nn")
+
+
+def test_fierro_lewis_matches_the_simulator():
+    """fierro-lewis (n_h = 3, a seeded V(0)): the torque block's 9 n_h weight states and the law's
+    settings input are sized as the simulator lays them out; same tolerances as nn (measured on
+    the first second of the circle: pose 8e-10, weights 1.5e-8, while the weights move by ~0.8)."""
+    n_h = 3
+    sc = load_scenario("circle").with_overrides({"T": 1.0, "fierro_lewis.n_h": n_h, "fierro_lewis.V0_seed": 3,
+                                                 "fierro_lewis.F": 15.0})
+    sys_ = iosys.closed_loop("line", "fierro-lewis")  # the defaults (n_h = 10): 90 weight states
+    assert sum(label.startswith("torque_W") for label in sys_.state_labels) == 90
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        resp = iosys.simulate_iosys(sc, "fierro-lewis", rtol=1e-8, atol=1e-10)
+    res = simulate(scenario=sc, controller="fierro-lewis")
+    names = [f"torque_W{i + 1}" for i in range(9 * n_h)]
+    W = np.column_stack([resp.states[resp.state_labels.index(n)] for n in names])
+    # W(0) = 0 (2 n_h entries), V(0) = NumPy's seeded uniform draw, row-major (7 x n_h)
+    V0 = np.random.default_rng(3).uniform(-1.0, 1.0, size=(7, n_h))
+    assert_allclose(W[0], np.concatenate([np.zeros(2 * n_h), V0.reshape(-1)]), rtol=0, atol=0)
+    assert np.abs(res.W - res.W[0]).max() > 0.1  # the weights do move
+    assert_allclose(W, res.W, atol=STATE_ATOL, rtol=0)
+    assert_allclose(_columns(resp, ["x", "y", "theta"]), res.q, atol=STATE_ATOL, rtol=0)
+    assert_allclose(_columns(resp, ["v", "omega"]), res.nu, atol=STATE_ATOL, rtol=0)
+    tau = _columns(resp, ["tau_r", "tau_l"])
+    assert_allclose(0.5 * (tau[:-1] + tau[1:]), res.tau, atol=TORQUE_ATOL, rtol=0)
+
+
+@pytest.mark.parametrize("controller", ["nmpc", "nmpc-rti", "nmpc-oracle"])
+def test_solver_engine_controllers_are_refused_with_the_reason(controller):
+    for build in (lambda: iosys.closed_loop("circle", controller),
+                  lambda: iosys.initial_state("circle", controller),
+                  lambda: iosys.torque_block(controller, gains=load_scenario("circle").gains,
+                                             params=load_scenario("circle").params)):
+        with pytest.raises(UsageError) as exc:
+            build()
+        text = str(exc.value)
+        assert f"controller {controller!r}" in text and "optimal control problem" in text
+        assert "no closed-form law" in text and "toolbox.simulate" in text

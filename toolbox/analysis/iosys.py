@@ -13,7 +13,8 @@ block           inputs                           outputs                        
                                                  vdot_r, omegadot_r
 ``kinematic``   pose, v, omega, reference        e1, e2, e3, v_c, omega_c,              --
                                                  vdot_c, omegadot_c  (19), (21)
-``torque``      pose, v, omega, reference        tau_r, tau_l                           W1..Wp (NN)
+``torque``      pose, v, omega, reference        tau_r, tau_l                           W1..Wp (NN;
+                                                                                        9 n_h: F&L)
 ``friction``    v, omega                         taud_1, taud_2  (39)                   --
 ``robot``       tau_r, tau_l (or v_cmd,          pose (x, y, theta[, wheel angles]),    q, nu
                 omega_cmd), taud_1, taud_2       v, omega                               (q, qdot)
@@ -146,8 +147,45 @@ def kinematic_block(*, model: str = "paper", gains, params, name: str = "kinemat
                          outputs=list(KINEMATIC_OUTPUTS), name=name)
 
 
-def _law_function(controller, model: str):
-    """SX Function ``(q, nu, W, ref, gains, switches, params) -> (u, Wdot, vc)`` of the registry's law."""
+def _no_closed_form(ctrl) -> str | None:
+    """Why controller ``ctrl`` cannot be a python-control block (None: it can)."""
+    if ctrl.engine == "solver":
+        return (f"controller {ctrl.name!r} is an optimisation-based law: it solves an optimal control problem at "
+                "its own control period (engine 'solver', toolbox.sim.nmpc), so it has no closed-form law to "
+                "evaluate in a continuous-time python-control block; simulate it with toolbox.simulate")
+    return None
+
+
+def _weights_layout(ctrl, model: str, fierro_lewis=None) -> tuple[int, np.ndarray | None, np.ndarray]:
+    """``(n_w, settings, W0)`` of the law: the weight count and the ``settings`` input as the
+    simulator lays them out (:func:`toolbox.sim.integrator.layout` of the run's
+    :class:`~toolbox.sim.integrator.StepPlan`: ``9 n_h`` weights and the ``[fierro_lewis]``
+    settings vector for ``fierro-lewis``, the model's regressor weights for the ``nn`` laws),
+    and fierro-lewis's initial weights (None for the others: the scenario's ``gains.W0``).
+    ``fierro_lewis``: the scenario's ``[fierro_lewis]`` table (None: its defaults)."""
+    from toolbox.codegen import functions as F
+    from toolbox.model import fierro_lewis as FLS
+    from toolbox.sim.integrator import StepPlan, layout
+
+    fl = ctrl.family == "fierro_lewis"
+    fls = (fierro_lewis if fierro_lewis is not None else FLS.FierroLewisSettings()) if fl else None
+    plan = StepPlan.for_controller(ctrl, controller_model=model, plant="reduced", plant_model=model, hold=False,
+                                   lyapunov=(), noise=False, robust="sign" if ctrl.robust else None,
+                                   n_hidden=fls.n_h if fls is not None else 0)
+    info = F.model_info(model)
+    lay = layout(plan, info, info)
+    settings = fls.settings_vector() if fls is not None else None
+    if settings is not None:
+        part = lay.sl("c", "settings")
+        if settings.size != part.stop - part.start:  # pragma: no cover - layout invariant
+            raise RuntimeError(f"the settings vector has {settings.size} entries, the layout {part}")
+    return lay.p, settings, (fls.initial_weights() if fls is not None else None)
+
+
+def _law_function(controller, model: str, n_w: int | None = None, n_settings: int = 0):
+    """SX Function ``(q, nu, W, ref, gains, switches, params[, settings]) -> (u, Wdot, vc)`` of the
+    registry's law; ``n_w`` weights (None: the model's regressor weights), a ``settings`` input of
+    ``n_settings`` entries when the law has one (sizes: :func:`_weights_layout`)."""
     import casadi as ca
 
     from toolbox.codegen import functions as F
@@ -155,10 +193,13 @@ def _law_function(controller, model: str):
 
     info = F.model_info(model)
     sym = {
-        "q": ca.SX.sym("q", info.nq), "nu": ca.SX.sym("nu", 2), "W": ca.SX.sym("W", info.n_weights),
+        "q": ca.SX.sym("q", info.nq), "nu": ca.SX.sym("nu", 2),
+        "W": ca.SX.sym("W", info.n_weights if n_w is None else n_w),
         "ref": ca.SX.sym("ref", 7), "gains": ca.SX.sym("gains", info.n_gains), "switches": ca.SX.sym("switches", 5),
         "params": ca.SX.sym("params", info.n_params),
     }
+    if n_settings:
+        sym["settings"] = ca.SX.sym("settings", n_settings)
     cmd = controller.law(model, Signals(**sym))
     names = list(sym)
     return ca.Function(f"{F._ident(model)}_{controller.family.replace('-', '_')}_iolaw", [sym[n] for n in names],
@@ -167,14 +208,16 @@ def _law_function(controller, model: str):
 
 def torque_block(controller: str = "nn", *, model: str = "paper", gains, params, robust: str = "sign",
                  epsilon: float = 0.05, true_params=None, torque_limit: float | None = None,
-                 name: str = "torque"):
+                 fierro_lewis=None, name: str = "torque"):
     """The torque controller ``controller`` of :mod:`toolbox.model.controllers` (``nn``,
-    ``nn-printed``, ``nn-literal``, ``computed-torque``, ``computed-torque-oracle``,
-    ``kinematic``; ``ideal-kinematic`` outputs the velocity command ``v_cmd, omega_cmd``).
+    ``nn-printed``, ``nn-literal``, ``fierro-lewis``, ``computed-torque``,
+    ``computed-torque-oracle``, ``kinematic``; ``ideal-kinematic`` outputs the velocity command
+    ``v_cmd, omega_cmd``; the solver-engine ``nmpc*`` have no closed form: a UsageError).
 
     States: the network weights ``W1..Wp`` for a learning law (their rate is the law's
-    ``Wdot``), none otherwise.  ``params``: the nominal parameters the controller assumes;
-    ``true_params(t)`` (a callable) for an oracle.
+    ``Wdot``; fierro-lewis: ``p = 9 n_h``, W row-major then V row-major), none otherwise.
+    ``params``: the nominal parameters the controller assumes; ``true_params(t)`` (a callable)
+    for an oracle; ``fierro_lewis``: the scenario's ``[fierro_lewis]`` settings (None: defaults).
     """
     import control
 
@@ -182,22 +225,29 @@ def torque_block(controller: str = "nn", *, model: str = "paper", gains, params,
     from toolbox.model.controllers import get_controller
 
     ctrl = get_controller(controller)
+    why = _no_closed_form(ctrl)
+    if why is not None:
+        raise UsageError(why)
     info = F.model_info(model)
-    fn = _law_function(ctrl, model)
-    g = _gain_vector(gains, info.n_weights, ctrl.learns)
+    n_w_law, settings, _ = _weights_layout(ctrl, model, fierro_lewis)
+    fn = _law_function(ctrl, model, n_w_law, 0 if settings is None else settings.size)
+    extra = () if settings is None else (settings,)
+    # the gains' learning-rate part: the nn laws' Gamma; fierro-lewis tunes with F, G (its settings)
+    # and gets zeros there, as in the simulator
+    g = _gain_vector(gains, info.n_weights, ctrl.learns and settings is None)
     sw = np.array(ctrl.switches(robust, epsilon), dtype=float)
     p_nom = _param_vector(info.parameters, params)
     if ctrl.true_model and true_params is None:
         raise UsageError(f"controller {controller!r} uses the true current model: give true_params(t)")
     nq = info.nq
-    n_w = info.n_weights if ctrl.learns else 0
-    W_fixed = np.zeros(info.n_weights)
+    n_w = n_w_law if ctrl.learns else 0
+    W_fixed = np.zeros(n_w_law)
     lim = math.inf if torque_limit is None else float(torque_limit)
 
     def evaluate(t, x, u):
         p = _param_vector(info.parameters, true_params(t)) if ctrl.true_model else p_nom
         W = x if n_w else W_fixed
-        return fn(u[:nq], u[nq:nq + 2], W, u[nq + 2:], g, sw, p)
+        return fn(u[:nq], u[nq:nq + 2], W, u[nq + 2:], g, sw, p, *extra)
 
     def update(t, x, u, _params):
         return _flat(evaluate(t, x, u)[1])
@@ -323,6 +373,8 @@ def closed_loop(scenario: Any, controller: str = "nn", *, model: str = "paper", 
         problems.append(f"unknown plant {plant!r}; valid: reduced, full")
     if sc.noise is not None and (sc.noise.std_pose > 0 or sc.noise.std_velocity > 0):
         problems.append("the I/O model is deterministic: a scenario with measurement noise is not supported")
+    if ctrl is not None and _no_closed_form(ctrl) is not None:
+        problems.append(_no_closed_form(ctrl))
     if problems:
         raise UsageError(problems)
     plant_model = model if plant_model is None else plant_model
@@ -332,7 +384,8 @@ def closed_loop(scenario: Any, controller: str = "nn", *, model: str = "paper", 
         reference_block(sc.reference),
         kinematic_block(model=model, gains=sc.gains, params=sc.params),
         torque_block(controller, model=model, gains=sc.gains, params=sc.params, robust=robust, epsilon=epsilon,
-                     true_params=sc.params_at, torque_limit=sc.torque_limit),
+                     true_params=sc.params_at, torque_limit=sc.torque_limit,
+                     fierro_lewis=getattr(sc, "fierro_lewis", None)),
         robot_block(model=plant_model, params=sc.params_at, kind=kind),
     ]
     if kind != "kinematic":
@@ -353,9 +406,12 @@ def initial_state(scenario: Any, controller: str = "nn", *, model: str = "paper"
 
     sc = _scenario(scenario)
     ctrl = get_controller(controller)
+    why = _no_closed_form(ctrl)
+    if why is not None:
+        raise UsageError(why)
     plant_model = model if plant_model is None else plant_model
     info = F.model_info(plant_model)
-    n_weights = F.model_info(model).n_weights
+    n_weights, _, fl_W0 = _weights_layout(ctrl, model, getattr(sc, "fierro_lewis", None))
     q = np.zeros(info.nq)
     q[:3] = [sc.initial.x, sc.initial.y, sc.initial.theta]
     nu = np.array([sc.initial.v, sc.initial.omega])
@@ -367,7 +423,7 @@ def initial_state(scenario: Any, controller: str = "nn", *, model: str = "paper"
         xp = np.concatenate([q, _flat(kin(q=q, nu=nu, qdot=np.zeros(info.nq), params=p)["qdot_of_nu"])])
     else:
         xp = np.concatenate([q, nu])
-    W0 = list(sc.gains.W0) if ctrl.learns else []
+    W0 = (list(sc.gains.W0) if fl_W0 is None else list(fl_W0)) if ctrl.learns else []
     if ctrl.learns and len(W0) != n_weights:
         W0 = W0[:1] * n_weights
     x0 = np.concatenate([xp, np.asarray(W0, dtype=float)])
