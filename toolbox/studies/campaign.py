@@ -672,63 +672,87 @@ class CampaignResult:
 STATUS_NAMES = {0: "ok", 1: "diverged"}
 
 
-def _assemble(spec: CampaignSpec, results: dict[str, Mapping[str, np.ndarray]],
-              drawn: Sequence[tuple[dict, dict]] | None = None, *, consume: bool = False) -> dict[str, np.ndarray]:
-    """The table from the chunk results (keyed by task key), in (scenario, sample, controller)
-    order: every column allocated once at its final size and filled in place (memory: the
-    table, plus the chunk results not yet copied; with ``consume`` each chunk's entry is
-    removed from ``results`` once copied).  ``drawn``: :func:`draws` of every scenario, if at hand."""
-    all_draws = list(dict.fromkeys(v.name for p in spec.scenarios for v in p.vary))
-    all_keys = list(dict.fromkeys(k for p in spec.scenarios for v in p.vary for k in v.keys))
-    nc = len(spec.controllers)
-    n = spec.runs
-    total = n * nc * len(spec.scenarios)
-    metric_dtypes = None
-    cols: dict[str, np.ndarray] = {"scenario": np.empty(total, dtype=object), "sample": np.empty(total, dtype=np.int64),
-                                   "controller": np.empty(total, dtype=object)}
-    for name in all_draws:
-        cols[f"draw.{name}"] = np.full(total, np.nan)
-    for key in all_keys:
-        cols[f"value.{key}"] = np.full(total, np.nan)
-    status = np.empty(total, dtype=np.int64)
-    n_chunks = -(-n // spec.chunk)
+class _Table:
+    """The campaign table being filled: every column allocated once at its final size, in
+    (scenario, sample, controller) order; the sampled columns are filled at once, each chunk's
+    metrics as it arrives (:meth:`put`: nothing but the table is held, whatever the number of
+    chunks)."""
+
+    def __init__(self, spec: CampaignSpec, drawn: Sequence[tuple[Mapping, Mapping]] | None = None):
+        self.spec = spec
+        self.draw_names = list(dict.fromkeys(v.name for p in spec.scenarios for v in p.vary))
+        self.keys = list(dict.fromkeys(k for p in spec.scenarios for v in p.vary for k in v.keys))
+        nc, n = len(spec.controllers), spec.runs
+        self.total = total = n * nc * len(spec.scenarios)
+        cols: dict[str, np.ndarray] = {"scenario": np.empty(total, dtype=object),
+                                       "sample": np.empty(total, dtype=np.int64),
+                                       "controller": np.empty(total, dtype=object)}
+        for name in self.draw_names:
+            cols[f"draw.{name}"] = np.full(total, np.nan)
+        for key in self.keys:
+            cols[f"value.{key}"] = np.full(total, np.nan)
+        for j, plan in enumerate(spec.scenarios):
+            got, values = drawn[j] if drawn is not None else draws(spec, j)
+            off = j * n * nc
+            cols["scenario"][off:off + n * nc] = plan.label
+            cols["sample"][off:off + n * nc] = np.repeat(np.arange(n), nc)
+            for ci, ctrl in enumerate(spec.controllers):  # rows: sample-major, controllers in spec order
+                rows = slice(off + ci, off + n * nc, nc)
+                cols["controller"][rows] = ctrl
+                for name in self.draw_names:
+                    if name in got:
+                        cols[f"draw.{name}"][rows] = got[name]
+                for key in self.keys:
+                    if key in values:
+                        cols[f"value.{key}"][rows] = values[key]
+        self.cols = cols
+        self.status = np.zeros(total, dtype=np.int64)
+        self.filled: set[tuple[int, int, int]] = set()
+        self._index = {c: i for i, c in enumerate(spec.controllers)}
+
+    def put(self, plan: int, chunk: int, controller: str, out: Mapping[str, np.ndarray]) -> None:
+        """The metrics of one chunk (task ``plan``, ``chunk``, ``controller``) into their rows."""
+        spec, nc = self.spec, len(self.spec.controllers)
+        ci = self._index[controller]
+        off = plan * spec.runs * nc
+        a = off + chunk * spec.chunk * nc + ci
+        b = off + min((chunk + 1) * spec.chunk, spec.runs) * nc
+        for m in METRICS:
+            col = self.cols.get(m)
+            if col is None:
+                col = self.cols[m] = np.empty(self.total, dtype=np.asarray(out[m]).dtype)
+            col[a:b:nc] = out[m]
+        self.status[a:b:nc] = out["status"]
+        self.filled.add((plan, chunk, ci))
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The finished table (every chunk put), columns in their fixed order, read-only."""
+        spec = self.spec
+        n_chunks = -(-spec.runs // spec.chunk)
+        missing = len(spec.scenarios) * n_chunks * len(spec.controllers) - len(self.filled)
+        if missing:  # pragma: no cover - run_campaign puts every task
+            raise RuntimeError(f"campaign table: {missing} chunks were not filled")
+        status, self.status = self.status, None
+        if status.size and status.min() < 0:  # pragma: no cover - the engines give 0 or 1
+            raise RuntimeError(f"unknown run status {int(status.min())}")
+        top = int(status.max(initial=0))
+        names = np.array([STATUS_NAMES.get(s, str(s)) for s in range(top + 1)], dtype=object)
+        self.cols["status"] = names[status]
+        del status
+        order = ["scenario", "sample", "controller", *[f"draw.{d}" for d in self.draw_names],
+                 *[f"value.{k}" for k in self.keys], *METRICS, "status"]
+        return {k: _frozen(self.cols[k]) for k in order}
+
+
+def _assemble(spec: CampaignSpec, results: Mapping[str, Mapping[str, np.ndarray]],
+              drawn: Sequence[tuple[Mapping, Mapping]] | None = None) -> dict[str, np.ndarray]:
+    """The table from the chunk results (keyed by task key), in (scenario, sample, controller) order."""
+    table = _Table(spec, drawn)
     for j, plan in enumerate(spec.scenarios):
-        got, values = drawn[j] if drawn is not None else draws(spec, j)
-        off = j * n * nc
-        block = slice(off, off + n * nc)
-        cols["scenario"][block] = plan.label
-        cols["sample"][block] = np.repeat(np.arange(n), nc)
-        for ci, ctrl in enumerate(spec.controllers):  # rows: sample-major, controllers in spec order
-            rows = slice(off + ci, off + n * nc, nc)
-            cols["controller"][rows] = ctrl
-            for name in all_draws:
-                if name in got:
-                    cols[f"draw.{name}"][rows] = got[name]
-            for key in all_keys:
-                if key in values:
-                    cols[f"value.{key}"][rows] = values[key]
-            for c in range(n_chunks):
-                key = f"{j:02d}-{plan.label}/{ctrl}/{c:06d}"
-                ch = results.pop(key) if consume else results[key]
-                if metric_dtypes is None:
-                    metric_dtypes = {m: np.asarray(ch[m]).dtype for m in METRICS}
-                    for m in METRICS:
-                        cols[m] = np.empty(total, dtype=metric_dtypes[m])
-                a = off + c * spec.chunk * nc + ci
-                b = off + min((c + 1) * spec.chunk, n) * nc
-                for m in METRICS:
-                    cols[m][a:b:nc] = ch[m]
-                status[a:b:nc] = ch["status"]
-                del ch
-    names = np.array([STATUS_NAMES.get(int(s), str(int(s))) for s in range(int(status.max(initial=0)) + 1)],
-                     dtype=object) if total else np.array([], dtype=object)
-    if total and status.min() < 0:  # pragma: no cover - the engines give 0 or 1
-        raise RuntimeError(f"unknown run status {int(status.min())}")
-    cols["status"] = names[status] if total else np.array([], dtype=object)
-    del status
-    order = ["scenario", "sample", "controller", *[f"draw.{d}" for d in all_draws],
-             *[f"value.{k}" for k in all_keys], *METRICS, "status"]
-    return {k: _frozen(cols[k]) for k in order}
+        for ctrl in spec.controllers:
+            for c in range(-(-spec.runs // spec.chunk)):
+                table.put(j, c, ctrl, results[f"{j:02d}-{plan.label}/{ctrl}/{c:06d}"])
+    return table.columns()
 
 
 # =========================================================================== running
@@ -782,21 +806,25 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
         problems.append("resume needs a work directory (--out DIR) holding the chunks of the earlier run")
     if problems:
         raise UsageError(problems)
-    drawn = [draws(spec, j) for j in range(len(spec.scenarios))]  # once: the tasks hold views of them
+    drawn = [draws(spec, j) for j in range(len(spec.scenarios))]  # once: the tasks hold views of the values
     todo = tasks(spec, threads=threads, engine=engine, drawn=drawn)
-    results: dict[str, Mapping[str, np.ndarray]] = {}
+    table = _Table(spec, drawn)
+    drawn = [(None, values) for _, values in drawn]  # the draw columns are in the table now
+    have: set[str] = set()
     st = None
     if work_dir is not None:
         st = store.ChunkStore(Path(work_dir) / "chunks", digest=spec.digest, engine=engine)
         reused = st.open(resume=resume)
         for t in todo:
-            got = reused.get(t.key)
+            got = reused.pop(t.key, None)
             if got is not None and all(len(got.get(m, ())) == t.n for m in (*METRICS, "status")):
-                results[t.key] = got
-    pending = [t for t in todo if t.key not in results]
+                table.put(t.plan, t.chunk, t.controller, got)
+                have.add(t.key)
+        del reused
+    pending = [t for t in todo if t.key not in have]
     n_written = [0]
     bar = _progress(sum(t.n for t in todo), quiet)
-    bar.update(sum(t.n for t in todo if t.key in results))
+    bar.update(sum(t.n for t in todo if t.key in have))
     shown: dict[str, int] = {}  # runs of a running task already on the bar (a solver controller's, per run)
 
     def progress_for(task: ChunkTask) -> Callable[[int], None]:
@@ -806,7 +834,7 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
         return step
 
     def done(task: ChunkTask, out: Mapping[str, np.ndarray]) -> None:
-        results[task.key] = out
+        table.put(task.plan, task.chunk, task.controller, out)
         if st is not None:
             st.write(task.key, out)
         n_written[0] += 1
@@ -824,9 +852,8 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
         bar.close()
     t_run = time.perf_counter() - t_run
     n_todo, n_pending, pending_runs = len(todo), len(pending), sum(t.n for t in pending)
-    del todo, pending  # the tasks' views of the draws
-    cols = _assemble(spec, results, drawn, consume=True)
-    del drawn
+    del todo, pending, drawn  # the tasks' views of the values
+    cols = table.columns()  # the same arrays as the table's (no copy)
     n_runs = spec.runs * len(spec.scenarios) * len(spec.controllers)
     info = {"name": spec.name, "spec": spec.to_dict(), "spec_sha256": spec.digest, "seed": spec.seed,
             "method": spec.method, "runs_per_scenario": spec.runs, "rows": n_runs, "engine": engine,
