@@ -219,7 +219,9 @@ def render_gains(study: dict) -> str:
         "* `lqr`: `control.lqr(A0, B0, I3, I2, method='scipy')` projected on the structure of (21) "
         "(exact on the line; the dropped share of the gain is given below); K4 as in the paper.",
         f"* `place+K4`: the `place` gains with {spec['velocity']}.",
-        "* `paper`: k1 = 1, k2 = 3, k3 = 2, K4 = 18 (both wheels' loops: 1.8 and 3.6 rad/s).", "",
+        ("* `paper`: k1 = 1, k2 = 3, k3 = 2, K4 = 18 (both wheels' loops: 1.8 and 3.6 rad/s)." if "model" not in study
+         else f"* `paper`: the scenario's own gains; model `{study['model']}` (its pose-point offset d and its "
+              "Mbar at the scenario's parameters enter the designs)."), "",
         "Columns: `Re max`: the slowest pole of the linearised closed loop (`closed/none`, e1..e5; for "
         "the ellipse the maximum over one lap of frozen-time poles); `zeta min` its smallest damping; "
         "IAE: integral of the position error [m s]; final: position error at the end [m]; after event: "
