@@ -623,7 +623,7 @@ def tasks(spec: CampaignSpec, *, threads: int = 2, engine: str = "streaming",
         models = {h: ref for ref, h in spec.models.values()}
         for c in range(-(-spec.runs // spec.chunk)):
             rows = range(c * spec.chunk, min((c + 1) * spec.chunk, spec.runs))
-            part = {k: _frozen(col[rows.start:rows.stop]) for k, col in values.items()}
+            part = {k: _read_only_view(col[rows.start:rows.stop]) for k, col in values.items()}
             for ctrl in spec.controllers:
                 key = f"{j:02d}-{plan.label}/{ctrl}/{c:06d}"
                 out.append(ChunkTask(key, j, c, ctrl, plan.data, plan.source, part, opts[ctrl], threads, engine,
@@ -632,6 +632,13 @@ def tasks(spec: CampaignSpec, *, threads: int = 2, engine: str = "streaming",
 
 
 # =========================================================================== result
+
+
+def _read_only_view(a: np.ndarray) -> np.ndarray:
+    """A read-only view of ``a`` (strided views stay views: no copy)."""
+    v = a.view()
+    v.setflags(write=False)
+    return v
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -691,8 +698,10 @@ class _Table:
             cols[f"draw.{name}"] = np.full(total, np.nan)
         for key in self.keys:
             cols[f"value.{key}"] = np.full(total, np.nan)
+        self._present: list[set[str]] = []
         for j, plan in enumerate(spec.scenarios):
             got, values = drawn[j] if drawn is not None else draws(spec, j)
+            self._present.append(set(values))
             off = j * n * nc
             cols["scenario"][off:off + n * nc] = plan.label
             cols["sample"][off:off + n * nc] = np.repeat(np.arange(n), nc)
@@ -709,6 +718,15 @@ class _Table:
         self.status = np.zeros(total, dtype=np.int64)
         self.filled: set[tuple[int, int, int]] = set()
         self._index = {c: i for i, c in enumerate(spec.controllers)}
+
+    def values(self, plan: int) -> dict[str, np.ndarray]:
+        """The scenario keys' values of scenario ``plan``, one per sample: read-only (strided)
+        views of the table's ``value.KEY`` columns (what :func:`draws` gave, the same numbers)."""
+        spec, nc = self.spec, len(self.spec.controllers)
+        off = plan * spec.runs * nc
+        keys = [k for v in spec.scenarios[plan].vary for k in v.keys]
+        return {k: _read_only_view(self.cols[f"value.{k}"][off:off + spec.runs * nc:nc]) for k in keys
+                if k in self._present[plan]}
 
     def put(self, plan: int, chunk: int, controller: str, out: Mapping[str, np.ndarray]) -> None:
         """The metrics of one chunk (task ``plan``, ``chunk``, ``controller``) into their rows."""
@@ -806,10 +824,9 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
         problems.append("resume needs a work directory (--out DIR) holding the chunks of the earlier run")
     if problems:
         raise UsageError(problems)
-    drawn = [draws(spec, j) for j in range(len(spec.scenarios))]  # once: the tasks hold views of the values
-    todo = tasks(spec, threads=threads, engine=engine, drawn=drawn)
-    table = _Table(spec, drawn)
-    drawn = [(None, values) for _, values in drawn]  # the draw columns are in the table now
+    table = _Table(spec)  # the draws, once, into the table's columns
+    drawn = [({}, table.values(j)) for j in range(len(spec.scenarios))]
+    todo = tasks(spec, threads=threads, engine=engine, drawn=drawn)  # their values: views of the table's
     have: set[str] = set()
     st = None
     if work_dir is not None:
