@@ -5,6 +5,11 @@ committed report against a fresh ``--quick`` run of the real one.
 by tests/test_report.py and tests/test_report_browser.py): the paper's controller
 structure closed around ``diag(m, I) nudot = taubar - friction`` with explicit Euler,
 so results have the shapes, events and rough behaviour of real runs at millisecond cost.
+Like the simulator's results: weights only for a learning law (the model's 3 for the ``nn``
+laws, ``9 n_h`` for ``fierro-lewis``: a two-layer network W, V; none otherwise), and for a
+solver-engine controller (``nmpc*``) the torque held over its control period and a ``solver``
+record per control step (``toolbox.sim.nmpc``'s keys) with the ``nmpc_solver`` summary in the
+settings.
 """
 from __future__ import annotations
 
@@ -36,8 +41,27 @@ from toolbox.studies.study import (
 ROOT = Path(__file__).resolve().parent.parent
 COMMITTED = ROOT / "reports" / "paper-study" / "metrics.json"
 
-_FACTOR = {"nn": 1.0, "nn-printed": 0.6, "nn-literal": 0.8, "computed-torque": 1.4,
-           "computed-torque-oracle": 1.5, "kinematic": 0.5, "ideal-kinematic": 2.0}
+_FACTOR = {"nn": 1.0, "nn-printed": 0.6, "nn-literal": 0.8, "fierro-lewis": 0.9, "computed-torque": 1.4,
+           "computed-torque-oracle": 1.5, "nmpc": 1.2, "nmpc-rti": 1.1, "nmpc-oracle": 1.3, "kinematic": 0.5,
+           "ideal-kinematic": 2.0}
+
+
+def _fake_solver_record(t: np.ndarray, H: int, method: str) -> tuple[dict, dict]:
+    """``(result.solver, settings['nmpc_solver'])`` of a synthetic NMPC run: one solve every ``H``
+    steps, all successful (the keys of toolbox.sim.nmpc.run_nmpc)."""
+    k = np.arange(0, t.size - 1, H)
+    solve_time = 2e-3 + 1e-4 * np.sin(k.astype(float))
+    iterations = np.full(k.size, 1 if method == "rti" else 6, dtype=float)
+    solver = "sqpmethod" if method == "rti" else "fatrop"
+    record = {"t": t[k].copy(), "solve_time": solve_time, "iterations": iterations,
+              "success": np.ones(k.size, dtype=bool), "status": ["Solve_Succeeded"] * k.size,
+              "fallback": ["none"] * k.size, "solver": solver, "method": method, "note": "", "n_solves": int(k.size),
+              "n_failed": 0}
+    summary = {"solver": solver, "method": method, "note": "", "n_solves": int(k.size), "n_failed": 0,
+               "fallbacks": {}, "solve_time_median_s": float(np.median(solve_time)),
+               "solve_time_p99_s": float(np.percentile(solve_time, 99)), "solve_time_max_s": float(solve_time.max()),
+               "iterations_median": float(np.median(iterations))}
+    return record, summary
 
 
 def fake_simulate(*, scenario, controller, plant_model="paper", controller_model="paper", robust="sign",
@@ -53,20 +77,34 @@ def fake_simulate(*, scenario, controller, plant_model="paper", controller_model
     n, dt = t.size - 1, scenario.dt
     ref = scenario.reference.sample(t)
     g, p = scenario.gains, scenario.params
+    ctrl = CONTROLLERS.get(controller)
+    learns = ctrl is None or ctrl.learns
+    fls = None
+    if ctrl is not None and ctrl.family == "fierro_lewis":
+        from toolbox.model.fierro_lewis import FierroLewisSettings
+
+        fls = scenario.fierro_lewis if scenario.fierro_lewis is not None else FierroLewisSettings()
+    H = 1  # steps per control period (a solver-engine controller holds its torque over one)
+    if ctrl is not None and ctrl.engine == "solver":
+        from toolbox.model.nmpc_settings import NMPCSettings
+
+        H = max(1, int(round((scenario.nmpc or NMPCSettings()).control_period / dt)))
     f = _FACTOR.get(controller, 1.0)
     k4 = np.array(g.K4) * f
     kd = np.array(g.kd) * (0.0 if robust == "none" else 1.0)
     Gam = np.array(g.Gamma)
+    W0 = fls.initial_weights() if fls is not None else np.asarray(g.W0, dtype=float)
     q = np.zeros((n + 1, 3))
     nu = np.zeros((n + 1, 2))
-    W = np.zeros((n + 1, len(g.W0)))
+    W = np.zeros((n + 1, W0.size if learns else 0))
     vc = np.zeros((n + 1, 2))
     tau = np.zeros((n, 2))
     L = np.zeros(n + 1)
     q[0] = [scenario.initial.x, scenario.initial.y, scenario.initial.theta]
     nu[0] = [scenario.initial.v, scenario.initial.omega]
-    W[0] = g.W0
+    W[0] = W0 if learns else W[0]
     vc_prev = None
+    taubar = np.zeros(2)
     for k in range(n + 1):
         x, y, th = q[k]
         c, s = np.cos(th), np.sin(th)
@@ -81,15 +119,28 @@ def fake_simulate(*, scenario, controller, plant_model="paper", controller_model
             break
         vcd = np.zeros(2) if vc_prev is None else (vc[k] - vc_prev) / dt
         vc_prev = vc[k].copy()
-        Y = np.array([[vcd[0], 0, 0], [0, vcd[1], -vcd[1]]])[:, : W.shape[1]]
         shape = np.tanh(ec / epsilon) if robust == "tanh" else np.sign(ec)
-        taubar = Y @ W[k] + k4 * ec + kd * shape
+        W[k + 1] = W[k]
+        if fls is not None:  # two layers: tau_bar = W^T sigma(V^T x) + K4 e_c, x = [1, v_c, vdot_c, nu]
+            nh = fls.n_h
+            Wm, V = W[k, :2 * nh].reshape(nh, 2), W[k, 2 * nh:].reshape(7, nh)
+            xin = np.concatenate([[1.0], vc[k], vcd, nu[k]])
+            sig = 1.0 / (1.0 + np.exp(-(V.T @ xin)))
+            taubar = Wm.T @ sig + k4 * ec
+            damp = fls.kappa_e * np.linalg.norm(ec)
+            Wd = fls.F * (np.outer(sig, ec) - damp * Wm)
+            Vd = fls.G * (np.outer(xin, sig * (1 - sig) * (Wm @ ec)) - damp * V)
+            W[k + 1] = W[k] + dt * np.concatenate([Wd.reshape(-1), Vd.reshape(-1)])
+        elif k % H == 0:  # (a solver-engine controller: a new torque once per control period)
+            Y = np.array([[vcd[0], 0, 0], [0, vcd[1], -vcd[1]]])
+            taubar = (Y @ W[k] if learns else 0.0) + k4 * ec + kd * shape
+            if learns:
+                W[k + 1] = W[k] + dt * Gam * (Y.T @ ec)
         tau[k] = [0.025 * taubar[0] + 0.05 * taubar[1], 0.025 * taubar[0] - 0.05 * taubar[1]]
         pp = scenario.params_at(t[k])
         fr = np.zeros(2) if scenario.friction is None else scenario.friction.levels(t[k]) * np.sign(nu[k])
         nu[k + 1] = nu[k] + dt * (taubar - fr) / np.array([pp.m, pp.I])
         q[k + 1] = q[k] + dt * np.array([nu[k, 0] * c, nu[k, 0] * s, nu[k, 1]])
-        W[k + 1] = W[k] + dt * Gam * (Y.T @ ec)
     diverged_at = None
     if (scenario.name, controller) in diverge_on or controller in diverge_on:
         h = n // 2
@@ -97,11 +148,18 @@ def fake_simulate(*, scenario, controller, plant_model="paper", controller_model
         for a in (q, nu, W, vc, L):
             a[h:] = np.nan
         tau[h:] = np.nan
+    settings = {"dt": dt, "robust": robust, "epsilon": epsilon}
+    solver = None
+    if fls is not None:
+        settings["controller_settings"] = fls.to_table()
+    if H > 1 or (ctrl is not None and ctrl.engine == "solver"):
+        solver, settings["nmpc_solver"] = _fake_solver_record(t, H, "rti" if controller == "nmpc-rti" else "nlp")
+        settings["control_period"] = H * dt
     return SimulationResult(
         scenario=scenario.name, controller=controller, t=t, q=q, nu=nu, W=W, tau=tau, reference=ref, vc=vc,
-        extras={"L": L}, events=scenario.events, settings={"dt": dt, "robust": robust, "epsilon": epsilon},
+        extras={"L": L}, events=scenario.events, settings=settings,
         success=diverged_at is None, message="" if diverged_at is None else "state blew up",
-        diverged_at=diverged_at)
+        diverged_at=diverged_at, solver=solver)
 
 
 def fake(**kw):
@@ -210,6 +268,24 @@ def test_runner_records_failed_and_diverged_runs_without_stopping():
     row = ok.as_row()
     json.dumps(row, allow_nan=False)
     assert row["id"] == "line/nn/baseline" and row["settings"]["controller"] == "nn"
+
+
+def test_runner_records_fierro_lewis_and_nmpc_runs_with_their_shapes():
+    """fierro-lewis's 9 n_h weights are not estimates of the model's phi (no learning summary, the
+    weights are reported as they are); an NMPC run has no weights and its solver summary is kept
+    in the run's simulator settings."""
+    plan = study_plan(["circle"], ["fierro-lewis", "nmpc", "nmpc-rti", "nn"], quick=True)
+    study = run_study(plan, simulate=fake(), progress=False, quick=True)
+    fl, nmpc, rti = (study.get("circle", c) for c in ("fierro-lewis", "nmpc", "nmpc-rti"))
+    assert {r.status for r in (fl, nmpc, rti)} == {"ok"}
+    assert len(fl.metrics["weights_final"]) == 9 * 10 and fl.learning is None
+    assert fl.simulator_settings["controller_settings"]["n_h"] == 10
+    assert study.get("circle", "nn").learning is not None
+    for rec, method in ((nmpc, "nlp"), (rti, "rti")):
+        assert rec.metrics["weights_final"] == [] and rec.learning is None
+        assert rec.simulator_settings["nmpc_solver"]["method"] == method
+        assert rec.simulator_settings["nmpc_solver"]["n_solves"] == rec.result.solver["solve_time"].size > 0
+    json.dumps([r.as_row() for r in study.records], allow_nan=False)
 
 
 def test_learning_summary_after_payload_change():
