@@ -920,7 +920,7 @@ def _run_dask(pending: Sequence[ChunkTask], scheduler: str, workers: int, proces
     try:
         if scheduler == "dask":
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=processes,
-                                   dashboard_address=":0")
+                                   dashboard_address=None)  # no dashboard server: ~0.2-0.4 s of start-up and close
             client = Client(cluster)
         else:
             try:
