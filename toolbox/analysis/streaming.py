@@ -59,6 +59,7 @@ steps on 2 cores.
 from __future__ import annotations
 
 import math
+import threading
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -224,7 +225,7 @@ class _Context:
         # the designed gains of lqr-kinematic depend on the scenario: always the full route
         self.fast_ok = self.opts is not None and self.opts.controller.gain_design != "lqr"
 
-    def bind(self, variations, start: int, stop: int, key, *, fast: bool = False):
+    def bind(self, variations, start: int, stop: int, key, *, fast: bool = False, keyed: bool = False):
         """Variations ``start:stop`` bound to runs and grouped by ``key(S, prep)``, and their
         problems (``variation i: ...``).
 
@@ -268,6 +269,8 @@ class _Context:
                 entry = keys.setdefault(k, ([], []))
                 entry[0].append(i)
                 entry[1].append(prep)
+        if keyed:  # (group key, indices, preps)
+            return [(k, idx, preps) for k, (idx, preps) in keys.items()], problems
         return list(keys.values()), problems
 
 
@@ -304,14 +307,12 @@ def _fast_scenario(tmpl, var: Mapping[str, Any]):
     grid by the validator's own ``_on_grid``), so that the run's constants are bit for bit
     those of ``tmpl.with_overrides(var)``; ``_input`` (the values as given) and ``notes``
     follow the sample, so that a later ``with_overrides`` of the result starts from it."""
-    import copy
-    import dataclasses
-
     from toolbox.model.scenario import _on_grid
 
     fields: dict[tuple[str, str], dict[str, float]] = {}
     notes = list(tmpl.notes)
     raw = dict(tmpl._input) if tmpl._input is not None else None
+    copied: set[tuple[str, ...]] = set()  # the tables of raw already copied for this sample
     n_steps = tmpl.n_steps
     for key, value in var.items():
         table, sub, name, rule = FAST_KEYS[key]
@@ -333,13 +334,15 @@ def _fast_scenario(tmpl, var: Mapping[str, Any]):
         fields.setdefault((table, sub), {})[name] = v
         if raw is not None:  # the path to the value copied, the rest shared (nobody mutates it)
             node = raw
-            parts = key.split(".")
-            for part in parts[:-1]:
+            parts = _KEY_PARTS[key]
+            for i, part in enumerate(parts[:-1]):
                 child = node.get(part)
                 if not isinstance(child, dict):
                     raw = None
                     break
-                node[part] = child = dict(child)
+                if parts[:i + 1] not in copied:
+                    node[part] = child = dict(child)
+                    copied.add(parts[:i + 1])
                 node = child
             if raw is not None:
                 node[parts[-1]] = value
@@ -349,19 +352,64 @@ def _fast_scenario(tmpl, var: Mapping[str, Any]):
         inner = getattr(obj, sub) if (obj is not None and sub) else obj
         if inner is None:
             return None
-        inner = dataclasses.replace(inner, **values)
-        new_parts[table] = dataclasses.replace(obj, **{sub: inner}) if sub else inner
-    out = copy.copy(tmpl)
-    for table, obj in new_parts.items():
-        object.__setattr__(out, table, obj)
+        inner = _replaced(inner, values)
+        new_parts[table] = _replaced(obj, {sub: inner}) if sub else inner
+    out = _replaced(tmpl, new_parts, validate=False)
     object.__setattr__(out, "notes", tuple(dict.fromkeys(notes)))
     object.__setattr__(out, "_input", raw)
     return out
 
 
+_KEY_PARTS = {k: tuple(k.split(".")) for k in FAST_KEYS}
+
+
+def _replaced(obj, values: Mapping[str, Any], *, validate: bool = True):
+    """A copy of the frozen dataclass ``obj`` with ``values`` set: ``dataclasses.replace``
+    when its class normalises in ``__post_init__`` (and ``validate``), else a shallow copy
+    with the fields set (the same object ``replace`` would build, ~3x cheaper). Without
+    ``validate`` (the Scenario: its ``__post_init__`` re-validates what the caller has checked
+    key by key), always the copy."""
+    import copy
+    import dataclasses
+
+    if validate and hasattr(type(obj), "__post_init__"):
+        return dataclasses.replace(obj, **values)
+    out = copy.copy(obj)
+    for k, v in values.items():
+        object.__setattr__(out, k, v)
+    return out
+
+
 #: variations bound (scenario copies, constants) and run per engine call: memory is bounded by
-#: one block, whatever the number of variations
-BLOCK_RUNS = 2048
+#: two blocks, whatever the number of variations; the engine call of a block overlaps the
+#: binding of the next, so a small block hides the binding (~0.1 ms per run) behind the engine
+#: (~1 ms per run of the 20 s line on 2 cores). The results do not depend on it (every run has
+#: its own lane; padding lanes repeat a run)
+BLOCK_RUNS = 128
+
+#: the input stream of a group signature (_shared_signature), shared by the engine calls of
+#: every block and every call in this process (the event flag columns of ``U``, which differ
+#: between runs, are not read by the campaign driver: each run's event rows are its constants)
+_STREAMS: dict[Any, np.ndarray] = {}
+_STREAMS_MAX = 4
+_STREAM_BYTES = 8 * 2 ** 20
+
+
+_STREAMS_LOCK = threading.Lock()
+
+
+def _shared_stream(S, key, first) -> np.ndarray:
+    with _STREAMS_LOCK:
+        U = _STREAMS.get(key)
+    if U is None:
+        U = S._stream(first.scenario, first.hold_every)
+        U.setflags(write=False)
+        if U.nbytes <= _STREAM_BYTES:  # a long run's stream is not kept beyond its call
+            with _STREAMS_LOCK:
+                while len(_STREAMS) >= _STREAMS_MAX:
+                    _STREAMS.pop(next(iter(_STREAMS)), None)
+                _STREAMS[key] = U
+    return U
 
 
 def _compiled_metrics(scenario, controller, variations, threads, options, *, lanes: bool = True
@@ -382,14 +430,14 @@ def _compiled_metrics(scenario, controller, variations, threads, options, *, lan
     pending: list = []
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhbot-campaign") as pool:
         for b0 in range(0, len(variations), BLOCK_RUNS):
-            groups, mine = ctx.bind(variations, b0, b0 + BLOCK_RUNS, _shared_signature, fast=True)
+            groups, mine = ctx.bind(variations, b0, b0 + BLOCK_RUNS, _shared_signature, fast=True, keyed=True)
             problems += mine
             for f in pending:  # the previous block: at most two blocks are held
                 f.result()  # an engine error surfaces here
             pending = []
             if problems:
                 continue
-            pending += [pool.submit(_run_group, out, idx, preps, threads, lanes) for idx, preps in groups]
+            pending += [pool.submit(_run_group, out, idx, preps, threads, lanes, key) for key, idx, preps in groups]
             del groups
         for f in pending:
             f.result()
@@ -398,7 +446,7 @@ def _compiled_metrics(scenario, controller, variations, threads, options, *, lan
     return out
 
 
-def _run_group(out, idx, preps, threads: int, lanes: bool) -> None:
+def _run_group(out, idx, preps, threads: int, lanes: bool, key=None) -> None:
     from toolbox.sim import simulate as S
     from toolbox.sim.integrator import layout
     from toolbox.sim.steps import metrics_function
@@ -407,7 +455,7 @@ def _run_group(out, idx, preps, threads: int, lanes: bool) -> None:
     scn = first.scenario
     lay = layout(first.plan, first.options.cinfo, first.options.pinfo)
     lib, _ = metrics_function(first.plan, first.controller, first.cache, lanes=lanes)
-    U = S._stream(scn, first.hold_every)
+    U = S._stream(scn, first.hold_every) if key is None else _shared_stream(S, key, first)
     consts = [S._constants(p, lay) for p in preps]
     X0 = np.stack([x for x, _ in consts])
     C = np.stack([c for _, c in consts])
