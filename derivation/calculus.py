@@ -30,6 +30,33 @@ def canonical(expr, eliminate=sp.sin):
     return e
 
 
+def cancel(expr):
+    """``sympy.cancel(expr)``, the same result, faster when the numerator's and the denominator's
+    common factor lies in the denominator's symbols only (a physical parameter such as a wheel
+    radius): that factor is found first as the gcd of the denominator with the numerator's
+    coefficients in the other symbols (small polynomials), divided out, and ``sympy.cancel``
+    then normalises the reduced fraction.  Without this, ``sympy.cancel`` runs one heuristic gcd
+    over every symbol of the numerator, which takes ~45 s per constraint-force entry of a robot
+    with ten parameters (examples/robots/pioneer.py) and 0.1 s this way."""
+    expr = sp.sympify(expr)
+    num, den = sp.fraction(sp.together(expr))
+    others = sorted(num.free_symbols - den.free_symbols, key=sp.default_sort_key)
+    if den.is_number or not den.free_symbols or not others:
+        return sp.cancel(expr)
+    try:
+        coeffs = sp.Poly(num, *others).coeffs()
+    except sp.PolynomialError:  # not a polynomial in those symbols (e.g. sin, cos in the denominator)
+        return sp.cancel(expr)
+    g = den
+    for c in coeffs:
+        g = sp.gcd(g, c)
+        if g.is_number:
+            break
+    if g.is_number:
+        return sp.cancel(expr)
+    return sp.cancel(sp.expand(sp.cancel(num / g)) / sp.cancel(den / g))
+
+
 def tidy(expr):
     """Targeted simplification, element-wise on matrices: trigsimp for small
     entries, a canonical expansion with common factors pulled out for large ones."""
@@ -39,7 +66,7 @@ def tidy(expr):
     if not expr.free_symbols:
         return expr
     if not expr.has(sp.sin, sp.cos, sp.tan):
-        return sp.cancel(sp.expand(expr))
+        return cancel(sp.expand(expr))
     if sp.count_ops(expr) <= TRIGSIMP_MAX_OPS:
         return sp.trigsimp(sp.cancel(sp.expand(expr)))
     return sp.factor_terms(canonical(expr))

@@ -216,3 +216,30 @@ def test_cli_unknown_model_exit_2(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert "paper" in proc.stderr and "com" in proc.stderr and "Traceback" not in proc.stderr
+
+
+# --------------------------------------------------------------------------- the derivation's cancel
+
+
+def test_derivation_cancel_is_sympys_cancel():
+    """derivation.calculus.cancel (the common factor in the denominator's symbols divided out
+    first) gives sympy.cancel's result, structurally equal, on fractions with and without such a
+    factor, with several denominator factors, and on non-polynomial numerators."""
+    import sympy as sp
+
+    from derivation.calculus import cancel
+
+    m, I, r, R, a = sp.symbols("m I r R a", positive=True)
+    v, w, tr, tl, th = sp.symbols("v omega tau_r tau_l theta", real=True)
+    num = (tr + tl) * (m * r**2 + 2 * I) - r * R * w * v * a * m + 3 * v**2 * I
+    cases = [
+        sp.expand(num * r * (m + a)) / sp.expand(r**3 * (m + a) * (m * r**2 + I)),  # common factor r (m + a)
+        sp.expand(num) / (r * (m * r**2 + 2 * I)) + tr / r - v * w * a / (I * r**2 + m * R**2),  # two denominators
+        num / (m * r**2 + I),  # nothing in common
+        (tr - tl) / r + sp.Integer(3) / 7,  # one parameter
+        sp.sin(th) * num / (r * m),  # sin: falls back to sympy.cancel
+        tr * tl / (v + 1),  # the denominator has a non-parameter symbol
+    ]
+    for e in cases:
+        assert cancel(sp.expand(e)) == sp.cancel(sp.expand(e)), e
+    assert cancel(sp.expand(cases[0])) == sp.cancel(num / (r**2 * (m * r**2 + I)))

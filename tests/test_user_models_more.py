@@ -315,3 +315,12 @@ def test_verify_report_speaks_of_the_pioneers_parameters(tmp_path):
     if nn["backed_by"] is not None:  # a verified verdict: never backed by the paper's proof here
         assert nn["backed_by"]["symbolic"] is False
         assert any("left-over of L_dot for model" in reason for reason in nn["backed_by"]["reasons"])
+def test_lqr_kinematic_simulates_with_the_models_own_design():
+    from toolbox.sim.simulate import simulate
+
+    handle = resolve_model(TOOL)
+    scn = load_scenario(ROUTE).with_overrides({"T": 2.0})
+    v_r, w_r = _mean_operating_point(scn)
+    res = simulate(scenario=scn, controller="lqr-kinematic", plant_model=handle, controller_model=handle)
+    g = res.settings["gains"]
+    np.testing.assert_allclose([g["k1"], g["k2"], g["k3"]], _independent_lqr_gains(v_r, w_r, 0.15), rtol=1e-6)

@@ -307,7 +307,8 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
         # designed gains replace the scenario's k1..k3, unless the user set them explicitly
         from toolbox.design.gains import lqr_kinematic_overrides
 
-        mine = {k: v for k, v in lqr_kinematic_overrides(scn).items() if k not in (overrides or {})}
+        mine = {k: v for k, v in lqr_kinematic_overrides(scn, model=opts.controller_model).items()
+                if k not in (overrides or {})}
         scn = scn.with_overrides(mine) if mine else scn
     p = cinfo.n_weights
     g = scn.gains
