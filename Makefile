@@ -7,7 +7,7 @@
 # this checkout, so `import toolbox, derivation` works from any directory with .venv/bin/python.
 # Also: make test-fast (the fast tier: pytest -m "not slow", well under a minute with a warm
 # cache), make verify (Lyapunov verification into reports/lyapunov), make campaign (the robustness
-# campaign into reports/campaign), make lint (ruff + mypy, as
+# campaigns into reports/campaign and reports/campaign-baselines), make lint (ruff + mypy, as
 # .ci/run does), make bench, make derivation, make clean-cache.
 PYTHON ?= python3.11
 VENV   := .venv
@@ -37,11 +37,13 @@ bench: $(STAMP)
 verify: $(STAMP)
 	$(PY) -m toolbox verify --out reports/lyapunov
 
-# the committed robustness campaign (campaigns/paper.toml, 80,000 runs); CAMPAIGN_ARGS=--resume continues
-# a killed run from reports/campaign/chunks/ (not tracked)
+# the committed robustness campaigns: campaigns/paper.toml (80,000 runs) into reports/campaign and
+# campaigns/baselines.toml (nn vs fierro-lewis, nmpc, nmpc-rti, computed-torque; 640 runs) into
+# reports/campaign-baselines; CAMPAIGN_ARGS=--resume continues a killed run from DIR/chunks/ (not tracked)
 CAMPAIGN_ARGS ?=
 campaign: $(STAMP)
 	$(PY) -m toolbox campaign campaigns/paper.toml --out reports/campaign --threads 2 $(CAMPAIGN_ARGS)
+	$(PY) -m toolbox campaign campaigns/baselines.toml --out reports/campaign-baselines --threads 2 $(CAMPAIGN_ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest -n 2 -q
