@@ -83,3 +83,25 @@ def test_campaign_memory_probe_runs_the_campaign_in_its_own_process():
         assert p["peak_rss_bytes"] >= p["baseline_bytes"] > 0 and p["diverged"] == 0
         assert p["peak_MiB"] == pytest.approx(p["peak_rss_bytes"] / 2 ** 20)
     assert got["largest"] is large and isinstance(got["MiB_per_1e5_rows"], float)
+
+
+def test_bench_md_shows_the_campaign_memory_probes_and_the_target():
+    """The run_campaign peak-memory probes reach bench.md: each number parses back, and the
+    300 MiB target reads 'met' or 'missed' by comparison with the largest probe."""
+    from toolbox.report.bench import _campaign_memory_markdown
+
+    probes = [{"runs": 100_000, "rows": 100_000, "T": 0.05, "peak_MiB": 92.9, "baseline_MiB": 70.5, "seconds": 3.2},
+              {"runs": 1_000_000, "rows": 1_000_000, "T": 0.05, "peak_MiB": 301.5, "baseline_MiB": 70.5,
+               "seconds": 30.0}]
+    lines = _campaign_memory_markdown({"probes": probes, "largest": probes[-1], "MiB_per_1e5_rows": 23.18})
+    rows = [ln for ln in lines if ln.startswith("| 1")]
+    assert len(rows) == 2
+    for row, p in zip(rows, probes):
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert int(cells[0].replace(",", "")) == p["runs"]
+        assert float(cells[3].split()[0]) == p["peak_MiB"]
+    assert any("measured 301.5 MiB (missed)" in ln for ln in lines)
+    assert any("23.2 MiB per 10^5 rows" in ln for ln in lines)
+    ok = _campaign_memory_markdown({"probes": probes[:1], "largest": probes[0]})
+    assert any("(met)" in ln for ln in ok)
+    assert _campaign_memory_markdown(None) == [] and _campaign_memory_markdown({"probes": []}) == []

@@ -259,6 +259,35 @@ def campaign_markdown(doc: dict) -> list[str]:
             tm = m.get("tracemalloc_peak_bytes")
             out.append(f"| {m['runs']} | {m['T']:g} s | {m['peak_rss_growth_bytes'] / 2**20:.1f} MiB | "
                        f"{'-' if tm is None else f'{tm / 2**20:.1f} MiB'} | {m['seconds']:.3g} |")
+    out += _campaign_memory_markdown(c.get("campaign_memory"))
+    return out
+
+
+#: issue 11: a metrics-only campaign of 10^6 runs peaks at <= 300 MB (the whole process)
+CAMPAIGN_MEMORY_TARGET_MIB = 300.0
+
+
+def _campaign_memory_markdown(cm: dict | None) -> list[str]:
+    """The ``run_campaign`` peak-memory table of ``bench.md`` (none when not measured)."""
+    if not cm or not cm.get("probes"):
+        return []
+    out = ["", "Peak memory of `run_campaign` (metrics only, no files written; the whole process in a fresh "
+           "interpreter: its VmHWM, interpreter and libraries included; line scenario cut to a short T, `nn`):", "",
+           "| runs | rows | T | peak RSS | after loading the engine | seconds |", "|---|---|---|---|---|---|"]
+    for p in cm["probes"]:
+        if "error" in p:
+            out.append(f"| {p['runs']:,} | - | {p['T']:g} s | error: {p['error']} | - | - |")
+            continue
+        out.append(f"| {p['runs']:,} | {p['rows']:,} | {p['T']:g} s | {p['peak_MiB']:.1f} MiB | "
+                   f"{p['baseline_MiB']:.1f} MiB | {p['seconds']:.3g} |")
+    largest = cm.get("largest") or {}
+    if "peak_MiB" in largest:
+        met = largest["peak_MiB"] <= CAMPAIGN_MEMORY_TARGET_MIB
+        out.append(f"* Target: <= {CAMPAIGN_MEMORY_TARGET_MIB:g} MiB at {largest['runs']:,} runs; measured "
+                   f"{largest['peak_MiB']:.1f} MiB ({'met' if met else 'missed'}).")
+    if cm.get("MiB_per_1e5_rows") is not None:
+        out.append(f"* Growth: {cm['MiB_per_1e5_rows']:.1f} MiB per 10^5 rows (between the two probes). Writing "
+                   "the table (Parquet, CSV, report) is not part of this figure.")
     return out
 
 
