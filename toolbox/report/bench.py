@@ -215,11 +215,19 @@ def campaign_table(doc: dict) -> list[str]:
     lines += ["  ".join(col.ljust(w) for col, w in zip(r, widths)) for r in rows]
     lines.insert(3, "  ".join("-" * w for w in widths))
     for key, t in c.get("targets", {}).items():
-        shown = _fmt_s(t["measured"]) if key.endswith("seconds_per_step") else f"{t['measured']:.3g}x"
-        target = _fmt_s(t["target"]) if key.endswith("seconds_per_step") else f"{t['target']:g}x"
-        lines.append(f"{key}: {shown} (target {'<=' if key.endswith('seconds_per_step') else '>='} {target}: "
-                     f"{'met' if t['met'] else 'MISSED'})")
+        shown, relation, target = _target_parts(key, t)
+        lines.append(f"{key}: {shown} (target {relation} {target}: {'met' if t['met'] else 'MISSED'})")
     return lines
+
+
+def _target_parts(key: str, t: dict) -> tuple[str, str, str]:
+    """(measured, relation, target) of a campaign target, in its unit: seconds per step and MiB are
+    upper bounds, ratios (``x``) lower bounds."""
+    if key.endswith("seconds_per_step"):
+        return _fmt_s(t["measured"]), "<=", _fmt_s(t["target"])
+    if key.endswith("_MiB"):
+        return f"{t['measured']:.1f} MiB", "<=", f"{t['target']:g} MiB"
+    return f"{t['measured']:.3g}x", ">=", f"{t['target']:g}x"
 
 
 def campaign_markdown(doc: dict) -> list[str]:
@@ -239,11 +247,8 @@ def campaign_markdown(doc: dict) -> list[str]:
             f"{rpm.get('simulate_metrics', 0):,.0f} (`simulate_metrics`, Python binding included: "
             f"{_fmt_s(c['routes']['simulate_metrics'].get('python_seconds_per_run'))} per run)."]
     for key, t in c.get("targets", {}).items():
-        per_step = key.endswith("seconds_per_step")
-        out.append(f"* Target {key}: {'<=' if per_step else '>='} "
-                   f"{_fmt_s(t['target']) if per_step else format(t['target'], 'g') + 'x'}; measured "
-                   f"{_fmt_s(t['measured']) if per_step else format(t['measured'], '.3g') + 'x'} "
-                   f"({'met' if t['met'] else 'missed'}).")
+        shown, relation, target = _target_parts(key, t)
+        out.append(f"* Target {key}: {relation} {target}; measured {shown} ({'met' if t['met'] else 'missed'}).")
     ag = c.get("agreement", {})
     out.append("* Agreement of the IAE with the scalar driver (max relative difference): "
                + ", ".join(f"{k.replace('_iae_max_rel', '')} {v:.2g}" for k, v in ag.items()) + ".")
