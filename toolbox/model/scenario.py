@@ -56,7 +56,8 @@ from __future__ import annotations
 
 import copy
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -694,7 +695,7 @@ class Scenario:
         if problems:
             parsed, more = _parse(data, None)
             raise ScenarioError(problems + more, source=source)
-        return _build(data, source=self.source, label=source)
+        return _build(data, source=self.source, label=source, owned=True)
 
 
 def _fields_of(obj: Any) -> dict | None:
@@ -704,12 +705,31 @@ def _fields_of(obj: Any) -> dict | None:
     return {k: getattr(obj, k) for k in obj.__dataclass_fields__}
 
 
-def _build(data: Mapping, *, source: str | None, label: str | None = None) -> Scenario:
+def _build(data: Mapping, *, source: str | None, label: str | None = None, owned: bool = False) -> Scenario:
+    """The validated :class:`Scenario` of ``data`` (every problem in one :class:`ScenarioError`).
+
+    ``data`` is parsed once here; the instance is then assembled from the parsed, normalised
+    fields directly, without the public constructor's second parse in ``__post_init__`` (the
+    same :func:`_parse` on the same values: a test compares both routes field by field).
+    ``owned``: ``data`` is this module's private copy (``with_overrides``), not copied again.
+    This is the hot path of a batch or campaign (one scenario per variation)."""
     parsed, problems = _parse(data, source)
     if problems:
         raise ScenarioError(problems, source=label or source)
-    raw = copy.deepcopy(dict(data))
-    return Scenario(**parsed["fields"], notes=parsed["notes"], source=source, _input=raw)
+    raw = dict(data) if owned else copy.deepcopy(dict(data))
+    scn = object.__new__(Scenario)
+    values = {**parsed["fields"], "source": source, "reference": parsed["reference"], "_input": raw,
+              "notes": tuple(dict.fromkeys(parsed["notes"]))}
+    for f in dataclass_fields(Scenario):
+        if f.name in values:
+            object.__setattr__(scn, f.name, values[f.name])
+        elif f.default is not MISSING:
+            object.__setattr__(scn, f.name, f.default)
+        elif f.default_factory is not MISSING:
+            object.__setattr__(scn, f.name, f.default_factory())
+        else:  # pragma: no cover - _parse returns every required field
+            raise RuntimeError(f"_parse returned no value for the field {f.name!r}")
+    return scn
 
 
 # --------------------------------------------------------------------------- loading

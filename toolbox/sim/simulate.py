@@ -549,6 +549,23 @@ def _read_only_view(a: np.ndarray) -> np.ndarray:
 _STATE = ("q", "nu", "W")
 
 
+def _all_columns_finite(Y: np.ndarray, lay, skip: tuple[str, ...]) -> bool:
+    """True when every checked column of ``Y`` (all but ``skip``; ``tau`` included) holds only
+    finite values: their sums are finite.  A non-finite entry makes the sum of its block
+    non-finite, so True is exact; a sum that overflows finite values is False, and the caller
+    then applies the exact row-by-row rule.  One pass over ``Y`` instead of an ``isfinite``
+    array per signal (2 ms per 20 s run)."""
+    spans = sorted(lay.y[name] for name in lay.y if name != "size" and (name not in skip or name == "tau"))
+    merged: list[list[int]] = []
+    for a, b in spans:  # contiguous column ranges: one whole-block sum each
+        if merged and merged[-1][1] == a:
+            merged[-1][1] = b
+        else:
+            merged.append([a, b])
+    with np.errstate(over="ignore", invalid="ignore"):
+        return all(bool(np.isfinite(Y[:, a:b].sum())) for a, b in merged)
+
+
 def _mark_divergence(lay, Y: np.ndarray, lyapunov: bool = True) -> tuple[int | None, str]:
     """The row of ``Y`` (N+1, ny) at which the run diverged, by the rule of
     :mod:`toolbox.sim.result` (:func:`~toolbox.sim.result.first_nonfinite_row`: the first
@@ -562,6 +579,8 @@ def _mark_divergence(lay, Y: np.ndarray, lyapunov: bool = True) -> tuple[int | N
     tau = Y[:, lay.sl("y", "tau")]
     state0 = np.concatenate([samples[name][0] for name in _STATE])
     state_bad = not (np.all(np.isfinite(state0)) and np.all(np.abs(state0) <= DIVERGENCE_LIMIT))
+    if not state_bad and _all_columns_finite(Y, lay, skip):
+        return None, "ok"  # the usual case, decided by one pass over Y (the exact rule below otherwise)
     if state_bad:
         k = 0
     else:
