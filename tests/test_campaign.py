@@ -542,3 +542,24 @@ def test_a_solver_controller_runs_sample_by_sample_with_the_same_metrics(tmp_pat
     resumed = C.run_campaign(spec, work_dir=work, resume=True)
     assert resumed.timings["chunks_reused"] == 2
     _frames_equal(resumed.to_pandas(), df)
+
+
+def test_paired_headline_names_the_significant_sides_and_the_largest_difference_by_size():
+    """The campaign's paired-IAE headline: the bootstrap remark goes with the significant sides only,
+    the CI-contains-0 remark with the others, and 'the largest' is the largest |mean| whatever its sign
+    (here +0.9 against b, not the most negative -0.2 against a)."""
+    from toolbox.report.campaign import _headlines
+
+    summ = [{"scenario": "line", "controller": c, "divergence_rate": 0.0} for c in ("nn", "a", "b", "c")]
+    pairs = [
+        {"scenario": "line", "metric": "iae_position", "pairs": 64, "baseline": "a", "mean": -0.2,
+         "ci_low": -0.3, "ci_high": -0.1},
+        {"scenario": "line", "metric": "iae_position", "pairs": 64, "baseline": "b", "mean": 0.9,
+         "ci_low": 0.5, "ci_high": 1.3},
+        {"scenario": "line", "metric": "iae_position", "pairs": 64, "baseline": "c", "mean": 0.05,
+         "ci_low": -0.1, "ci_high": 0.2},
+    ]
+    texts = [h.text for h in _headlines(summ, pairs, {"divergence": "#d", "paired": "#p"})]
+    [paired] = [t for t in texts if t.startswith("line: the mean paired")]
+    assert ("puts `nn` lower than `a`; higher than `b` (95 % bootstrap CI excludes 0); "
+            "not different from `c` (the CI contains 0); the largest is against `b`: 0.9 m s higher.") in paired

@@ -209,12 +209,15 @@ def _headlines(summ, pairs, anchors: Mapping[str, str]) -> list:
             parts.append("lower than " + ", ".join(f"`{b}`" for b in better))
         if worse:
             parts.append("higher than " + ", ".join(f"`{b}`" for b in worse))
+        if parts:
+            parts[-1] += " (95 % bootstrap CI excludes 0)"
         neutral = [p["baseline"] for p in ps if p["baseline"] not in better + worse]
         if neutral:
             parts.append("not different from " + ", ".join(f"`{b}`" for b in neutral) + " (the CI contains 0)")
-        best = min(ps, key=lambda p: p["mean"])
+        # the largest difference in size, whichever its sign
+        best = max(ps, key=lambda p: abs(p["mean"]))
         cands.append(Headline(f"{sc}: the mean paired IAE difference puts `nn` " + "; ".join(parts)
-                              + f" (95 % bootstrap CI excludes 0); the largest is against `{best['baseline']}`: "
+                              + f"; the largest is against `{best['baseline']}`: "
                               f"{number(abs(best['mean']))} m s {'lower' if best['mean'] < 0 else 'higher'}.",
                               {sc: best["mean"]}, anchors["paired"],
                               source="paired differences", rule="paired_iae"))
