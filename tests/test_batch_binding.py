@@ -84,3 +84,50 @@ def test_divergence_fast_path_finds_every_column_and_ignores_overflowing_sums():
             k, msg = _mark_divergence(lay, Y)
             expected = 18 if name == "tau" else 17  # tau acts over the step into the next sample
             assert k == expected, (name, k, msg)
+
+
+def test_settings_to_dict_equals_dataclasses_asdict_route():
+    """SimulationSettings.to_dict (shallow) gives what the asdict route gave: same keys, same values,
+    and no container shared with the settings object."""
+    from dataclasses import asdict
+
+    from toolbox.core.jsonio import to_jsonable
+    from toolbox.sim.simulate import simulate
+
+    for ctrl in ("nn", "fierro-lewis"):
+        st = simulate(scenario="circle", controller=ctrl, overrides={"T": 0.02, "params.m": 9.0})
+        settings = st.settings
+        from toolbox.sim.simulate import _prepare
+
+        prep = _prepare("circle", ctrl, options=None, overrides={"T": 0.02, "params.m": 9.0})
+        s = prep.settings
+        d = s.to_dict()
+        ref = asdict(s)
+        for k in ("gamma", "W0", "lyapunov"):
+            ref[k] = list(ref[k])
+        ref["overrides"] = to_jsonable(dict(s.overrides))
+        if s.controller_settings:
+            ref["controller_settings"] = to_jsonable(dict(s.controller_settings))
+        else:
+            ref.pop("controller_settings")
+        assert d == ref
+        assert d["controller_params"] is not s.controller_params and d["overrides"] is not s.overrides
+        assert settings["controller"] == ctrl
+
+
+def test_copy_plain_equals_deepcopy_on_scenario_inputs():
+    import copy
+
+    from toolbox.model.scenario import _copy_plain
+
+    for name in list_scenarios():
+        raw = load_scenario(name)._input
+        c = _copy_plain(raw)
+        assert c == copy.deepcopy(raw)
+        stack = [(c, raw)]
+        while stack:  # no container shared
+            a, b = stack.pop()
+            if isinstance(a, (dict, list)):
+                assert a is not b
+                items = zip(a.values(), b.values()) if isinstance(a, dict) else zip(a, b)
+                stack += list(items)

@@ -657,7 +657,7 @@ class Scenario:
         keys, and every problem of the result, are reported in one
         :class:`ScenarioError`.
         """
-        data = copy.deepcopy(self._input)
+        data = _copy_plain(self._input)
         problems: list[str] = []
         for key, value in overrides.items():
             if not isinstance(key, str) or not key:
@@ -696,6 +696,21 @@ class Scenario:
             parsed, more = _parse(data, None)
             raise ScenarioError(problems + more, source=source)
         return _build(data, source=self.source, label=source, owned=True)
+
+
+def _copy_plain(data: Any) -> Any:
+    """A copy of plain TOML-like data (dicts, lists, tuples of scalars), as ``copy.deepcopy``
+    gives it for such data but without its memo machinery (the input of a validated scenario
+    holds nothing else; any other object is deep-copied)."""
+    if isinstance(data, dict):
+        return {k: _copy_plain(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_copy_plain(v) for v in data]
+    if isinstance(data, tuple):
+        return tuple(_copy_plain(v) for v in data)
+    if data is None or isinstance(data, (str, int, float, bool)):
+        return data
+    return copy.deepcopy(data)
 
 
 def _fields_of(obj: Any) -> dict | None:

@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -116,7 +116,9 @@ class SimulationSettings:
     controller_settings: Mapping[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
+        # shallow (every field is immutable or converted below): dataclasses.asdict's recursive
+        # deep copy was a third of the Python time per run of a batch
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
         if self.controller_settings:  # only for a controller that has them: other runs' settings are unchanged
             d["controller_settings"] = jsonio.to_jsonable(dict(self.controller_settings))
         else:
