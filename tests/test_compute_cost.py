@@ -237,6 +237,8 @@ def test_study_cost_section_states_the_jsons_numbers():
     from toolbox.report.study import ReportData, _cost_figure_job, build_document, render_markdown
 
     metrics = json.loads(COMMITTED.read_text())
+    # the committed study without its nmpc runs: nmpc then has a cost but no tracking error
+    metrics["runs"] = [r for r in metrics["runs"] if not r["controller"].startswith("nmpc")]
     cost = _cost_doc()
     data = ReportData(rows=metrics["runs"], scenarios=metrics["scenarios"], compute_cost=cost)
     md = render_markdown(build_document(data))

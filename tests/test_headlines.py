@@ -19,7 +19,7 @@ from toolbox.report.study import ReportData, build_document, render_html, render
 ROOT = Path(__file__).resolve().parent.parent
 COMMITTED = ROOT / "reports" / "paper-study"
 COMMITTED_VERIFY = ROOT / "reports" / "lyapunov" / "verify.json"
-BOUNDS = {"ideal-kinematic", "computed-torque-oracle"}
+BOUNDS = {"ideal-kinematic", "computed-torque-oracle", "nmpc-oracle"}
 NUM = r"[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?"
 REL = 2e-3  # 4 significant digits (3 for percentages and ratios): relative agreement of printed numbers
 
@@ -249,7 +249,10 @@ def test_headlines_of_the_committed_study_numbers_agree_with_metrics_json():
     assert len(items) == 7
     # the results a reader came for (issue 13), stated as the numbers are today
     rank = expected_rank(metrics)
-    assert all(of == 6 for _, of in rank.values())  # 8 entries minus the 2 bounds
+    main = {r["controller"] for r in metrics["runs"] if r["variant"] == "baseline"
+            and any(t[0] == "main" for t in r["tables"])}
+    assert main >= BOUNDS
+    assert all(of == len(main) - len(BOUNDS) for _, of in rank.values())  # every entry minus the bounds
     text = " ".join(items)
     assert "hardly matters) on `line` and `circle`" in text
     assert "do not converge" in text and "beaten by `computed-torque`" in text
@@ -280,7 +283,7 @@ def test_bounds_have_their_own_rows_and_are_never_ranked():
         table = md.split(f"### {sc}: metrics", 1)[1].split("\n### ", 1)[0].split("\n![", 1)[0]
         lines = [ln for ln in table.splitlines() if ln.startswith("| `")]
         kinds = ["(bound)" in ln for ln in lines]
-        assert kinds == sorted(kinds) and sum(kinds) == 2, lines
+        assert kinds == sorted(kinds) and sum(kinds) == len(BOUNDS), lines
         assert not any("**" in ln for ln in lines if "(bound)" in ln)
     # the findings never call a bound the best
     assert not re.search(r"`(ideal-kinematic|computed-torque-oracle)` has the lowest IAE", md)
