@@ -131,3 +131,47 @@ def test_copy_plain_equals_deepcopy_on_scenario_inputs():
                 assert a is not b
                 items = zip(a.values(), b.values()) if isinstance(a, dict) else zip(a, b)
                 stack += list(items)
+
+
+FAST_VARIATIONS = [
+    {"params.m": 9.25, "initial.theta": 0.1},
+    {"friction.step.time": 0.0123456, "friction.f1": 0.05},  # off the grid: rounded, with its note
+    {"gains.k1": 4.0, "params.d": 0.05, "initial.v": 0.2},
+]
+
+
+@pytest.mark.parametrize("var", FAST_VARIATIONS, ids=lambda v: ",".join(v))
+def test_fast_overrides_equal_the_full_route(var):
+    """fast_overrides (scalar keys set into a copy) gives with_overrides' scenario: every field,
+    the notes and the recorded input; and simulate_batch (which uses it) gives bit for bit the
+    run of the scenario built the full way."""
+    from toolbox.model.scenario_fast import fast_overrides
+    from toolbox.sim.simulate import simulate, simulate_batch
+
+    base = load_scenario("line").with_overrides({"T": 0.05, "friction.step.time": 0.02})
+    fast, full = fast_overrides(base, var), base.with_overrides(var)
+    assert fast is not None
+    for f in fields(Scenario):
+        if f.name == "reference":
+            assert fast.reference.to_spec() == full.reference.to_spec()
+        else:
+            assert getattr(fast, f.name) == getattr(full, f.name), f.name
+    assert fast._input == full._input and fast.to_dict() == full.to_dict()
+    [batched] = simulate_batch(scenario=base, controller="nn", variations=[var])
+    alone = simulate(scenario=full, controller="nn")
+    for name in ("q", "nu", "W", "tau", "vc", "reference"):
+        np.testing.assert_array_equal(getattr(batched, name), getattr(alone, name), err_msg=name)
+
+
+def test_fast_overrides_refuse_what_the_full_route_must_name():
+    from toolbox.model.scenario_fast import fast_overrides
+
+    base = load_scenario("circle")  # no friction table, no payload
+    assert fast_overrides(base, {"params.m": -1.0}) is None  # breaks > 0
+    assert fast_overrides(base, {"params.m": float("nan")}) is None
+    assert fast_overrides(base, {"friction.f1": 0.1}) is None  # absent table
+    assert fast_overrides(base, {"payload.time": 1e9}) is None
+    with pytest.raises(ValueError, match="params.m"):
+        from toolbox.sim.simulate import simulate_batch
+
+        simulate_batch(scenario="circle", controller="nn", variations=[{"params.m": -1.0}])

@@ -68,6 +68,7 @@ from toolbox.model import fierro_lewis as FLS
 from toolbox.model import loader as model_loader
 from toolbox.model.controllers import Controller, Signals, get_controller
 from toolbox.model.plant import Plant
+from toolbox.model.scenario_fast import FAST_KEYS, fast_overrides
 from toolbox.model.scenario import Scenario, ScenarioError, load_scenario
 from toolbox.sim.integrator import (CHUNK, DIVERGENCE_LIMIT, N_STREAM, STREAM_PARTS, Layout, StepPlan, call_buffered,
                                     layout, run_batch, run_function)
@@ -397,7 +398,11 @@ def _fierro_lewis_weights(problems: list[str], scn: Scenario, sim: SimOptions):
 def _with_overrides(problems: list[str], scn: Scenario | None, overrides) -> Scenario | None:
     if scn is None or not overrides:
         return scn
-    try:
+    if all(k in FAST_KEYS for k in overrides):  # scalar keys: set into a copy, each value checked
+        fast = fast_overrides(scn, overrides)
+        if fast is not None:
+            return fast
+    try:  # anything else, or a value that breaks its rule: the full route names the problem
         return scn.with_overrides(dict(overrides))
     except ScenarioError as exc:
         problems.extend(exc.problems)
