@@ -105,3 +105,21 @@ def test_bench_md_shows_the_campaign_memory_probes_and_the_target():
     ok = _campaign_memory_markdown({"probes": probes[:1], "largest": probes[0]})
     assert any("(met)" in ln for ln in ok)
     assert _campaign_memory_markdown(None) == [] and _campaign_memory_markdown({"probes": []}) == []
+
+
+@pytest.mark.slow
+def test_dask_versus_local_runs_both_routes_on_the_same_samples():
+    """The bench's Dask comparison: both routes ran, their tables are bit-identical, the ratios are
+    the seconds' ratios, and bench.md states them (parsed back)."""
+    from toolbox.report.bench import _dask_markdown
+    from toolbox.studies.campaign_bench import dask_versus_local
+
+    d = dask_versus_local(48, pairs=1)
+    assert d["bit_identical"] is True and d["runs"] == 48
+    loc, dsk = d["routes"]["local"]["seconds"], d["routes"]["dask"]["seconds"]
+    assert len(loc) == len(dsk) == 1 and min(loc + dsk) > 0
+    assert d["ratios_dask_over_local"] == pytest.approx([dsk[0] / loc[0]], rel=1e-12)
+    text = "\n".join(_dask_markdown(d))
+    assert f"{d['ratio_median']:.3f}" in text and "bit-identical: yes" in text
+    assert "not measured (dask.distributed not installed" in "\n".join(
+        _dask_markdown({"error": "dask.distributed not installed (the cluster extra)"}))

@@ -82,8 +82,8 @@ def configure(parser) -> None:
     parser.add_argument("--no-profile", action="store_true",
                         help="skip the breakdowns: the compiled route's (both engines side by side, thread "
                              "scaling, CasADi block and batch calls), the compute cost per control step of "
-                             "every controller (compute-cost.json) and the campaign's peak-memory probes "
-                             "(10^4..10^6-run campaigns in subprocesses)")
+                             "every controller (compute-cost.json), the campaign's peak-memory probes "
+                             "(10^4..10^6-run campaigns in subprocesses) and Dask against local threads")
     parser.add_argument("--only-cost", action="store_true",
                         help="measure only the compute cost per control step of every controller (on --scenario): "
                              "writes compute-cost.json (the study's --cost input) and leaves bench.json, bench.md "
@@ -119,6 +119,7 @@ def _settings(args):
     models = model_options(args, checks.problems)  # --model / --plant-model / --controller-model, resolved
     if args.no_profile:  # the memory probes are subprocess campaigns of 10^4..10^6 runs: a profile, too
         values["memory_runs"] = ()
+        values["dask_runs"] = 0
     settings = BenchSettings(scenario=args.scenario, robust=args.robust, profile=not args.no_profile,
                              engine=args.engine, **models, **values)
     try:

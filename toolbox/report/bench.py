@@ -227,6 +227,8 @@ def _target_parts(key: str, t: dict) -> tuple[str, str, str]:
         return _fmt_s(t["measured"]), "<=", _fmt_s(t["target"])
     if key.endswith("_MiB"):
         return f"{t['measured']:.1f} MiB", "<=", f"{t['target']:g} MiB"
+    if key.endswith("_over_local"):  # a slow-down ratio: an upper bound
+        return f"{t['measured']:.3g}x", "<=", f"{t['target']:g}x"
     return f"{t['measured']:.3g}x", ">=", f"{t['target']:g}x"
 
 
@@ -265,7 +267,25 @@ def campaign_markdown(doc: dict) -> list[str]:
             out.append(f"| {m['runs']} | {m['T']:g} s | {m['peak_rss_growth_bytes'] / 2**20:.1f} MiB | "
                        f"{'-' if tm is None else f'{tm / 2**20:.1f} MiB'} | {m['seconds']:.3g} |")
     out += _campaign_memory_markdown(c.get("campaign_memory"))
+    out += _dask_markdown(c.get("dask"))
     return out
+
+
+def _dask_markdown(d: dict | None) -> list[str]:
+    """The Dask-vs-local-threads lines of ``bench.md`` (none when not measured)."""
+    if not d:
+        return []
+    if "error" in d:
+        return ["", f"Dask against local threads: not measured ({d['error']})."]
+    loc, dsk = d["routes"]["local"], d["routes"]["dask"]
+    return ["", f"Dask against local threads, `run_campaign` of {d['runs']:,} runs of the 20 s line (`nn`), "
+            f"side by side, alternating ({_load(d)}):", "",
+            f"* local threads (1 task at a time, {loc['threads']} engine threads): "
+            + ", ".join(f"{x:.2f} s" for x in loc["seconds"]),
+            f"* `LocalCluster`, {dsk['workers']} workers x {dsk['threads']} engine thread: "
+            + ", ".join(f"{x:.2f} s" for x in dsk["seconds"]),
+            "* Dask / local per pair: " + ", ".join(f"{r:.3f}" for r in d["ratios_dask_over_local"])
+            + f" (median {d['ratio_median']:.3f}); tables bit-identical: {'yes' if d['bit_identical'] else 'NO'}."]
 
 
 #: issue 11: a metrics-only campaign of 10^6 runs peaks at <= 300 MB (the whole process)

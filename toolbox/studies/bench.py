@@ -115,6 +115,7 @@ class BenchSettings:
     campaign: bool = True  # the campaign section (toolbox.studies.campaign_bench): lanes, C batch, Numba
     memory_runs: tuple[int, ...] = (10_000, 100_000)  # runs of the campaign memory probes (() for none)
     memory_T: float = 0.02  # seconds per run of the memory probes
+    dask_runs: int = 10_000  # runs of the Dask-vs-local-threads comparison (0: none; needs dask.distributed)
     #: resolved model names (toolbox.model.loader.resolve_model; None: the simulator's default, the paper's)
     plant_model: str | None = None
     controller_model: str | None = None
@@ -142,6 +143,7 @@ class BenchSettings:
             positive(name)
         positive("numpy_horizon", allow_none=True)
         positive("memory_T")
+        integer("dask_runs", 0)
         if not isinstance(self.memory_runs, (tuple, list)) or not all(
                 isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in self.memory_runs):
             problems.append(f"memory_runs must be a list of integers >= 1, got {self.memory_runs!r}")
@@ -593,6 +595,7 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
         try:
             campaign = campaign_routes(settings, scn, repeats=settings.repeats,
                                        memory_runs=tuple(settings.memory_runs), memory_T=settings.memory_T,
+                                       dask_runs=settings.dask_runs,
                                        progress=lambda msg: _progress(msg, progress))
         except Exception as exc:  # noqa: BLE001 - optional like the profile: the bench reports why it is missing
             campaign = {"error": f"{type(exc).__name__}: {exc}"}

@@ -22,7 +22,9 @@ per minute of the scenario, the targets of issue 11 (reported, not asserted:
 and the peak memory of metrics-only campaigns of growing size (:func:`memory_probe`, each
 in a fresh interpreter), and of ``run_campaign`` itself at the largest of them and 10x it
 (:func:`campaign_memory`: 10^5 and 10^6 runs with the bench's defaults; issue 11's target
-is <= 300 MiB at 10^6).  The machine's load (``os.getloadavg``) before and after.
+is <= 300 MiB at 10^6), and a Dask ``LocalCluster`` of two workers against the local threads on
+the same 10^4-run campaign (:func:`dask_versus_local`; target: within 15 %).  The machine's load
+(``os.getloadavg``) before and after.
 """
 from __future__ import annotations
 
@@ -37,11 +39,12 @@ from typing import Any
 import numpy as np
 
 __all__ = ["CAMPAIGN_TARGETS", "TRACE_RUNS", "campaign_routes", "memory_probe", "campaign_memory_probe",
-           "campaign_memory"]
+           "campaign_memory", "dask_versus_local"]
 
 #: issue 11's figures (not asserted): the campaign engine's call per run-step, its lead on Numba,
 #: and the peak resident set of a 10^6-run metrics-only campaign (run_campaign, in its own process)
-CAMPAIGN_TARGETS = {"lanes_seconds_per_step": 100e-9, "numba_over_lanes": 1.5, "campaign_peak_MiB": 300.0}
+CAMPAIGN_TARGETS = {"lanes_seconds_per_step": 100e-9, "numba_over_lanes": 1.5, "campaign_peak_MiB": 300.0,
+                    "dask_over_local": 1.15}
 
 
 def _loadavg():
@@ -91,8 +94,46 @@ def _timed(fn, repeats: int, per: float) -> dict:
             "samples_s": [round(s, 6) for s in samples]}, out
 
 
+def dask_versus_local(runs: int = 10_000, *, pairs: int = 2, say=lambda msg: None) -> dict[str, Any]:
+    """``run_campaign`` of ``runs`` samples of the 20 s line under ``nn`` (mass and initial x drawn),
+    local threads (one task at a time, 2 engine threads) against a ``dask.distributed.LocalCluster``
+    of 2 workers (1 engine thread each), side by side, ``pairs`` times alternating, after a warm-up
+    that compiles/loads the engine; the tables must be bit-identical.  Issue 11's target: Dask
+    within 15 % of the local threads."""
+    from toolbox.studies import campaign as C  # noqa: PLC0415
+
+    try:
+        import dask.distributed  # noqa: F401, PLC0415
+    except ImportError:
+        return {"error": "dask.distributed not installed (the cluster extra)"}
+    spec = {"name": "dask-vs-local", "scenario": "line", "controllers": ["nn"],
+            "sample": {"method": "sobol", "seed": 7, "runs": runs, "chunk": 256},
+            "vary": {"mass": {"keys": ["params.m"], "dist": "uniform", "low": 0.7, "high": 1.3, "mode": "scale"},
+                     "initial.x": {"dist": "uniform", "low": -0.2, "high": 0.2, "mode": "offset"}}}
+    C.run_campaign(C.load_spec({**spec, "sample": {**spec["sample"], "runs": 8}}))
+    routes = {"local": {"scheduler": "local", "workers": 1, "threads": 2},
+              "dask": {"scheduler": "dask", "workers": 2, "threads": 1}}
+    seconds: dict[str, list[float]] = {k: [] for k in routes}
+    ref, identical = None, True
+    load_before = _loadavg()
+    for _ in range(pairs):
+        for name, kw in routes.items():
+            say(f"campaign: {runs} runs, {name}")
+            t0 = time.perf_counter()
+            res = C.run_campaign(C.load_spec(spec), **kw)
+            seconds[name].append(time.perf_counter() - t0)
+            iae = np.asarray(res.columns["iae_position"])
+            identical = identical and (ref is None or np.array_equal(iae, ref))
+            ref = iae if ref is None else ref
+    ratios = [d / loc for d, loc in zip(seconds["dask"], seconds["local"])]
+    return {"runs": runs, "routes": {k: {**routes[k], "seconds": seconds[k]} for k in routes},
+            "ratios_dask_over_local": ratios, "ratio_median": statistics.median(ratios),
+            "bit_identical": bool(identical), "loadavg": {"before": load_before, "after": _loadavg()}}
+
+
 def campaign_routes(settings, scn, *, repeats: int = 5, memory_runs: tuple[int, ...] = (10_000, 100_000),
-                    memory_T: float = 0.02, numba: bool = True, progress=None) -> dict[str, Any]:
+                    memory_T: float = 0.02, numba: bool = True, dask_runs: int = 0,
+                    progress=None) -> dict[str, Any]:
     """Every route of the module docstring on ``settings`` (a :class:`~toolbox.studies.bench.BenchSettings`)."""
     from toolbox.sim.steps import loop_function, metrics_function, symbolic_step
     from toolbox.analysis.streaming import simulate_metrics
@@ -151,6 +192,11 @@ def campaign_routes(settings, scn, *, repeats: int = 5, memory_runs: tuple[int, 
                                        "measured": ratios["numba_over_lanes"],
                                        "met": ratios["numba_over_lanes"] >= CAMPAIGN_TARGETS["numba_over_lanes"]}
     campaign_mem = campaign_memory(memory_runs, memory_T, say) if memory_runs else None
+    dask_cmp = dask_versus_local(dask_runs, say=say) if dask_runs else None
+    if dask_cmp is not None and "ratio_median" in dask_cmp:
+        targets["dask_over_local"] = {"target": CAMPAIGN_TARGETS["dask_over_local"],
+                                      "measured": dask_cmp["ratio_median"], "runs": dask_runs,
+                                      "met": dask_cmp["ratio_median"] <= CAMPAIGN_TARGETS["dask_over_local"]}
     if campaign_mem is not None and "peak_MiB" in campaign_mem.get("largest", {}):
         targets["campaign_peak_MiB"] = {"target": CAMPAIGN_TARGETS["campaign_peak_MiB"],
                                         "measured": campaign_mem["largest"]["peak_MiB"],
@@ -167,6 +213,7 @@ def campaign_routes(settings, scn, *, repeats: int = 5, memory_runs: tuple[int, 
             "runs_per_minute": {"lanes_call": 60.0 / (lanes_step * rows),
                                 "simulate_metrics": 60.0 / (routes["simulate_metrics"]["seconds_per_step"] * rows)},
             "targets": targets, "agreement": agreement, "memory": memory, "campaign_memory": campaign_mem,
+            "dask": dask_cmp,
             "step_function": prep.plan.name,
             "loadavg": {"before": load_before, "after": _loadavg()}}
 
