@@ -172,8 +172,9 @@ def _rms(result: SimulationResult) -> float | None:
     if result.n_steps == 0:
         return None
     tau = result.tau
-    with np.errstate(over="ignore"):
-        rms = float(math.sqrt(np.mean((tau[:, 0] ** 2 + tau[:, 1] ** 2) / 2.0)))
+    with np.errstate(over="ignore", invalid="ignore"):
+        # sum of all squares in one pass (einsum), / (2 N): the mean over steps of (tau_r^2 + tau_l^2) / 2
+        rms = float(math.sqrt(float(np.einsum("ij,ij->", tau, tau)) / (2.0 * tau.shape[0])))
         if not math.isfinite(rms):  # the squares overflow (|tau| > 1e154): the same RMS, scaled
             scale = float(np.abs(tau).max())
             s = tau / scale

@@ -264,8 +264,18 @@ class SimulationResult:
     # -- derived signals
     @property
     def position_error(self) -> np.ndarray:
-        """``||(x_r - x, y_r - y)||`` at every sample, shape (N+1,)."""
-        return np.hypot(self.reference[:, 0] - self.q[:, 0], self.reference[:, 1] - self.q[:, 1])
+        """``||(x_r - x, y_r - y)||`` at every sample, shape (N+1,).
+
+        ``sqrt(dx^2 + dy^2)``, as the campaign engine's C driver computes it (and ~3x faster
+        than ``np.hypot``); where a square overflows although the differences are finite
+        (``|dx| > 1e154``), ``hypot``'s exact value."""
+        dx = self.reference[:, 0] - self.q[:, 0]
+        dy = self.reference[:, 1] - self.q[:, 1]
+        with np.errstate(over="ignore", invalid="ignore"):
+            e = np.sqrt(dx * dx + dy * dy)
+        if not np.isfinite(e.sum()):  # overflowed squares (or non-finite inputs): exact where finite
+            e = np.hypot(dx, dy)
+        return e
 
     @property
     def tracking_error_frame(self) -> np.ndarray:
