@@ -453,3 +453,28 @@ def test_study_defaults_are_the_simulators():
     params = inspect.signature(simulate).parameters
     for name, value in SIMULATE_DEFAULTS.items():
         assert params[name].default == value, name
+
+
+def test_scenarios_with_the_same_name_are_refused_before_any_run(tmp_path):
+    """Two scenario files with the same name (here both `line`: the name key of a copy) would share
+    figure names and report sections: refused at plan time naming both; a distinct name passes."""
+    from toolbox.model.scenario import SCENARIO_DIR
+    from toolbox.studies.study import study_plan
+
+    text = (SCENARIO_DIR / "line.toml").read_text()
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    a, b = tmp_path / "a" / "line.toml", tmp_path / "b" / "line.toml"
+    a.write_text(text)
+    b.write_text(text)
+    with pytest.raises(UsageError) as exc:
+        study_plan([str(a), str(b)], ["nn"], quick=True)
+    msg = str(exc.value)
+    assert str(a) in msg and str(b) in msg and "'line'" in msg
+    with pytest.raises(UsageError, match="'line'"):
+        study_plan(["line", str(a)], ["nn"], quick=True)
+    renamed = tmp_path / "b" / "line_b.toml"
+    renamed.write_text(text.replace('name = "line"', 'name = "line-b"') if 'name = "line"' in text
+                       else 'name = "line-b"\n' + text)
+    plan = study_plan([str(a), str(renamed)], ["nn"], quick=True)
+    assert {s.scenario for s in plan} == {str(a), str(renamed)}

@@ -266,6 +266,9 @@ def study_plan(scenarios: Sequence[str] | None = None, controllers: Sequence[str
                  if c not in valid_controllers]
     if problems:
         raise UsageError(problems)
+    problems += _name_collisions(scenarios)
+    if problems:
+        raise UsageError(problems)
     b = _PlanBuilder(controllers)
     base = {"dt": QUICK_DT} if quick else {}
     for sc in scenarios:
@@ -313,6 +316,17 @@ def study_plan(scenarios: Sequence[str] | None = None, controllers: Sequence[str
             b.add("model", f"{c}, plant com, controller paper, d = 0.1 m", sc, c, "plant=com,d=0.1", base,
                   plant_model="com", overrides=d01)
     return b.plan()
+
+
+def _name_collisions(scenarios) -> list[str]:
+    """Scenarios of one study that carry the same name (a file's ``name`` key, else its stem):
+    the report names figures and sections by it, so the second would overwrite the first's."""
+    by_name: dict[str, list[str]] = {}
+    for sc in dict.fromkeys(scenarios):
+        by_name.setdefault(load_scenario(sc).name, []).append(str(sc))
+    return [f"scenarios {', '.join(map(repr, given))} are all named {name!r}: the report names figures and "
+            f"sections by the scenario's name, so give each file its own `name = \"...\"`"
+            for name, given in by_name.items() if len(given) > 1]
 
 
 def available_controllers() -> tuple[str, ...]:
