@@ -267,14 +267,16 @@ class SimulationResult:
         """``||(x_r - x, y_r - y)||`` at every sample, shape (N+1,).
 
         ``sqrt(dx^2 + dy^2)``, as the campaign engine's C driver computes it (and ~3x faster
-        than ``np.hypot``); where a square overflows although the differences are finite
-        (``|dx| > 1e154``), ``hypot``'s exact value."""
+        than ``np.hypot``); at the samples where that is not finite (a square overflows
+        although the differences are finite, ``|dx| > 1e154``, or an input is not finite),
+        ``hypot``'s value."""
         dx = self.reference[:, 0] - self.q[:, 0]
         dy = self.reference[:, 1] - self.q[:, 1]
         with np.errstate(over="ignore", invalid="ignore"):
             e = np.sqrt(dx * dx + dy * dy)
-        if not np.isfinite(e.sum()):  # overflowed squares (or non-finite inputs): exact where finite
-            e = np.hypot(dx, dy)
+            if not np.isfinite(e.sum()):
+                bad = ~np.isfinite(e)
+                e[bad] = np.hypot(dx[bad], dy[bad])
         return e
 
     @property
