@@ -92,7 +92,18 @@ def _check_document(data: dict, runs: int) -> None:
     for key in ("cpu_count", "python", "numpy", "casadi"):
         assert data["machine"][key]
     assert isinstance(data["notes"], list) and data["notes"]
-    assert set(data["targets"]) == {"speedup_vs_numpy", "speedup_vs_python_control", "batch_seconds_per_step"}
+    assert set(data["targets"]) == {"speedup_vs_numpy", "speedup_vs_python_control", "batch_seconds_per_step",
+                                    "batch_python_fraction", "metrics_fraction"}
+    # the metrics' cost beside the engine: both routes timed on the same fresh results, and they agree
+    m = data["metrics"]
+    assert m["backend"] in ("c", "numpy")
+    for key in ("single", "batched"):
+        e = m[key]
+        assert e["agree_with_numpy"] is True
+        assert e["fraction_of_engine"] == pytest.approx(e["metrics_seconds_per_run"] / e["engine_seconds_per_run"])
+    assert m["batched"]["runs"] == runs and m["single"]["runs"] == 1
+    assert data["targets"]["metrics_fraction"]["measured"] == max(m["single"]["fraction_of_engine"],
+                                                                  m["batched"]["fraction_of_engine"])
 
 
 @pytest.mark.slow

@@ -323,8 +323,9 @@ def test_batch_results_are_views_of_one_output_array(engine):
         assert W.ctypes.data - nu.ctypes.data == 2 * 8
         assert res.tau.ctypes.data - W.ctypes.data == W.shape[1] * 8
         assert np.may_share_memory(q, nu)
-        # reference: a view of the shared input stream; t: the shared grid
-        assert res.reference.base is not None and res.reference.strides[0] == N_STREAM * 8
+        # reference: a view of the shared reference rows at t_k (contiguous, not copied per run); t: the shared grid
+        assert res.reference.base is not None and res.reference.flags.c_contiguous
+        assert res.reference.strides[0] == res.reference.shape[1] * 8 < N_STREAM * 8
         assert res.t is batch[0].t and _root(res.reference) is _root(batch[0].reference)
     if engine == "c":  # one (runs, steps, ny) array: run i + 1 follows run i
         ny = batch[0].q.strides[0] // 8

@@ -23,6 +23,7 @@ PUBLIC = {
     "load_scenario": "toolbox.model.scenario",
     "list_scenarios": "toolbox.model.scenario",
     "compute_metrics": "toolbox.analysis.metrics",
+    "compute_metrics_batch": "toolbox.analysis.metrics",
     "CONTROLLERS": "toolbox.model.controllers",
     "get_controller": "toolbox.model.controllers",
     "Controller": "toolbox.model.controllers",

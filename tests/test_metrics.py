@@ -296,3 +296,23 @@ def test_compute_metrics_equals_the_metric_functions_on_simulator_results():
         m = compute_metrics(res)
         assert m == {k: f(res) for k, f in fns.items()}
     assert m["diverged"] is True
+
+
+def test_compute_metrics_batch_equals_one_by_one():
+    from toolbox.analysis.metrics import compute_metrics_batch
+    from toolbox.sim.simulate import simulate_batch
+
+    results = simulate_batch(scenario="ellipse", controller="nn", overrides={"T": 1.5, "payload.time": 1.0},
+                             variations=[{}, {"params.m": 12.0}, {"gains.k1": 1e5}], threads=2)
+    one_by_one = [compute_metrics(r) for r in results]
+    assert compute_metrics_batch(results, threads=2) == one_by_one
+    assert compute_metrics_batch(results, threads=1) == one_by_one
+    assert compute_metrics_batch(results, threads=2, backend="numpy") == [compute_metrics(r, backend="numpy")
+                                                                          for r in results]
+    assert one_by_one[2]["diverged"] is True and one_by_one[0]["diverged"] is False
+    assert compute_metrics_batch([], threads=2) == []
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="threads"):
+            compute_metrics_batch(results, threads=bad)
+    with pytest.raises(ValueError, match="backend"):
+        compute_metrics_batch(results, backend="fortran")

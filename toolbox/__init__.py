@@ -13,6 +13,7 @@ Everything a user needs for a simulation is one attribute away::
 * ``SimulationResult``: the read-only arrays of a run (:mod:`toolbox.sim.result`);
 * ``load_scenario(name_or_path)``, ``list_scenarios()`` (:mod:`toolbox.model.scenario`);
 * ``compute_metrics(result)``: the metrics of a result, a pure function (:mod:`toolbox.analysis.metrics`);
+  ``compute_metrics_batch(results, threads=2)``: the same for many results (e.g. a batch's) on threads;
 * ``CONTROLLERS`` (name -> ``Controller``), ``get_controller(name)``, ``Controller``: the controller
   registry (:mod:`toolbox.model.controllers`);
 * ``resolve_model(ref)``: a model reference (registry name, ``RobotModel``, ``module:function``,
@@ -39,6 +40,7 @@ _EXPORTS: dict[str, str] = {
     "load_scenario": "toolbox.model.scenario",
     "list_scenarios": "toolbox.model.scenario",
     "compute_metrics": "toolbox.analysis.metrics",
+    "compute_metrics_batch": "toolbox.analysis.metrics",
     "CONTROLLERS": "toolbox.model.controllers",
     "get_controller": "toolbox.model.controllers",
     "Controller": "toolbox.model.controllers",

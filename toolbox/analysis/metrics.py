@@ -38,6 +38,7 @@ the definition.
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import numpy as np
 
@@ -48,6 +49,7 @@ __all__ = [
     "BACKENDS",
     "METRIC_NAMES",
     "compute_metrics",
+    "compute_metrics_batch",
     "diverged",
     "diverged_at",
     "final_position_error",
@@ -341,3 +343,24 @@ def compute_metrics(result: SimulationResult, *, backend: str = "auto") -> dict:
                 "diverged_at": at, "weights_final": None}
     return {**_tracking(result, kernel), "diverged": False, "diverged_at": None,
             "weights_final": [float(w) for w in result.W[-1]]}
+
+
+def compute_metrics_batch(results: "Sequence[SimulationResult]", *, threads: int = 2,
+                          backend: str = "auto") -> list[dict]:
+    """:func:`compute_metrics` of each result, in order, on ``threads`` threads (the compiled
+    kernel releases the GIL, so the passes over the runs' memory overlap; with NumPy, or one
+    result, the results are done one after the other).  The metrics are the same as one by one.
+
+    For the results of a :func:`~toolbox.sim.simulate.simulate_batch` call: a 64-run batch of
+    the 20 s line leaves ~130 MB of output, out of the caches by the time the metrics read it;
+    reading it is then bound by memory bandwidth, which two threads about double."""
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+    results = list(results)
+    _kernel(backend)  # a bad backend fails here, once, and the kernel is built before the threads start
+    if threads == 1 or len(results) < 2 or _kernel(backend) is None:
+        return [compute_metrics(r, backend=backend) for r in results]
+    from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+
+    with ThreadPoolExecutor(max_workers=min(threads, len(results))) as pool:
+        return list(pool.map(lambda r: compute_metrics(r, backend=backend), results))

@@ -74,16 +74,18 @@ int nh_all_finite(long rows, long cols, const double *a, long s0, long s1) {
   return bad == 0;
 }
 
-/* NL compensated (Kahan) sums, combined at the end */
-typedef struct { double s[NL], c[NL]; } nh_sum;
-static inline void nh_add(nh_sum *a, int l, double v) {
-  double y = v - a->c[l], t = a->s[l] + y;
-  a->c[l] = (t - a->s[l]) - y;
-  a->s[l] = t;
+/* A sum of positive terms in NL lanes of plain partial sums, each flushed every NB additions into one
+   compensated (Kahan) total: the partials' chains overlap, and the error stays at a few ulps */
+#define NB 32
+typedef struct { double p[NL], s, c; } nh_sum;
+static inline void nh_flush(nh_sum *a) {
+  double v = (a->p[0] + a->p[1]) + (a->p[2] + a->p[3]);
+  double y = v - a->c, t = a->s + y;
+  a->c = (t - a->s) - y;
+  a->s = t;
+  a->p[0] = a->p[1] = a->p[2] = a->p[3] = 0.0;
 }
-static inline double nh_total(const nh_sum *a) {
-  return ((a->s[0] + a->s[1]) + (a->s[2] + a->s[3])) - ((a->c[0] + a->c[1]) + (a->c[2] + a->c[3]));
-}
+static inline double nh_total(nh_sum *a) { nh_flush(a); return a->s; }
 
 static inline double nh_err(const double *q, long q0, long q1, const double *r, long r0, long r1, long k) {
   double dx = r[k * r0] - q[k * q0], dy = r[k * r0 + r1] - q[k * q0 + q1];
@@ -104,24 +106,24 @@ int nh_track(long n1, const double *t, long st, const double *q, long q0, long q
              long r1, const double *tau, long a0, long a1, long k_event, long k_first, const double *blk,
              long blen, long bw, double *out) {
   if (n1 < 1 || blen < 0 || (blen > 0 && bw < 1)) return 1;
-  nh_sum iae = {{0}}, ss = {{0}}, var = {{0}};
+  nh_sum iae = {{0}, 0, 0}, ss = {{0}, 0, 0}, var = {{0}, 0, 0};
   double emax[NL] = {-INFINITY, -INFINITY, -INFINITY, -INFINITY};
   uint64_t bad = 0;
   long done = 0; /* block entries checked */
   double e_prev = nh_err(q, q0, q1, r, r0, r1, 0);
   if (k_event <= 0) emax[0] = e_prev;
   const long v0 = k_first + 1 > 1 ? k_first + 1 : 1; /* variation: the jumps into steps v0 .. n1-2 */
-  long k = 1;
+  long k = 1, it = 0;
   for (; k + NL <= n1; k += NL) {
     double e[NL];
     for (int l = 0; l < NL; ++l) e[l] = nh_err(q, q0, q1, r, r0, r1, k + l);
     for (int l = 0; l < NL; ++l) {
       const long i = k + l;
-      nh_add(&iae, l, 0.5 * (e[l] + (l ? e[l - 1] : e_prev)) * (t[i * st] - t[(i - 1) * st]));
+      iae.p[l] += 0.5 * (e[l] + (l ? e[l - 1] : e_prev)) * (t[i * st] - t[(i - 1) * st]);
       if (i >= k_event && e[l] > emax[l]) emax[l] = e[l];
       const double *p = tau + (i - 1) * a0; /* step i-1 */
-      nh_add(&ss, l, p[0] * p[0] + p[a1] * p[a1]);
-      if (i - 1 >= v0) nh_add(&var, l, fabs(p[0] - p[-a0]) + fabs(p[a1] - p[a1 - a0]));
+      ss.p[l] += p[0] * p[0] + p[a1] * p[a1];
+      if (i - 1 >= v0) var.p[l] += fabs(p[0] - p[-a0]) + fabs(p[a1] - p[a1 - a0]);
     }
     e_prev = e[NL - 1];
     if (done < blen) {
@@ -129,14 +131,15 @@ int nh_track(long n1, const double *t, long st, const double *q, long q0, long q
       bad |= nh_bad(blk + done, m);
       done += m;
     }
+    if (++it == NB) { nh_flush(&iae); nh_flush(&ss); nh_flush(&var); it = 0; }
   }
   for (; k < n1; ++k) {
     double e = nh_err(q, q0, q1, r, r0, r1, k);
-    nh_add(&iae, 0, 0.5 * (e + e_prev) * (t[k * st] - t[(k - 1) * st]));
+    iae.p[0] += 0.5 * (e + e_prev) * (t[k * st] - t[(k - 1) * st]);
     if (k >= k_event && e > emax[0]) emax[0] = e;
     const double *p = tau + (k - 1) * a0;
-    nh_add(&ss, 0, p[0] * p[0] + p[a1] * p[a1]);
-    if (k - 1 >= v0) nh_add(&var, 0, fabs(p[0] - p[-a0]) + fabs(p[a1] - p[a1 - a0]));
+    ss.p[0] += p[0] * p[0] + p[a1] * p[a1];
+    if (k - 1 >= v0) var.p[0] += fabs(p[0] - p[-a0]) + fabs(p[a1] - p[a1 - a0]);
     e_prev = e;
   }
   if (done < blen) bad |= nh_bad(blk + done, blen - done);

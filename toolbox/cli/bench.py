@@ -27,8 +27,10 @@ closed-loop run), with the machine and the date; the study takes it as ``--cost`
 ``seconds_per_run``, ``seconds_per_step``, the samples, ``scaled`` when the timed horizon is
 shorter than the scenario's), ``max_state_difference`` (route -> max abs state difference vs
 ``compiled``), ``agreement`` (with tolerances), ``speedup_vs_numpy``,
-``speedup_vs_python_control``, ``targets``, ``warmup_s``, ``profile``, ``machine`` (cpu
-count, python, numpy, casadi, control versions, load average), ``notes``.
+``speedup_vs_python_control``, ``targets``, ``warmup_s``, ``profile``, ``metrics``
+(:func:`~toolbox.analysis.metrics.compute_metrics` timed beside the engine call on fresh results,
+single and batched: :mod:`toolbox.studies.metrics_bench`), ``machine`` (cpu count, python, numpy,
+casadi, control versions, load average), ``notes``.
 
 Exit codes: 0 when every route agrees within its tolerance, 1 when one does not (the files
 are written either way), 2 on bad input, a scenario whose run diverges included (refused after

@@ -69,11 +69,39 @@ def render_table(doc: dict) -> str:
     b = t["batch_seconds_per_step"]
     lines.append(f"batch per run-step: {_fmt_s(b['measured'])} (target <= {_fmt_s(b['target'])}: "
                  f"{'met' if b['met'] else 'MISSED'})")
+    for key, label in (("batch_python_fraction", "Python around simulate_batch per run"),
+                       ("metrics_fraction", "compute_metrics per run")):
+        if key in t:
+            lines.append(f"{label}: {t[key]['measured']:.1%} of the engine call (target < {t[key]['target']:.0%}: "
+                         f"{'met' if t[key]['met'] else 'MISSED'})")
     lines.append(f"agreement: {'ok' if doc['agreement_ok'] else 'FAILED'} ("
                  + ", ".join(f"{k} {v['max_state_difference']:.2g} <= {v['tolerance']:g}"
                              for k, v in doc["agreement"].items()) + ")")
     lines += campaign_table(doc)
     return "\n".join(lines)
+
+
+def metrics_lines(m: dict | None) -> list[str]:
+    """The trajectory metrics' cost beside the engine call (:mod:`toolbox.studies.metrics_bench`)."""
+    if not m:
+        return []
+    route = "the compiled kernel" if m["backend"] == "c" else "NumPy (no compiled kernel here)"
+    out = []
+    for key in ("single", "batched"):
+        e = m[key]
+        what = ("`compute_metrics()` after each `simulate()`" if key == "single" else
+                f"`compute_metrics_batch(threads={e.get('threads', 1)})` of the results of a `simulate_batch()`")
+        line = (f"* {what} ({route}; {e['repeats']} x {e['runs']} runs): "
+                f"{_fmt_s(e['metrics_seconds_per_run'])} per run = {e['fraction_of_engine']:.1%} of its engine "
+                f"call ({_fmt_s(e['engine_seconds_per_run'])} per run)")
+        if "one_by_one_seconds_per_run" in e:
+            line += (f"; one by one with `compute_metrics()` {_fmt_s(e['one_by_one_seconds_per_run'])} = "
+                     f"{e['one_by_one_fraction_of_engine']:.1%}")
+        line += (f"; NumPy, the definition, one by one {_fmt_s(e['numpy_seconds_per_run'])} = "
+                 f"{e['numpy_fraction_of_engine']:.1%} ({e['speedup_vs_numpy']:.3g}x slower); same metrics "
+                 f"(1e-12): {'yes' if e['agree_with_numpy'] else 'NO'}.")
+        out.append(line)
+    return out
 
 
 def render_markdown(doc: dict, cost: dict | None = None) -> str:
@@ -97,6 +125,12 @@ def render_markdown(doc: dict, cost: dict | None = None) -> str:
     out.append(f"| batch per run-step <= {_fmt_s(t['batch_seconds_per_step']['target'])} | "
                f"{_fmt_s(t['batch_seconds_per_step']['measured'])} | "
                f"{'yes' if t['batch_seconds_per_step']['met'] else 'no'} |")
+    for key, label in (("batch_python_fraction", "Python around `simulate_batch()` per run, of its engine call"),
+                       ("metrics_fraction", "`compute_metrics()` per run, of the engine call (worse of single "
+                                            "and batched)")):
+        if key in t:
+            out.append(f"| {label} < {t[key]['target']:.0%} | {t[key]['measured']:.1%} | "
+                       f"{'yes' if t[key]['met'] else 'no'} |")
     c = doc["routes"]["compiled"]
     b = doc["routes"]["compiled_batch"]
     out += ["", "## Where the compiled time goes", "",
@@ -110,6 +144,7 @@ def render_markdown(doc: dict, cost: dict | None = None) -> str:
             f"{_fmt_s(b['python_seconds_per_run'])} per run.",
             f"* Speed-up of the engine call alone: {doc['speedup_call_only']['vs_numpy']:.3g}x vs numpy, "
             f"{doc['speedup_call_only']['vs_python_control']:.3g}x vs python-control."]
+    out += metrics_lines(doc.get("metrics"))
     p = doc.get("profile") or {}
     if "error" in p:
         out.append(f"* profile not available: {p['error']}")

@@ -5,7 +5,9 @@ The arrays, 8-byte floats per row (``nu``: the stream width of the layout, ``ny`
 the recorded outputs, ``R``: the runs of a batch, ``G``: the runs in the engine at
 once, ``k``: ``record_every``)::
 
-    building the stream   3 sample times + 21 reference values + 5 noise values + nu   (freed after)
+    building the stream   3 sample times + 21 reference values + 5 noise values + nu   (freed after;
+                          with k = 1 the results keep the 21 reference values: their ``reference``
+                          is a view of the rows at t_k)
     kept for the run      nu (stream U) + 1 (time grid t)
     engine output         G ny; CasADi's engine also pads U (nu) and, for a batch, copies its
                           (block, run, step) output once more (2 G ny)

@@ -468,20 +468,34 @@ def _stream(scn: Scenario, hold_every: int) -> np.ndarray:
 
     Row ``k`` is step ``k``; the extra row ``N`` only produces the outputs at
     ``t_N`` (its integration is discarded), so its references are all ``ref(t_N)``."""
+    return _stream_and_reference(scn, hold_every)[0]
+
+
+def _stream_and_reference(scn: Scenario, hold_every: int) -> tuple[np.ndarray, np.ndarray]:
+    """``U`` (:func:`_stream`) and the reference at the grid times ``t_k``, a C-contiguous
+    (N+1, 7) array of its own (the results' ``reference``: contiguous rows make the metrics'
+    pass over it 4x fewer cache lines than a view into ``U``).  The reference is sampled in one
+    call at every time of the stream (grid times first, then the half steps, then the step ends)."""
     N, dt = scn.n_steps, scn.dt
     k = np.arange(N + 1)
     t = k * dt
-    times = np.empty((N + 1, 3))
-    times[:, 0] = t
-    times[:, 1] = t + dt / 2
-    times[:, 2] = t + dt
-    times[N, 1:] = t[N]
-    refs = np.asarray(scn.reference.sample(times.reshape(-1)), dtype=float).reshape(N + 1, 3, -1)
+    times = np.empty((3, N + 1))
+    times[0] = t
+    times[1] = t + dt / 2
+    times[2] = t + dt
+    times[1:, N] = t[N]
+    raw = np.asarray(scn.reference.sample(times.reshape(-1)), dtype=float)
+    if raw.base is not None or not raw.flags.c_contiguous:  # not an array of its own: a copy the results can keep
+        raw = np.array(raw, dtype=float, order="C")
+    refs = raw.reshape(3, N + 1, -1)
     del times
     U = np.zeros((N + 1, N_STREAM))
     for j, name in enumerate(("ref0", "refh", "ref1")):
-        U[:, _u(name)] = refs[:, j]
-    del refs
+        U[:, _u(name)] = refs[j]
+    raw.setflags(write=False)  # the results keep a view of it: read-only down to the base, so that
+    refs.setflags(write=False)  # toolbox.sim.result._frozen does not copy it per result
+    ref0 = refs[0]
+    del refs, raw
     if scn.payload is not None:
         U[:, _u("s_payload")] = (k >= scn.step_index(scn.payload.time))[:, None]
     if scn.friction is not None and scn.friction.step is not None:
@@ -491,7 +505,7 @@ def _stream(scn: Scenario, hold_every: int) -> np.ndarray:
         std = np.array([scn.noise.std_pose] * 3 + [scn.noise.std_velocity] * 2)
         U[:, _u("noise")] = rng.standard_normal((N + 1, 5)) * std
     U[:, _u("sample")] = ((k % hold_every) == 0)[:, None]
-    return U
+    return U, ref0
 
 
 def _constants(prep: _Prepared, lay) -> tuple[np.ndarray, np.ndarray]:
@@ -815,7 +829,7 @@ def _run(preps: list[_Prepared], cache, threads: int = BATCH_THREADS, engine: st
         lib = None
     t_step = time.perf_counter() - t0
     t0 = time.perf_counter()
-    U = _read_only_view(_stream(scn, first.hold_every))  # the results' reference is a view of it
+    U, ref0 = _stream_and_reference(scn, first.hold_every)
     consts = [_constants(p, lay) for p in preps]
     X0 = np.stack([x for x, _ in consts])
     C = np.stack([c for _, c in consts])
@@ -828,7 +842,8 @@ def _run(preps: list[_Prepared], cache, threads: int = BATCH_THREADS, engine: st
     kept = _kept_rows(n_total, sim.record_every)
     t_row = _read_only_view(scn.time_grid())  # the runs share the time grid (checked by simulate_batch)
     t_kept = t_row if kept is None else _read_only_view(t_row[kept])
-    ref = U[:, _u("ref0")] if kept is None else _read_only_view(np.ascontiguousarray(U[kept, _u("ref0")]))
+    ref = _read_only_view(ref0) if kept is None else _read_only_view(np.ascontiguousarray(ref0[kept]))
+    del ref0
     group = n if kept is None else max(1, min(threads, n))
     rows, marks, t_fn, t_run = [], [], 0.0, 0.0
     for g0 in range(0, n, group):

@@ -75,7 +75,10 @@ TOLERANCES = {"compiled_batch": 1e-12, "numpy": 1e-9, "python_control": 1e-4, "c
               "casadi_engine_batch": 1e-12}
 
 #: Targets to report against (not asserted).
-TARGETS = {"speedup_vs_numpy": 50.0, "speedup_vs_python_control": 300.0, "batch_seconds_per_step": 0.3e-6}
+#: ``batch_python_fraction``: Python around ``simulate_batch`` per run over its engine call per run;
+#: ``metrics_fraction``: ``compute_metrics`` over the engine call (:mod:`toolbox.studies.metrics_bench`)
+TARGETS = {"speedup_vs_numpy": 50.0, "speedup_vs_python_control": 300.0, "batch_seconds_per_step": 0.3e-6,
+           "batch_python_fraction": 0.10, "metrics_fraction": 0.10}
 
 STATE_NAMES = ("x", "y", "theta", "v", "omega")  # then W1 .. Wp
 
@@ -584,6 +587,13 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
                                             python_seconds_per_run=(statistics.median(samples) - bcall) / R)
     routes["compiled_batch"] = {"runs": R, **routes["compiled_batch"]}
 
+    # -- the trajectory metrics beside the engine calls that made the trajectories
+    from toolbox.studies.metrics_bench import metrics_cost
+
+    _progress(f"metrics: compute_metrics after {settings.repeats} runs and {settings.repeats} batches", progress)
+    metrics = metrics_cost(lambda: _simulate(settings, scn), lambda: simulate_batch(**kw), repeats=settings.repeats,
+                           threads=settings.threads)
+
     # -- the campaign engine beside the C batch and a Numba loop (toolbox.studies.campaign_bench)
     campaign: dict[str, Any] = {}
     if settings.campaign and model_kwargs(settings):
@@ -644,6 +654,8 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
     speed_np = routes["numpy"]["seconds_per_run"] / comp
     speed_pc = routes["python_control"]["seconds_per_run"] / comp
     batch_step = routes["compiled_batch"]["seconds_per_step"]
+    # Python around simulate_batch per run, over the engine call per run
+    batch_python = routes["compiled_batch"]["python_seconds_per_run"] / (routes["compiled_batch"]["call_seconds_per_step"] * N)
     targets = {
         "speedup_vs_numpy": {"target": TARGETS["speedup_vs_numpy"], "measured": speed_np,
                              "met": speed_np >= TARGETS["speedup_vs_numpy"]},
@@ -651,6 +663,9 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
                                       "met": speed_pc >= TARGETS["speedup_vs_python_control"]},
         "batch_seconds_per_step": {"target": TARGETS["batch_seconds_per_step"], "measured": batch_step,
                                    "met": batch_step <= TARGETS["batch_seconds_per_step"]},
+        "batch_python_fraction": {"target": TARGETS["batch_python_fraction"], "measured": batch_python,
+                                  "met": batch_python < TARGETS["batch_python_fraction"]},
+        "metrics_fraction": {k: metrics[k] for k in ("target", "measured", "met")},
     }
     notes += _notes(settings, scn, routes, n_np, n_pc)
     doc = {
@@ -673,6 +688,7 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
         "targets": targets,
         "warmup_s": warmup,
         "profile": profile,
+        "metrics": metrics,
         "campaign": campaign,
         "settings": asdict(settings),
         "machine": _machine(load_before),
