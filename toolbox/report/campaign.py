@@ -35,12 +35,17 @@ from toolbox.report.study import (Bullets, Code, Heading, Image, Para, Table, fo
                                   render_markdown, source_hash, versions)
 
 __all__ = ["CAMPAIGN_FILES", "CAMPAIGN_DIRS", "campaign_outputs", "write_campaign", "scenario_toml", "summary",
-           "paired_differences", "drivers", "findings", "BOOTSTRAP"]
+           "paired_differences", "drivers", "findings", "BOOTSTRAP", "ECDF_POINTS", "TABLE_CHUNK", "ecdf_steps",
+           "write_table"]
 
 CAMPAIGN_FILES = ("campaign.parquet", "campaign.csv", "report.md", "report.html", "campaign.json",
                   "provenance.json")
 CAMPAIGN_DIRS = ("figures", "worst")
 BOOTSTRAP = 2000
+#: an ECDF curve of more complete runs than this is drawn through this many of its steps, evenly
+#: spaced in rank, the first and the last included (at the figure's 1170 px width: the same picture;
+#: a 10^6-sample curve would otherwise hold 2 x 10^6 vertices per metric and controller)
+ECDF_POINTS = 20_000
 LABELS = {"final_position_error": "final position error [m]", "iae_position": "IAE position [m s]",
           "max_position_error_after_event": "max error after the event [m]",
           "rms_wheel_torque": "RMS wheel torque [N m]", "torque_variation_rate": "torque variation [N m/s]"}
@@ -56,6 +61,10 @@ def campaign_outputs(out, *, flag: str = "--out"):
 # =========================================================================== statistics
 
 
+#: the columns :func:`_complete` reads
+_STAT_COLUMNS = ("diverged", "iae_position")
+
+
 def _complete(rows: Mapping[str, np.ndarray]) -> np.ndarray:
     return ~rows["diverged"].astype(bool) & np.isfinite(rows["iae_position"])
 
@@ -68,7 +77,7 @@ def summary(result) -> list[dict]:
     out = []
     for plan in result.spec.scenarios:
         for c in result.spec.controllers:
-            rows = result.select(plan.label, c)
+            rows = result.select(plan.label, c, _STAT_COLUMNS + tuple(FLOAT_METRICS))
             ok = _complete(rows)
             row: dict[str, Any] = {"scenario": plan.label, "controller": c, "runs": int(ok.size),
                                    "diverged": int((~ok).sum()), "divergence_rate": float((~ok).mean())}
@@ -80,9 +89,13 @@ def summary(result) -> list[dict]:
     return out
 
 
-def _bootstrap_ci(d: np.ndarray, rng: np.random.Generator, n_boot: int = BOOTSTRAP) -> tuple[float, float]:
+def _bootstrap_ci(d: np.ndarray, rng: np.random.Generator, n_boot: int = BOOTSTRAP, *,
+                  budget: int = 2_000_000) -> tuple[float, float]:
+    """Percentile bootstrap 95 % CI of the mean of ``d``.  The resamples are drawn in blocks of at
+    most ``budget`` indices (16 MB, and as much for their values: a 10^6-pair bootstrap stays
+    small); the generator's numbers do not depend on the blocking, so neither does the CI (tested)."""
     means = np.empty(n_boot)
-    block = max(1, min(n_boot, 20_000_000 // max(d.size, 1)))
+    block = max(1, min(n_boot, budget // max(d.size, 1)))
     for b0 in range(0, n_boot, block):
         b = min(block, n_boot - b0)
         idx = rng.integers(0, d.size, size=(b, d.size))
@@ -103,11 +116,12 @@ def paired_differences(result, *, metrics: Sequence[str] | None = None) -> list[
     rng = np.random.default_rng(spec.seed)
     out = []
     for plan in spec.scenarios:
-        a = result.select(plan.label, "nn")
+        cols = _STAT_COLUMNS + tuple(metrics)
+        a = result.select(plan.label, "nn", cols)
         for base in spec.controllers:
             if base == "nn":
                 continue
-            b = result.select(plan.label, base)
+            b = result.select(plan.label, base, cols)
             for m in metrics:
                 both = _complete(a) & _complete(b) & np.isfinite(a[m]) & np.isfinite(b[m])
                 d = a[m][both] - b[m][both]
@@ -128,7 +142,7 @@ def drivers(result, *, metric: str = "iae_position") -> list[dict]:
     out = []
     for plan in result.spec.scenarios:
         for c in result.spec.controllers:
-            rows = result.select(plan.label, c)
+            rows = result.select(plan.label, c, _STAT_COLUMNS + (metric, *(f"draw.{v.name}" for v in plan.vary)))
             ok = _complete(rows) & np.isfinite(rows[metric])
             found = []
             for v in plan.vary:
@@ -288,6 +302,16 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
+def ecdf_steps(v: np.ndarray, n: int, points: int = ECDF_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """``(x, y)`` of the ECDF of the sorted values ``v`` over ``n`` samples (``y = rank / n``: the
+    curve stays below 1 when some samples have no value); more than ``points`` values: the steps
+    at ``points`` ranks evenly spaced, the first and the last included."""
+    k = np.arange(v.size)
+    if v.size > points:
+        k = np.unique(np.linspace(0, v.size - 1, points).round().astype(np.int64))
+    return v[k], (k + 1) / n
+
+
 def _ecdf_figure(result, label: str) -> bytes:
     from toolbox.studies.campaign import FLOAT_METRICS  # noqa: PLC0415
 
@@ -296,10 +320,10 @@ def _ecdf_figure(result, label: str) -> bytes:
     for ax, m in zip(axes, FLOAT_METRICS):
         lo, hi = math.inf, -math.inf
         for c in result.spec.controllers:
-            rows = result.select(label, c)
+            rows = result.select(label, c, _STAT_COLUMNS + (m,))
             v = np.sort(rows[m][_complete(rows) & np.isfinite(rows[m])])
             if v.size:
-                ax.step(v, np.arange(1, v.size + 1) / rows[m].size, where="post", label=c)
+                ax.step(*ecdf_steps(v, rows[m].size), where="post", label=c)
                 lo, hi = min(lo, v[0]), max(hi, v[-1])
         ax.set_xlabel(LABELS[m])
         ax.set_ylabel("fraction of samples")
@@ -322,7 +346,7 @@ def _box_figure(result, label: str) -> bytes:
     for ax, m in zip(axes, FLOAT_METRICS):
         data = []
         for c in ctrls:
-            rows = result.select(label, c)
+            rows = result.select(label, c, _STAT_COLUMNS + (m,))
             v = rows[m][_complete(rows) & np.isfinite(rows[m])]
             data.append(v if v.size else np.array([np.nan]))
         ax.boxplot(data, showfliers=True, flierprops={"markersize": 2})
@@ -434,7 +458,7 @@ def build_document(result, summ, pairs, drv, worst: Mapping[str, Sequence[Mappin
     for label, items in worst.items():
         rows = []
         for it in items:
-            sel = {c: result.select(label, c) for c in spec.controllers}
+            sel = {c: result.select(label, c, ("sample", *_STAT_COLUMNS)) for c in spec.controllers}
             cells = []
             for c in spec.controllers:
                 r = sel[c]
@@ -478,10 +502,30 @@ def reproduce_command(file: str, controller: str, options: Mapping[str, Any]) ->
                      *flags, *[f"--set {shlex.quote(s)}" for s in sets]])
 
 
-def _csv(df) -> str:
-    buf = io.StringIO()
-    df.to_csv(buf, index=False, lineterminator="\n", float_format="%.17g")
-    return buf.getvalue()
+#: rows per piece of the table files: each piece is one Parquet row group and one stretch of the CSV
+TABLE_CHUNK = 65_536
+
+
+def write_table(result, parquet_path, csv_path, *, chunk: int = TABLE_CHUNK) -> None:
+    """The campaign table as Parquet (pyarrow, zstd) and CSV (``%.17g``: every float round-trips),
+    written ``chunk`` rows at a time: memory grows with the chunk, not with the table (a
+    10^6-row table would take ~0.2 GB as one DataFrame and ~0.4 GB more as one CSV string)."""
+    import pyarrow as pa  # noqa: PLC0415
+    import pyarrow.parquet as pq  # noqa: PLC0415
+
+    writer = None
+    try:
+        with open(csv_path, "w", encoding="utf-8", newline="") as fh:
+            for start in range(0, max(result.n_rows, 1), chunk):
+                df = result.to_pandas(start, start + chunk)
+                df.to_csv(fh, index=False, header=start == 0, lineterminator="\n", float_format="%.17g")
+                table = pa.Table.from_pandas(df, preserve_index=False)
+                if writer is None:
+                    writer = pq.ParquetWriter(parquet_path, table.schema, compression="zstd")
+                writer.write_table(table)
+    finally:
+        if writer is not None:
+            writer.close()
 
 
 def write_campaign(result, out, *, worst: Mapping[str, Sequence[Mapping]] | None = None, command: str = "",
@@ -537,9 +581,7 @@ def write_campaign(result, out, *, worst: Mapping[str, Sequence[Mapping]] | None
                           + "\nReproduce each row (from the report's folder):\n"
                           + "\n".join(f"  {cmd}" for cmd in it["commands"].values()))
                 stage.write_text(f"worst/{fname}", scenario_toml(data, header=header))
-        df = result.to_pandas()
-        df.to_parquet(stage.path("campaign.parquet"), index=False, engine="pyarrow", compression="zstd")
-        stage.write_text("campaign.csv", _csv(df))
+        write_table(result, stage.path("campaign.parquet"), stage.path("campaign.csv"))
         blocks = build_document(result, summ, pairs, drv, worst, figs, command, info)
         stage.write_text("report.md", render_markdown(blocks))
         root = stage.root

@@ -664,16 +664,18 @@ class CampaignResult:
     def n_rows(self) -> int:
         return len(self.columns["sample"])
 
-    def to_pandas(self):
-        """A ``pandas.DataFrame`` of the table (a copy)."""
+    def to_pandas(self, start: int = 0, stop: int | None = None):
+        """A ``pandas.DataFrame`` of the table's rows ``start:stop`` (default all; a copy)."""
         import pandas as pd  # noqa: PLC0415
 
-        return pd.DataFrame({k: np.array(v) for k, v in self.columns.items()})
+        return pd.DataFrame({k: np.array(v[start:stop]) for k, v in self.columns.items()})
 
-    def select(self, scenario: str, controller: str) -> dict[str, np.ndarray]:
-        """The columns of one (scenario, controller), rows in sample order."""
+    def select(self, scenario: str, controller: str, columns: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """The columns (all, or the ``columns`` named) of one (scenario, controller), rows in sample
+        order.  Naming the columns keeps a large table's selection small (the report's statistics)."""
         mask = (self.columns["scenario"] == scenario) & (self.columns["controller"] == controller)
-        return {k: v[mask] for k, v in self.columns.items()}
+        names = self.columns if columns is None else columns
+        return {k: self.columns[k][mask] for k in names}
 
 
 STATUS_NAMES = {0: "ok", 1: "diverged"}
@@ -952,7 +954,7 @@ def worst_samples(result: CampaignResult, k: int, *, metric: str = "iae_position
     ctrl = primary_controller(result.spec)
     out = {}
     for plan in result.spec.scenarios:
-        rows = result.select(plan.label, ctrl)
+        rows = result.select(plan.label, ctrl, ("sample", "diverged", "diverged_at", metric))
         div = rows["diverged"].astype(bool)
         at = np.where(div, rows["diverged_at"], np.inf)
         val = np.where(np.isnan(rows[metric]), -np.inf, rows[metric])
