@@ -263,12 +263,15 @@ def fuzzed_results(draw):
     if n1 > 1 and not np.all(np.diff(t) > 0):  # pragma: no cover - cumulative sums of >= 1e-3 from |t0| <= 100
         t = t0 + np.arange(n1, dtype=float)
     p = draw(st.integers(0, 3))
-    extras_kind = draw(st.sampled_from(("none", "L", "L+L_dot")))
+    extras_kind = draw(st.sampled_from(("none", "L", "L+L_dot", "all")))
     shapes: dict[str, tuple[int, ...]] = {"q": (n1, 3), "nu": (n1, 2), "W": (n1, p), "vc": (n1, 2), "tau": (n1 - 1, 2), "reference": (n1, 7)}
     if extras_kind != "none":
         shapes["L"] = (n1,)
-    if extras_kind == "L+L_dot":
+    if extras_kind in ("L+L_dot", "all"):
         shapes["L_dot"] = (n1 - 1,)
+    if extras_kind == "all":  # a 2-D extra per sample, and one whose length is neither n1 nor n1 - 1 (not judged)
+        shapes["wheel_angles"] = (n1, 2)
+        shapes["misc"] = (draw(st.sampled_from((0, 3, 41))),)
     vals = {name: values(shape, -10.0, 10.0) for name, shape in shapes.items()}
     # whole arrays scaled up (squares and sums overflow: hypot, the scaled RMS, None for an overflowing integral)
     for name in ("tau", "reference", "q"):
@@ -282,20 +285,23 @@ def fuzzed_results(draw):
         pool = HUGE if name == "reference" else HUGE + BAD
         vals[name].reshape(-1)[idx] = draw(st.sampled_from(pool))
     layout = draw(st.sampled_from(LAYOUTS + ("block", "block-reversed", "block-ref")))  # the one-block ones twice
+    vals["t"] = t  # laid out too (a column of the block, a reversed copy...), never injected
     arrays = _lay_out(draw, layout, vals)
+    t = arrays.pop("t")
     event = draw(st.one_of(st.none(), st.integers(0, n1 - 1).map(lambda j: float(t[j])),
                            st.floats(t0 - 1.0, float(t[-1]) + 1.0)))
     div_at = draw(st.one_of(st.none(), st.none(), st.none(), st.integers(0, n1 - 1).map(lambda j: float(t[j])),
                             st.floats(t0 - 1.0, float(t[-1]) + 1.0)))
     success = draw(st.sampled_from((True, True, True, False)))
     gamma = draw(st.sampled_from((None, [1.0, 1.0, 1.0], [0.0, 1.0, 1.0])))
-    extras = {k: arrays[k] for k in ("L", "L_dot") if k in arrays}
+    extras = {k: arrays[k] for k in ("L", "L_dot", "wheel_angles", "misc") if k in arrays}
     res = SimulationResult(scenario="fuzz", controller="none", t=t, q=arrays["q"], nu=arrays["nu"], W=arrays["W"],
                            tau=arrays["tau"], reference=arrays["reference"], vc=arrays["vc"], extras=extras,
                            events=() if event is None else ((event, "event"),), success=success,
                            diverged_at=div_at, settings={} if gamma is None else {"gamma": gamma})
     if layout.startswith("block") and layout != "block-f":  # the arrays really are views (not copies)
-        roots = {id(metrics._root(a)) for a in (res.q, res.nu, res.vc, res.tau, *res.extras.values())}
+        roots = {id(metrics._root(a)) for a in (res.q, res.nu, res.vc, res.tau, res.t,
+                                                *(v for k, v in res.extras.items() if k != "misc"))}
         assert len(roots) == 1
     return res, layout
 
@@ -316,7 +322,7 @@ def _lay_out(draw, layout: str, vals: dict) -> dict:
             assert v.size == 0 or out[k].strides[0] <= 0
         return out
     n1 = vals["q"].shape[0]
-    names = [k for k in vals if k != "reference" or layout == "block-ref"]
+    names = [k for k in vals if (k != "reference" or layout == "block-ref") and k != "misc"]
     order = draw(st.permutations(names))
     cols, width = {}, 0
     for name in order:
@@ -625,6 +631,29 @@ def test_no_compiler_and_no_cache_falls_back_to_numpy(tmp_cache):
     for key, value in want.items():
         assert math.isclose(out["auto"][key], value, rel_tol=RTOL)
     assert [p.name for p in empty.iterdir() if not p.name.startswith(".")] == []  # nothing built or published
+
+
+def test_an_unwritable_cache_falls_back_to_numpy_with_one_notice(tmp_cache):
+    res, _ = _synthetic(13, 10, event="on-grid")
+    path = res.to_npz(tmp_cache.parent / "run.npz")
+    not_a_dir = tmp_cache / "a-file"
+    not_a_dir.write_text("not a directory\n")
+    code = f"""
+        import json
+        from toolbox.analysis import metrics_kernel
+        from toolbox.analysis.metrics import compute_metrics
+        from toolbox.sim.result import SimulationResult
+        r = SimulationResult.from_npz({str(path)!r})
+        print(json.dumps({{"kernel_none": metrics_kernel.kernel() is None,
+                          "again_none": metrics_kernel.kernel({str(not_a_dir / "sub")!r}) is None,
+                          "auto": compute_metrics(r), "auto2": compute_metrics(r)}}))
+    """
+    proc = _python(code, not_a_dir)
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["kernel_none"] is True and out["again_none"] is True
+    assert out["auto"] == out["auto2"] == compute_metrics(res, backend="numpy")
+    assert proc.stderr.count("metrics kernel not cached") == 1, proc.stderr  # said once
+    assert not_a_dir.read_text() == "not a directory\n"
 
 
 def test_unknown_backend_is_an_error():
