@@ -194,9 +194,6 @@ def test_against_a_plain_python_reference(seed, n1, event, pos_scale, tau_scale,
     assert math.isclose(iae, want["iae_position"], rel_tol=RTOL)
 
 
-@pytest.mark.xfail(strict=True, reason="REPORTED: sqrt(dx^2 + dy^2) and the RMS's sum of squares lose precision "
-                   "when the squares underflow (|dx|, |tau| < ~1e-154: subnormal squares, 1e-4 relative at 1e-160, "
-                   "0 below ~1e-162); hypot/scaling is used only on overflow. Both backends agree with each other")
 @pytest.mark.parametrize("pos_scale,tau_scale", [(1e-160, 1.0), (1.0, 1e-160)])
 def test_tiny_values_against_the_reference(pos_scale, tau_scale):
     res, want = _synthetic(7, 5, event="between", pos_scale=pos_scale, tau_scale=tau_scale, half_on_grid=True)
@@ -422,9 +419,6 @@ def test_fuzz_covers_the_fast_path_and_the_fallbacks():
 # ---------------------------------------------------------------- the reference with NaN
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (reported): a NaN in the reference at a sample at or after the event: "
-                   "NumPy's max is NaN -> None, the kernel's comparisons (e > emax, fmax) skip the NaN and return "
-                   "the finite max of the other samples")
 @pytest.mark.parametrize("row", [-2, -1])
 def test_nan_in_the_reference_gives_the_same_decisions(row):
     res, _ = _synthetic(9, 11, event="on-grid")

@@ -125,7 +125,8 @@ def _block(result: SimulationResult) -> np.ndarray | None:
     if not arrays:
         return None
     root = _root(arrays[0])
-    if root.dtype != np.float64 or not root.flags.c_contiguous or any(_root(a) is not root for a in arrays[1:]):
+    if (root.dtype != np.float64 or not root.flags.c_contiguous or not root.flags.aligned
+            or any(_root(a) is not root for a in arrays[1:])):
         return None
     base = root.__array_interface__["data"][0]
     bounds = [_bounds(a) for a in arrays]
@@ -242,14 +243,27 @@ def _rms(result: SimulationResult) -> float | None:
     if result.n_steps == 0:
         return None
     tau = result.tau
-    with np.errstate(over="ignore", invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
         # sum of all squares in one pass (einsum), / (2 N): the mean over steps of (tau_r^2 + tau_l^2) / 2
         rms = float(math.sqrt(float(np.einsum("ij,ij->", tau, tau)) / (2.0 * tau.shape[0])))
-        if not math.isfinite(rms):  # the squares overflow (|tau| > 1e154): the same RMS, scaled
-            scale = float(np.abs(tau).max())
-            s = tau / scale
-            rms = scale * float(math.sqrt(np.mean((s[:, 0] ** 2 + s[:, 1] ** 2) / 2.0)))
+    if not _RMS_TINY <= rms <= _RMS_HUGE:
+        rms = _rms_scaled(tau)
     return _finite(rms)
+
+
+#: outside this range the plain RMS's squares may have over- or underflowed (|tau| > 1e154 or
+#: < 1e-154): the scaled form is used instead (and 0.0 stays 0.0)
+_RMS_TINY, _RMS_HUGE = 1e-140, 1e140
+
+
+def _rms_scaled(tau: np.ndarray) -> float:
+    """The RMS of :func:`_rms` with the torques scaled by their largest magnitude first."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        scale = float(np.abs(tau).max())
+        if scale == 0.0 or not math.isfinite(scale):
+            return scale
+        s = tau / scale
+        return scale * float(math.sqrt(np.mean((s[:, 0] ** 2 + s[:, 1] ** 2) / 2.0)))
 
 
 def torque_variation_rate(result: SimulationResult) -> float | None:
@@ -312,7 +326,9 @@ def _tracking(result: SimulationResult, kernel, block: np.ndarray | None = None)
         return None
     rms = None
     if n:
-        rms = math.sqrt(sumsq / (2.0 * n)) if math.isfinite(sumsq) else _rms(result)  # overflow: the scaled form
+        rms = math.sqrt(sumsq / (2.0 * n))
+        if not _RMS_TINY <= rms <= _RMS_HUGE:  # squares that may have over- or underflowed: the scaled form
+            rms = _rms_scaled(result.tau)
     rate = None
     if n and k_first < n:
         with np.errstate(over="ignore", invalid="ignore"):

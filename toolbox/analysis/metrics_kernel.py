@@ -10,9 +10,9 @@ two functions of :data:`KERNEL_SOURCE` do the same work in two passes:
     1 when no entry of the strided 2-D array ``a`` is a NaN or an infinity (its exponent
     bits are tested, so huge finite values are finite: no "maybe" on overflow).
 ``nh_track(n1, t, st, q, q0, q1, r, r0, r1, tau, a0, a1, k_event, k_first, out)``
-    the position error ``e_k = sqrt(dx^2 + dy^2)`` (``hypot`` where the squares overflow),
+    the position error ``e_k = sqrt(dx^2 + dy^2)`` (``hypot`` where the squares over- or underflow),
     its last value, its trapezoid integral on ``t``, its maximum over ``k >= k_event``
-    (NaN when ``k_event >= n1``), the sum of ``tau_r^2 + tau_l^2`` over the steps and the
+    (NaN when ``k_event >= n1`` or one of those errors is NaN), the sum of ``tau_r^2 + tau_l^2`` over the steps and the
     total variation ``sum |d tau_r| + |d tau_l|`` over the steps after ``k_first``;
     strides in elements.  Sums are compensated (Kahan), as in the campaign engine's C driver
     (:mod:`toolbox.sim.cloop`).
@@ -87,10 +87,12 @@ static inline void nh_flush(nh_sum *a) {
 }
 static inline double nh_total(nh_sum *a) { nh_flush(a); return a->s; }
 
+/* sqrt(dx^2 + dy^2), or hypot where the squares over- or underflow (e outside [NH_TINY, DBL_MAX]) */
+#define NH_TINY 1e-150
 static inline double nh_err(const double *q, long q0, long q1, const double *r, long r0, long r1, long k) {
   double dx = r[k * r0] - q[k * q0], dy = r[k * r0 + r1] - q[k * q0 + q1];
   double e = sqrt(dx * dx + dy * dy);
-  return e <= DBL_MAX ? e : hypot(dx, dy);
+  return e >= NH_TINY && e <= DBL_MAX ? e : hypot(dx, dy);
 }
 
 static inline uint64_t nh_bad(const double *p, long n) {
@@ -109,9 +111,10 @@ int nh_track(long n1, const double *t, long st, const double *q, long q0, long q
   nh_sum iae = {{0}, 0, 0}, ss = {{0}, 0, 0}, var = {{0}, 0, 0};
   double emax[NL] = {-INFINITY, -INFINITY, -INFINITY, -INFINITY};
   uint64_t bad = 0;
+  int nan_max = 0; /* a NaN error from k_event on: the maximum is NaN (as NumPy's max) */
   long done = 0; /* block entries checked */
   double e_prev = nh_err(q, q0, q1, r, r0, r1, 0);
-  if (k_event <= 0) emax[0] = e_prev;
+  if (k_event <= 0) { emax[0] = e_prev; nan_max |= e_prev != e_prev; }
   const long v0 = k_first + 1 > 1 ? k_first + 1 : 1; /* variation: the jumps into steps v0 .. n1-2 */
   long k = 1, it = 0;
   for (; k + NL <= n1; k += NL) {
@@ -120,7 +123,10 @@ int nh_track(long n1, const double *t, long st, const double *q, long q0, long q
     for (int l = 0; l < NL; ++l) {
       const long i = k + l;
       iae.p[l] += 0.5 * (e[l] + (l ? e[l - 1] : e_prev)) * (t[i * st] - t[(i - 1) * st]);
-      if (i >= k_event && e[l] > emax[l]) emax[l] = e[l];
+      if (i >= k_event) {
+        if (e[l] > emax[l]) emax[l] = e[l];
+        nan_max |= e[l] != e[l];
+      }
       const double *p = tau + (i - 1) * a0; /* step i-1 */
       ss.p[l] += p[0] * p[0] + p[a1] * p[a1];
       if (i - 1 >= v0) var.p[l] += fabs(p[0] - p[-a0]) + fabs(p[a1] - p[a1 - a0]);
@@ -136,7 +142,10 @@ int nh_track(long n1, const double *t, long st, const double *q, long q0, long q
   for (; k < n1; ++k) {
     double e = nh_err(q, q0, q1, r, r0, r1, k);
     iae.p[0] += 0.5 * (e + e_prev) * (t[k * st] - t[(k - 1) * st]);
-    if (k >= k_event && e > emax[0]) emax[0] = e;
+    if (k >= k_event) {
+      if (e > emax[0]) emax[0] = e;
+      nan_max |= e != e;
+    }
     const double *p = tau + (k - 1) * a0;
     ss.p[0] += p[0] * p[0] + p[a1] * p[a1];
     if (k - 1 >= v0) var.p[0] += fabs(p[0] - p[-a0]) + fabs(p[a1] - p[a1 - a0]);
@@ -144,7 +153,7 @@ int nh_track(long n1, const double *t, long st, const double *q, long q0, long q
   }
   if (done < blen) bad |= nh_bad(blk + done, blen - done);
   double m = fmax(fmax(emax[0], emax[1]), fmax(emax[2], emax[3]));
-  out[0] = e_prev; out[1] = nh_total(&iae); out[2] = k_event < n1 ? m : NAN; out[3] = nh_total(&ss);
+  out[0] = e_prev; out[1] = nh_total(&iae); out[2] = k_event < n1 && !nan_max ? m : NAN; out[3] = nh_total(&ss);
   out[4] = nh_total(&var); out[5] = bad ? 0.0 : 1.0;
   return 0;
 }
@@ -219,10 +228,11 @@ class MetricsKernel:
 
 
 def _float64(a) -> np.ndarray:
-    """``a`` as float64 with strides that are whole elements (a copy only when they are not)."""
+    """``a`` as float64, aligned (data and strides whole elements; a copy only when it is not:
+    a view of a byte buffer at an odd offset, say)."""
     a = np.asarray(a, dtype=np.float64)
-    if any(s % 8 for s in a.strides):
-        a = np.ascontiguousarray(a)
+    if not a.flags.aligned:
+        a = np.array(a, dtype=np.float64, order="C")
     return a
 
 

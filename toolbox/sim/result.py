@@ -107,6 +107,12 @@ def divergence_index(result: "SimulationResult") -> int | None:
     return first_nonfinite_row(n1, samples, steps)
 
 
+#: position errors below this use hypot (their squares may be subnormal); the compiled metrics
+#: kernel (toolbox/analysis/metrics_kernel.py, NH_TINY) uses the same bound
+_TINY_ERROR = 1e-150
+_HUGE = float(np.finfo(float).max)
+
+
 def wrap_angle(angle: Any) -> np.ndarray:
     """Map angles to ``(-pi, pi]``."""
     return np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2 * np.pi)
@@ -267,15 +273,15 @@ class SimulationResult:
         """``||(x_r - x, y_r - y)||`` at every sample, shape (N+1,).
 
         ``sqrt(dx^2 + dy^2)``, as the campaign engine's C driver computes it (and ~3x faster
-        than ``np.hypot``); at the samples where that is not finite (a square overflows
-        although the differences are finite, ``|dx| > 1e154``, or an input is not finite),
+        than ``np.hypot``); at the samples where that is not finite or below 1e-150 (a square
+        over- or underflows although the differences are finite, or an input is not finite),
         ``hypot``'s value."""
-        dx = self.reference[:, 0] - self.q[:, 0]
-        dy = self.reference[:, 1] - self.q[:, 1]
-        with np.errstate(over="ignore", invalid="ignore"):
+        with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+            dx = self.reference[:, 0] - self.q[:, 0]
+            dy = self.reference[:, 1] - self.q[:, 1]
             e = np.sqrt(dx * dx + dy * dy)
-            if not np.isfinite(e.sum()):
-                bad = ~np.isfinite(e)
+            if not (np.isfinite(e.sum()) and (e.size == 0 or e.min() >= _TINY_ERROR)):
+                bad = ~((e >= _TINY_ERROR) & (e <= _HUGE))
                 e[bad] = np.hypot(dx[bad], dy[bad])
         return e
 
