@@ -42,8 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
-from toolbox.codegen.cache import CompileError, compiler_available, content_hash, default_cache_dir
 from toolbox.codegen.verified import Store, mark_loaded
+
+# toolbox.codegen.cache (content_hash, the compiler check, the cache directory, CompileError) imports
+# CasADi: it is imported where the kernel is first looked up, so that importing the metrics (and the
+# study plan above them) costs no CasADi
 
 __all__ = ["KERNEL_SOURCE", "KERNEL_CFLAGS", "kernel_key", "kernel", "MetricsKernel"]
 
@@ -168,6 +171,8 @@ _notice_shown = False
 
 def kernel_key() -> str:
     """Content key of the library: the source and the flags."""
+    from toolbox.codegen.cache import content_hash  # noqa: PLC0415 - see the imports
+
     return content_hash(KERNEL_SOURCE, " ".join(KERNEL_CFLAGS))
 
 
@@ -244,6 +249,9 @@ def kernel(directory: str | Path | None = None, *, compile: bool | None = None) 
         fast = ("default", os.environ.get("NHBOT_CACHE", ""), compile)
         if fast in _MEMO:
             return _MEMO[fast]
+    from toolbox.codegen.cache import compiler_available, default_cache_dir  # noqa: PLC0415 - see the imports
+
+    if directory is None:
         _MEMO[fast] = kernel(default_cache_dir(), compile=compile)
         return _MEMO[fast]
     directory = Path(directory)
@@ -279,6 +287,8 @@ def _get(directory: Path, can_compile: bool) -> MetricsKernel | None:
         cmd = ["gcc", *KERNEL_CFLAGS, str(src), "-o", str(tmp), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
+        from toolbox.codegen.cache import CompileError  # noqa: PLC0415 - see the imports
+
         tmp.unlink(missing_ok=True)
         raise CompileError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
     path, _ = store.publish(stem, ".so", tmp, inputs={"kernel": "metrics", "cflags": list(KERNEL_CFLAGS)},
