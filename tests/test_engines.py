@@ -364,6 +364,33 @@ def test_loop_library_sizes_match_the_results(kinematic_loop):
     assert Y.shape == (3, 4, ny) and first_nan.shape == (3,)
 
 
+def _first_nonfinite_rows(Y: np.ndarray) -> list[int]:
+    """Per run, the first row of ``Y`` (runs, rows, ny) holding a NaN or an infinity, -1 if none."""
+    bad = ~np.isfinite(Y).all(axis=2)
+    return [int(np.argmax(b)) if b.any() else -1 for b in bad]
+
+
+def test_loop_reports_the_first_non_finite_row_of_each_run(kinematic_loop):
+    lib, _ = kinematic_loop
+    prep = S._prepare("circle", "kinematic", **S._defaults(), overrides=SHORT)
+    lay = S.layout(prep.plan, prep.options.cinfo, prep.options.pinfo)
+    U = S._stream(prep.scenario, prep.hold_every)
+    x0, c = S._constants(prep, lay)
+    X0, C = np.tile(x0, (4, 1)), np.tile(c, (4, 1))
+    X0[1, 0] = np.inf  # run 1: a non-finite initial state
+    X0[2, 3] = 1e300  # run 2: a state beyond the divergence limit (NaN from the first step)
+    for stream in (U, np.where(np.arange(U.shape[0])[:, None] == 7, np.nan, U)):  # all runs: a NaN input row
+        for threads in (1, 2, 3):
+            Y, first_nan, first_bad = lib.run(X0, C, stream, threads, first_bad=True)
+            assert first_bad.tolist() == _first_nonfinite_rows(Y)
+            Y2, first_nan2 = lib.run(X0, C, stream, threads)  # the same run without asking
+            np.testing.assert_array_equal(Y2, Y)
+            np.testing.assert_array_equal(first_nan2, first_nan)
+    assert first_bad[0] >= 0 and first_bad[1] == 0  # the NaN stream reaches every run
+    Y, _, first_bad = lib.run(X0[[0, 3]], C[[0, 3]], U, 2, first_bad=True)
+    assert first_bad.tolist() == [-1, -1] and np.isfinite(Y).all()
+
+
 def test_loop_run_reports_every_bad_argument(kinematic_loop):
     lib, _ = kinematic_loop
     nx, nc, nu, ny = lib.sizes

@@ -35,13 +35,17 @@ replace the stream's flags, so runs with different event times share a call.
 Contract of the library (``nhbot_run``)::
 
     status = nhbot_run(n_steps, n_runs, n_threads, X0[n_runs x nx], C[n_runs x nc],
-                       U[n_steps x nu], Y[n_runs x n_steps x ny], first_nan[n_runs])
+                       U[n_steps x nu], Y[n_runs x n_steps x ny], first_nan[n_runs],
+                       first_bad[n_runs])
 
 Run ``r`` starts at ``X0[r]`` with constants ``C[r]``; step ``k`` reads stream row
 ``U[k]`` and writes output row ``Y[r, k]`` (the outputs at the *start* of step k).
 The step turns a diverging next state into NaN (``integrator.DIVERGENCE_LIMIT``); the
 loop then stops that run, fills its remaining rows with NaN and records the first
-NaN row in ``first_nan[r]`` (-1 if none).  ``status``: 0 ok, 1 the generated step
+NaN row in ``first_nan[r]`` (-1 if none).  ``first_bad[r]`` is the first row of ``Y[r]``
+with a non-finite entry in any column (its exponent bits tested as the row is written;
+-1 if none): the simulator's divergence rule needs no second pass over a run's output when
+it is -1.  ``status``: 0 ok, 1 the generated step
 returned an error, 2 out of memory, 3 bad arguments.  ``nhbot_sizes(out[4])`` gives
 ``nx, nc, nu, ny`` of the compiled step, which :class:`LoopLibrary` checks against
 the layout it is given.
@@ -66,6 +70,7 @@ DRIVER_SOURCE = r"""
 /* nhbot closed-loop driver: calls the CasADi-generated step STEP in a loop. */
 #include <math.h>
 #include <pthread.h>
+#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 #include "nhbot_step.h"
@@ -81,9 +86,20 @@ typedef struct {
   long *next_run; /* shared by the threads: the next run to take */
   const double *X0, *C, *U;
   double *Y;
-  long *first_nan;
+  long *first_nan, *first_bad;
   int status;
 } nhbot_job;
+
+/* 1 when one of the n entries is a NaN or an infinity (all exponent bits set) */
+static int nhbot_nonfinite(const double *y, long n) {
+  uint64_t bad = 0;
+  for (long i = 0; i < n; ++i) {
+    uint64_t b;
+    memcpy(&b, y + i, sizeof b);
+    bad |= (uint64_t)((b & 0x7ff0000000000000ULL) == 0x7ff0000000000000ULL);
+  }
+  return bad != 0;
+}
 
 static void *nhbot_work(void *p) {
   nhbot_job *j = (nhbot_job *)p;
@@ -104,17 +120,21 @@ static void *nhbot_work(void *p) {
     double *Yr = j->Y + r * j->n_steps * j->ny;
     memcpy(x, j->X0 + r * j->nx, j->nx * sizeof(double));
     j->first_nan[r] = -1;
+    long bad = -1;
     for (long k = 0; k < j->n_steps; ++k) {
       arg[0] = x; arg[1] = j->C + r * j->nc; arg[2] = j->U + k * j->nu;
       res[0] = xn; res[1] = cn; res[2] = Yr + k * j->ny;
       if (STEP(arg, res, iw, w, 0)) { j->status = 1; goto done; }
+      if (bad < 0 && nhbot_nonfinite(Yr + k * j->ny, j->ny)) bad = k;
       double *t = x; x = xn; xn = t;
       if (isnan(x[0]) && k + 1 < j->n_steps) {  /* diverged: every entry of the state is NaN */
         j->first_nan[r] = k + 1;
+        if (bad < 0) bad = k + 1;
         for (long i = (k + 1) * j->ny; i < j->n_steps * j->ny; ++i) Yr[i] = NAN;
         break;
       }
     }
+    j->first_bad[r] = bad;
   }
 done:
   free(arg); free(res); free(iw); free(w); free(x); free(xn); free(cn);
@@ -128,7 +148,7 @@ int nhbot_sizes(long *out) {
 }
 
 int nhbot_run(long n_steps, long n_runs, int n_threads, const double *X0, const double *C,
-              const double *U, double *Y, long *first_nan) {
+              const double *U, double *Y, long *first_nan, long *first_bad) {
   long sz[4];
   nhbot_sizes(sz);
   if (n_steps < 1 || n_runs < 1 || n_threads < 1) return 3;
@@ -139,7 +159,8 @@ int nhbot_run(long n_steps, long n_runs, int n_threads, const double *X0, const 
   nhbot_job jobs[64];
   long next_run = 0;
   for (int i = 0; i < n_threads; ++i) {
-    jobs[i] = (nhbot_job){n_steps, n_runs, sz[0], sz[1], sz[2], sz[3], &next_run, X0, C, U, Y, first_nan, 0};
+    jobs[i] = (nhbot_job){n_steps, n_runs, sz[0], sz[1], sz[2], sz[3], &next_run, X0, C, U, Y, first_nan,
+                          first_bad, 0};
     started[i] = 0;
   }
   /* thread 0 is the calling thread; if a thread cannot start, the others take its runs */
@@ -199,7 +220,7 @@ class LoopLibrary:
         self._dll = ctypes.CDLL(str(self.path))
         vp = ctypes.c_void_p
         self._dll.nhbot_run.restype = ctypes.c_int
-        self._dll.nhbot_run.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int, vp, vp, vp, vp, vp]
+        self._dll.nhbot_run.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int, vp, vp, vp, vp, vp, vp]
         self._dll.nhbot_sizes.restype = ctypes.c_int
         self._dll.nhbot_sizes.argtypes = [vp]
         got = np.zeros(4, dtype=np.int64)
@@ -209,10 +230,12 @@ class LoopLibrary:
             raise LoopError(f"{self.path.name}: the compiled step has sizes (nx, nc, nu, ny) = {self.sizes}, "
                             f"the layout expects {tuple(sizes)}")
 
-    def run(self, X0: np.ndarray, C: np.ndarray, U: np.ndarray, threads: int = 2
-            ) -> tuple[np.ndarray, np.ndarray]:
+    def run(self, X0: np.ndarray, C: np.ndarray, U: np.ndarray, threads: int = 2, *, first_bad: bool = False
+            ) -> tuple[np.ndarray, ...]:
         """``Y`` (n_runs, n_steps, ny) and ``first_nan`` (n_runs,) for runs ``X0`` (n_runs, nx)
-        with constants ``C`` (n_runs, nc) over the shared stream ``U`` (n_steps, nu)."""
+        with constants ``C`` (n_runs, nc) over the shared stream ``U`` (n_steps, nu); with
+        ``first_bad``, also the first row of each run with a non-finite entry (-1: none; the
+        module docstring's contract)."""
         nx, nc, nu, ny = self.sizes
         X0 = np.ascontiguousarray(X0, dtype=np.float64)
         C = np.ascontiguousarray(C, dtype=np.float64)
@@ -232,11 +255,12 @@ class LoopLibrary:
         n_runs, n_steps = X0.shape[0], U.shape[0]
         Y = np.empty((n_runs, n_steps, ny))
         first_nan = np.empty(n_runs, dtype=np.int64)
+        bad = np.empty(n_runs, dtype=np.int64)
         status = self._dll.nhbot_run(n_steps, n_runs, int(threads), X0.ctypes.data, C.ctypes.data, U.ctypes.data,
-                                     Y.ctypes.data, first_nan.ctypes.data)
+                                     Y.ctypes.data, first_nan.ctypes.data, bad.ctypes.data)
         if status != 0:
             raise LoopError(f"{self.path.name}: {_STATUS.get(status, f'status {status}')}")
-        return Y, first_nan
+        return (Y, first_nan, bad) if first_bad else (Y, first_nan)
 
 
 # --------------------------------------------------------------------------- streaming metrics

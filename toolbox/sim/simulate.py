@@ -587,20 +587,23 @@ def _all_columns_finite(Y: np.ndarray, lay, skip: tuple[str, ...]) -> bool:
         return all(bool(np.isfinite(Y[:, a:b].sum())) for a, b in merged)
 
 
-def _mark_divergence(lay, Y: np.ndarray, lyapunov: bool = True) -> tuple[int | None, str]:
+def _mark_divergence(lay, Y: np.ndarray, lyapunov: bool = True, *, all_finite: bool | None = None
+                     ) -> tuple[int | None, str]:
     """The row of ``Y`` (N+1, ny) at which the run diverged, by the rule of
     :mod:`toolbox.sim.result` (:func:`~toolbox.sim.result.first_nonfinite_row`: the first
     non-finite recorded value; the step turns a state beyond
     :data:`~toolbox.sim.integrator.DIVERGENCE_LIMIT` into NaN, and the initial row is checked
     against the limit here), and the message; ``(None, "ok")`` if it did not.  From that row
-    on ``Y`` is set to NaN in place, with the torque of the step into it."""
+    on ``Y`` is set to NaN in place, with the torque of the step into it.  ``all_finite``: the
+    engine's own finding that every entry of ``Y`` is finite (True: no pass over ``Y`` here; the
+    rule's columns are among them), or None (not known: one pass)."""
     n1 = Y.shape[0]
     skip = ("size", "tau") if lyapunov else ("size", "tau", "L", "L_dot")
     samples = {name: Y[:, lay.sl("y", name)] for name in lay.y if name not in skip}
     tau = Y[:, lay.sl("y", "tau")]
     state0 = np.concatenate([samples[name][0] for name in _STATE])
     state_bad = not (np.all(np.isfinite(state0)) and np.all(np.abs(state0) <= DIVERGENCE_LIMIT))
-    if not state_bad and _all_columns_finite(Y, lay, skip):
+    if not state_bad and (all_finite or _all_columns_finite(Y, lay, skip)):
         return None, "ok"  # the usual case, decided by one pass over Y (the exact rule below otherwise)
     if state_bad:
         k = 0
@@ -847,10 +850,11 @@ def _run(preps: list[_Prepared], cache, threads: int = BATCH_THREADS, engine: st
     group = n if kept is None else max(1, min(threads, n))
     rows, marks, t_fn, t_run = [], [], 0.0, 0.0
     for g0 in range(0, n, group):
-        Ys, tf, tr = _engine_rows(engine, lib, chunk, X0[g0:g0 + group], C[g0:g0 + group], U, U_pad, threads,
-                                  n_total)
+        Ys, finite, tf, tr = _engine_rows(engine, lib, chunk, X0[g0:g0 + group], C[g0:g0 + group], U, U_pad,
+                                          threads, n_total)
         t_fn, t_run = t_fn + tf, t_run + tr
-        marks += [_mark_divergence(lay, Y_, lyapunov_is_defined(p.settings.gamma)) for Y_, p in zip(Ys, preps[g0:g0 + group])]
+        marks += [_mark_divergence(lay, Y_, lyapunov_is_defined(p.settings.gamma), all_finite=f)
+                  for Y_, p, f in zip(Ys, preps[g0:g0 + group], finite)]
         if kept is None:
             # the results' arrays are views of the engine's output array: made read-only, not copied
             out = Ys[0]
@@ -874,14 +878,16 @@ def _run(preps: list[_Prepared], cache, threads: int = BATCH_THREADS, engine: st
 
 
 def _engine_rows(engine, lib, chunk, X0, C, U, U_pad, threads, n_total):
-    """The engine's output rows ``(N+1, ny)`` of each run of ``X0``/``C``, and the seconds spent
-    building the CasADi run function and running."""
+    """The engine's output rows ``(N+1, ny)`` of each run of ``X0``/``C``, per run whether the
+    engine found every entry finite (the C engine tests each row as it writes it; None: not known,
+    the CasADi engine), and the seconds spent building the CasADi run function and running."""
     n = X0.shape[0]
     t_fn = 0.0
     if engine == "c":
         t0 = time.perf_counter()
-        Yr, _ = lib.run(X0, C, U, threads)  # the rows after a divergence are NaN (see _mark_divergence)
-        return list(Yr), t_fn, time.perf_counter() - t0
+        # the rows after a divergence are NaN (see _mark_divergence)
+        Yr, _, first_bad = lib.run(X0, C, U, threads, first_bad=True)
+        return list(Yr), [bool(b < 0) for b in first_bad], t_fn, time.perf_counter() - t0
     n_chunks = U_pad.shape[0] // CHUNK
     t0 = time.perf_counter()
     if n == 1:
@@ -889,7 +895,7 @@ def _engine_rows(engine, lib, chunk, X0, C, U, U_pad, threads, n_total):
         t_fn = time.perf_counter() - t0
         t0 = time.perf_counter()
         (Y,) = call_buffered(fn, [X0[0], C[0], U_pad])
-        return [Y[:n_total]], t_fn, time.perf_counter() - t0
+        return [Y[:n_total]], [None], t_fn, time.perf_counter() - t0
     th = min(threads, n)
     n_pad = -(-n // th) * th
     X0p = np.concatenate([X0, np.repeat(X0[-1:], n_pad - n, axis=0)])
@@ -901,4 +907,4 @@ def _engine_rows(engine, lib, chunk, X0, C, U, U_pad, threads, n_total):
     # (block, run, step, out) -> (run, block * step, out): one copy, then views per run
     Yr = np.ascontiguousarray(Yb.transpose(1, 0, 2, 3)).reshape(n_pad, -1, Yb.shape[-1])
     del Yb
-    return [Yr[i, :n_total] for i in range(n)], t_fn, t_run
+    return [Yr[i, :n_total] for i in range(n)], [None] * n, t_fn, t_run
