@@ -36,6 +36,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from toolbox.core import portable as pm
 from toolbox.analysis.adversarial import adversarial_search
 from toolbox.errors import UsageError, unknown_name
 from toolbox.analysis.lyapunov import LyapunovFunctions, Switches, evaluate_state, lyapunov_functions
@@ -250,7 +251,7 @@ def _layer_analysis(cond: Condition, region: Region, gains, Z, viol, best_val) -
         eps = cond.epsilon
         width = eps * np.arctanh(np.minimum(b / kd, 1 - 1e-16))
         e = np.linspace(0, float(width.max()) * 1.2 + 1e-12, 200001)
-        sup = [float(np.max(b * e - kd[i] * e * np.tanh(e / eps) - k4[i] * e**2)) for i in range(2)]
+        sup = [float(np.max(b * e - kd[i] * e * pm.tanh(e / eps) - k4[i] * e**2)) for i in range(2)]
         out.update(kind="tanh boundary layer", epsilon=eps, layer_half_width=width.tolist(),
                    layer_rule="L_dot > 0 needs |e_c,i| < eps * atanh(b_d / k_d,i) for some i "
                               "(e_i (taud_i - k_d,i tanh(e_i/eps)) > 0 only there)")

@@ -16,6 +16,11 @@ Contract (every command that writes files uses :class:`OutputSet`):
   the command declared its names; a staged folder (``figures/``) replaces the
   old one as a unit.  Nothing else in DIR is touched: user files survive, and
   ``--out .`` in a checkout can never delete anything but the command's own files.
+* **Equivalent means unchanged.**  A staged file whose existing counterpart is *equivalent* (the
+  numbers within a stated relative tolerance, a figure within a pixel tolerance:
+  :mod:`toolbox.core.equivalence`) keeps the old bytes, and the command says so on stderr
+  (``kept N existing file(s) ...``): regenerating committed reports on another CPU family leaves
+  ``git status`` clean instead of moving last digits.  ``keep_equivalent=False`` turns this off.
 * **All old or all new.**  Before a name is replaced its old entry is kept (a hard
   link for files, a rename for folders) in ``DIR/.tmp-old-*``; if a move fails
   the names already moved are put back, so a failure leaves the previous set
@@ -33,6 +38,7 @@ import errno
 import os
 import shutil
 import stat
+import sys
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -47,6 +53,9 @@ DIR_MODE = 0o755
 
 # errors that mean "this place cannot take the files", whatever path they name
 _WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG}
+# files larger than this are always replaced (only byte-identical files could be kept, and reading two
+# copies of a big table to find out costs more than the rename)
+_KEEP_MAX_BYTES = 64 * 2**20
 
 
 def _describe_os_error(exc: OSError) -> str:
@@ -161,11 +170,16 @@ class OutputSet:
     computation; the order of the concrete names is the order of the commit (list a
     file that indexes another one last, e.g. ``("result.npz", "metrics.json")``)."""
 
-    def __init__(self, out, *, files: Iterable[str] = (), subdirs: Iterable[str] = (), flag: str = "--out"):
+    def __init__(self, out, *, files: Iterable[str] = (), subdirs: Iterable[str] = (), flag: str = "--out",
+                 keep_equivalent: bool = True, quiet: bool = False):
         self.raw = out
         self.flag = flag
         self.files = tuple(files)
         self.subdirs = tuple(subdirs)
+        self.keep_equivalent = keep_equivalent
+        self.quiet = quiet
+        #: after a commit: the files whose old content was kept (equivalent, not identical)
+        self.kept_equivalent: list[str] = []
         self._checked = False
 
     @property
@@ -237,6 +251,8 @@ class OutputSet:
             raise self._write_error(exc) from None
         try:
             yield Stage(root, self)
+            if self.keep_equivalent:
+                self._keep_equivalent(root)
             self._finish(root)
             self._commit(root)
             ok = True
@@ -285,6 +301,37 @@ class OutputSet:
     def _write_error(self, exc: OSError) -> UsageError:
         return UsageError(f"{self.flag} {os.fspath(self.raw)}: could not write the outputs "
                           f"({_describe_os_error(exc)}); the previous outputs are unchanged")
+
+    def _keep_equivalent(self, root: Path) -> None:
+        """Put the old bytes back into the stage for every staged file whose existing counterpart in
+        ``out`` is equivalent to it but not identical (:mod:`toolbox.core.equivalence`: numbers within
+        a stated relative tolerance, figures within a pixel tolerance), so that regenerating on another
+        CPU family leaves committed files untouched; the names are recorded and printed."""
+        from toolbox.core.equivalence import describe_rule, equivalent  # noqa: PLC0415
+
+        out = self.out
+        kept = []
+        for dirpath, _dirnames, filenames in os.walk(root):
+            for fn in sorted(filenames):
+                staged = Path(dirpath) / fn
+                rel = staged.relative_to(root)
+                old_path = out / rel
+                try:
+                    st = old_path.lstat()
+                except OSError:
+                    continue
+                if not stat.S_ISREG(st.st_mode) or st.st_size > _KEEP_MAX_BYTES:
+                    continue
+                new = staged.read_bytes()
+                old = old_path.read_bytes()
+                if old != new and equivalent(rel.name, old, new):
+                    staged.write_bytes(old)
+                    kept.append(rel.as_posix())
+        self.kept_equivalent = kept
+        if kept and not self.quiet:
+            names = ", ".join(kept[:8]) + (f" and {len(kept) - 8} more" if len(kept) > 8 else "")
+            sys.stderr.write(f"kept {len(kept)} existing file(s) in {os.fspath(self.raw)} whose new content is "
+                             f"equivalent ({describe_rule()}): {names}\n")
 
     def _finish(self, root: Path) -> None:
         """fsync every staged file, set modes 0644 / 0755, check every name is owned."""

@@ -406,11 +406,30 @@ def _design_place(p: np.ndarray, v_r: float, omega_r: float, d: float) -> Kinema
     )
 
 
+#: a projection error below this (relative, Frobenius) is rounding and is reported as 0.0
+PROJECTION_ROUNDING = 1e-12
+
+#: the design points the LQR design accepts, in SI units: lo <= |v_r| <= hi, |omega_r| <= hi, |d| <= hi
+LQR_SCALE_RANGE = (1e-6, 1e6)
+
+
 def _design_lqr(Q: np.ndarray, R: np.ndarray, v_r: float, omega_r: float, d: float) -> KinematicDesign:
     import control
 
     A0, B0 = error_dynamics_matrices(v_r, omega_r, d)
     point = f"v_r = {v_r:g}, omega_r = {omega_r:g}, d = {d:g}"
+    # Decided before the solver runs, by the design point alone: far outside these ranges the Riccati
+    # solution spans > 1e12 in magnitude, and whether scipy's QZ returns "no solution", a huge gain or
+    # a plausible one depends on the CPU's BLAS kernel (seen: v_r = 1e-38 refused on Intel/AVX-512,
+    # accepted with a diverging loop on AMD/AVX2).  A verdict must not depend on the machine.
+    lo, hi = LQR_SCALE_RANGE
+    bad_scale = [f"|{n}| = {abs(x):g}" for n, x in (("v_r", v_r),) if not lo <= abs(x) <= hi]
+    bad_scale += [f"|{n}| = {abs(x):g}" for n, x in (("omega_r", omega_r), ("d", d)) if abs(x) > hi]
+    if bad_scale:
+        raise DesignError(f"the LQR design has no finite Riccati solution at {point} that double precision can "
+                          f"resolve ({', '.join(bad_scale)}; the design needs {lo:g} <= |v_r| <= {hi:g} m/s and "
+                          f"|omega_r| <= {hi:g} rad/s, |d| <= {hi:g} m): the linearised error dynamics are too "
+                          "badly scaled at this design point")
     try:
         with np.errstate(all="ignore"):  # scipy's QZ warns on overflow before it gives up
             K, _, E = control.lqr(A0, B0, Q, R, method="scipy")  # dnu = -K e
@@ -430,6 +449,8 @@ def _design_lqr(Q: np.ndarray, R: np.ndarray, v_r: float, omega_r: float, d: flo
                          f"({', '.join(bad)}) at v_r = {v_r:g}, omega_r = {omega_r:g}: choose other Q, R")
     K_struct = kanayama_gain_matrix(k1, k2, k3, v_r)
     proj = float(np.linalg.norm(K_full - K_struct) / np.linalg.norm(K_full))
+    if proj < PROJECTION_ROUNDING:  # exact up to rounding: its digits are the BLAS kernel's, not the design's
+        proj = 0.0
     poles = _sorted_poles(np.linalg.eigvals(A0 + B0 @ K_struct))
     notes = []
     if proj > 1e-9:

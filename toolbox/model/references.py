@@ -38,6 +38,7 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
+from toolbox.core import portable as pm
 from toolbox.core.checks import as_float, show
 from toolbox.errors import UsageError
 
@@ -113,7 +114,7 @@ def _unicycle_columns(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray, theta: np.
     ``v = |p1|``, ``omega = (p1 x p2) / v^2``, ``vdot = (p1 . p2) / v`` and
     ``omegadot = (p1 x p3) / v^2 - 2 (p1 x p2) vdot / v^3``.
     """
-    v = np.hypot(p1[:, 0], p1[:, 1])
+    v = pm.hypot(p1[:, 0], p1[:, 1])
     cross12 = p1[:, 0] * p2[:, 1] - p1[:, 1] * p2[:, 0]
     dot12 = p1[:, 0] * p2[:, 0] + p1[:, 1] * p2[:, 1]
     cross13 = p1[:, 0] * p3[:, 1] - p1[:, 1] * p3[:, 0]
@@ -131,7 +132,7 @@ def _heading_about(centre_angle: float, d: np.ndarray) -> np.ndarray:
     c, s = math.cos(centre_angle), math.sin(centre_angle)
     along = c * d[:, 0] + s * d[:, 1]
     across = c * d[:, 1] - s * d[:, 0]
-    return centre_angle + np.arctan2(across, along)
+    return centre_angle + pm.arctan2(across, along)
 
 
 def _branch_offset(theta0: float) -> float:
@@ -247,8 +248,8 @@ class Circle(Reference):
         alpha0 = theta0 - sign * math.pi / 2  # same point, angle consistent with theta0
         alpha = alpha0 + self.omega * t
         out = np.zeros((t.size, 7))
-        out[:, 0] = self.cx + self.radius * np.cos(alpha)
-        out[:, 1] = self.cy + self.radius * np.sin(alpha)
+        out[:, 0] = self.cx + self.radius * pm.cos(alpha)
+        out[:, 1] = self.cy + self.radius * pm.sin(alpha)
         out[:, 2] = theta0 + self.omega * t
         out[:, 3] = self.speed
         out[:, 4] = self.omega
@@ -311,13 +312,13 @@ class Ellipse(Reference):
     def radius_at(self, psi: Any) -> np.ndarray:
         """``rho(psi)``: distance from the centre to the ellipse at polar angle ``psi``."""
         psi = np.asarray(psi, dtype=float)
-        return self.a * self.b / np.sqrt((self.b * np.cos(psi)) ** 2 + (self.a * np.sin(psi)) ** 2)
+        return self.a * self.b / np.sqrt((self.b * pm.cos(psi)) ** 2 + (self.a * pm.sin(psi)) ** 2)
 
     def _rho_derivatives(self, psi: np.ndarray) -> tuple[np.ndarray, ...]:
         a, b = self.a, self.b
         k = a * a - b * b
-        s2, c2 = np.sin(2 * psi), np.cos(2 * psi)
-        g = b * b + k * np.sin(psi) ** 2
+        s2, c2 = pm.sin(2 * psi), pm.cos(2 * psi)
+        g = b * b + k * pm.sin(psi) ** 2
         g1 = k * s2
         g2 = 2 * k * c2
         g3 = -4 * k * s2
@@ -334,13 +335,13 @@ class Ellipse(Reference):
         rate = sign * self.rate  # psidot
         psi = self.start_angle + rate * t
         rho, r1, r2, r3 = self._rho_derivatives(psi)
-        u = np.column_stack([np.cos(psi), np.sin(psi)])
+        u = np.column_stack([pm.cos(psi), pm.sin(psi)])
         n = np.column_stack([-u[:, 1], u[:, 0]])
         pos = np.array([self.cx, self.cy]) + rho[:, None] * u
         p1 = rate * (r1[:, None] * u + rho[:, None] * n)
         p2 = rate**2 * ((r2 - rho)[:, None] * u + (2 * r1)[:, None] * n)
         p3 = rate**3 * ((r3 - 3 * r1)[:, None] * u + (3 * r2 - rho)[:, None] * n)
-        theta = psi + np.arctan2(sign * rho, sign * r1)
+        theta = psi + pm.arctan2(sign * rho, sign * r1)
         rho0, r10 = (float(x[0]) for x in self._rho_derivatives(np.array([self.start_angle]))[:2])
         theta += _branch_offset(self.start_angle + math.atan2(sign * rho0, sign * r10))
         return _unicycle_columns(p1, p2, p3, theta, pos)
@@ -394,10 +395,10 @@ class FigureEight(Reference):
 
     def _derivs(self, phi: np.ndarray, c: float):
         a, b = self.a, self.b
-        pos = np.column_stack([self.cx + a * np.sin(phi), self.cy + b * np.sin(2 * phi)])
-        p1 = c * np.column_stack([a * np.cos(phi), 2 * b * np.cos(2 * phi)])
-        p2 = c**2 * np.column_stack([-a * np.sin(phi), -4 * b * np.sin(2 * phi)])
-        p3 = c**3 * np.column_stack([-a * np.cos(phi), -8 * b * np.cos(2 * phi)])
+        pos = np.column_stack([self.cx + a * pm.sin(phi), self.cy + b * pm.sin(2 * phi)])
+        p1 = c * np.column_stack([a * pm.cos(phi), 2 * b * pm.cos(2 * phi)])
+        p2 = c**2 * np.column_stack([-a * pm.sin(phi), -4 * b * pm.sin(2 * phi)])
+        p3 = c**3 * np.column_stack([-a * pm.cos(phi), -8 * b * pm.cos(2 * phi)])
         return pos, p1, p2, p3
 
     def sample(self, t: Any) -> np.ndarray:
@@ -493,7 +494,7 @@ class Waypoints(Reference):
         distinct = np.unique(pts, axis=0)
         if len(distinct) < 3:
             problems.append(f"need at least 3 distinct points, got {len(distinct)}")
-        seg = np.hypot(*np.diff(pts, axis=0).T)
+        seg = pm.hypot(*np.diff(pts, axis=0).T)
         scale = 1.0 + np.abs(pts).max()
         zero = [i for i, L in enumerate(seg) if L <= 1e-12 * scale and not (self.closed and i == len(seg) - 1)]
         if zero:
@@ -504,7 +505,7 @@ class Waypoints(Reference):
     def _build(self, pts: np.ndarray, problems: list[str]) -> None:
         closed = bool(self.closed)
         nodes = np.vstack([pts, pts[:1]]) if closed else pts
-        h = np.hypot(*np.diff(nodes, axis=0).T)
+        h = pm.hypot(*np.diff(nodes, axis=0).T)
         if closed and h[-1] <= 1e-12 * (1.0 + np.abs(pts).max()):
             problems.append("zero-length closing segment")
             return
@@ -547,11 +548,11 @@ class Waypoints(Reference):
         s_inc = self._arc(lo, hi)
         s_grid = np.concatenate([[0.0], np.cumsum(s_inc)])
         d1 = self._eval(u_grid, 1)
-        speed_u = np.hypot(d1[:, 0], d1[:, 1])
+        speed_u = pm.hypot(d1[:, 0], d1[:, 1])
         if speed_u.min() <= 1e-6 * speed_u.max():
             problems.append("the spline through these points has a cusp (|dp/du| = 0): heading undefined, v_r = 0")
             return
-        theta_grid = np.unwrap(np.arctan2(d1[:, 1], d1[:, 0]))
+        theta_grid = np.unwrap(pm.arctan2(d1[:, 1], d1[:, 0]))
         if np.abs(np.diff(theta_grid)).max() > math.pi / 4:
             problems.append("the spline turns too sharply between waypoints (near-cusp); space the points more evenly")
             return
@@ -587,7 +588,7 @@ class Waypoints(Reference):
         if segq is None:
             segq = np.repeat(self._segment(mid), len(_GL_X))
         d = self._eval(uq, 1, segq)
-        f = np.hypot(d[:, 0], d[:, 1]).reshape(-1, len(_GL_X))
+        f = pm.hypot(d[:, 0], d[:, 1]).reshape(-1, len(_GL_X))
         return half * (f @ _GL_W)
 
     @property
@@ -633,7 +634,7 @@ class Waypoints(Reference):
             dy = cy1 + x * (2 * cy2 + 3 * x * cy3)
             F = s_lo + half * (np.sqrt(dx * dx + dy * dy) @ _GL_W) - s
             bb = b[:, None]
-            sp = np.hypot(cx1 + bb * (2 * cx2 + 3 * bb * cx3), cy1 + bb * (2 * cy2 + 3 * bb * cy3))[:, 0]
+            sp = pm.hypot(cx1 + bb * (2 * cx2 + 3 * bb * cx3), cy1 + bb * (2 * cy2 + 3 * bb * cy3))[:, 0]
             b = np.clip(b - F / sp, a, b_max)
             if np.abs(F).max(initial=0.0) < tol:
                 break
@@ -656,13 +657,13 @@ class Waypoints(Reference):
         u, seg = self._u_of_s(s)
         pos = self._eval(u, 0, seg)
         d1, d2, d3 = (self._eval(u, k, seg) for k in (1, 2, 3))
-        n = np.hypot(d1[:, 0], d1[:, 1])
+        n = pm.hypot(d1[:, 0], d1[:, 1])
         cr12 = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
         cr13 = d1[:, 0] * d3[:, 1] - d1[:, 1] * d3[:, 0]
         dot12 = d1[:, 0] * d2[:, 0] + d1[:, 1] * d2[:, 1]
         kappa = cr12 / n**3
         dkappa_du = cr13 / n**3 - 3 * cr12 * dot12 / n**5
-        raw = np.arctan2(d1[:, 1], d1[:, 0])
+        raw = pm.arctan2(d1[:, 1], d1[:, 0])
         guess = np.interp(u, self._u_grid, self._theta_grid)
         theta = raw + TWO_PI * np.round((guess - raw) / TWO_PI)
         if self.closed:

@@ -297,8 +297,10 @@ def _figure(w: float, h: float):
 
 
 def _png(fig) -> bytes:
+    from toolbox.report.figures import png_metadata  # noqa: PLC0415
+
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, metadata={"Software": None})
+    fig.savefig(buf, format="png", dpi=90, metadata=png_metadata(fig))
     return buf.getvalue()
 
 

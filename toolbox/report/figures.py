@@ -51,6 +51,7 @@ __all__ = [
     "paper_figure",
     "render_jobs",
     "save_figure",
+    "png_metadata",
     "study_figure_jobs",
     "tradeoff_figure",
     "compute_cost_figure",
@@ -496,18 +497,37 @@ def save_figure(fig: Figure, directory: str | Path, stem: str, *, dpi: int = 100
     out = {}
     for fmt in formats:
         path = directory / f"{stem}.{fmt}"
-        fig.savefig(path, dpi=dpi, format=fmt, metadata=_metadata(fmt))
+        fig.savefig(path, dpi=dpi, format=fmt, metadata=_metadata(fmt, fig))
         out[fmt] = path
     return out
 
 
-def _metadata(fmt: str) -> dict:
+def _metadata(fmt: str, fig: Figure | None = None) -> dict:
     # no dates in the files: a regenerated report differs only where the numbers do
     if fmt == "svg":
         return {"Date": None}
     if fmt == "png":
-        return {"Software": None}
+        return png_metadata(fig) if fig is not None else {"Software": None}
     return {}
+
+
+def figure_text(fig: Figure) -> list[str]:
+    """Every visible string drawn in ``fig`` (titles, labels, tick labels, legends, annotations), in
+    drawing order; tick labels exist only after a draw, so the figure is laid out first (no pixels)."""
+    from matplotlib.text import Text  # noqa: PLC0415
+
+    fig.draw_without_rendering()
+    return [t.get_text() for t in fig.findobj(Text) if t.get_visible() and t.get_text()]
+
+
+def png_metadata(fig: Figure) -> dict:
+    """The PNG text chunks of a toolbox figure: no software/date stamp, and ``nhbot-text``, a digest of
+    :func:`figure_text`.  :mod:`toolbox.core.equivalence` compares PNGs by pixels within a tolerance and
+    their text chunks exactly, so a figure whose any label, title or tick changed is always rewritten."""
+    import hashlib  # noqa: PLC0415
+
+    digest = hashlib.sha256("\x1f".join(figure_text(fig)).encode("utf-8")).hexdigest()[:32]
+    return {"Software": None, "nhbot-text": digest}
 
 
 # --------------------------------------------------------------------------- the study's figures

@@ -347,6 +347,8 @@ def layer_figure(c: dict, pts: dict):
 def draw_figures(run: VerifyRun, out: Path) -> list[str]:
     """PNG figures into the folder ``out``; returns their file names (matplotlib is imported here only)."""
     names = []
+    from toolbox.report.figures import png_metadata  # noqa: PLC0415
+
     for scen in dict.fromkeys(k[0] for k in run.arrays):
         fig = lyapunov_run_figure(scen, {ctrl: a for (sc, ctrl), a in run.arrays.items() if sc == scen})
         name = figure_name(scen)
@@ -354,17 +356,19 @@ def draw_figures(run: VerifyRun, out: Path) -> list[str]:
         while name in names:  # two TOML files of the same stem
             name = figure_name(f"{scen}-{k}")
             k += 1
-        fig.savefig(out / name, dpi=110)
+        fig.savefig(out / name, dpi=110, metadata=png_metadata(fig))
         names.append(name)
     if run.checks:
-        region_checks_figure(run.checks).savefig(out / "region_checks.png", dpi=110)
+        fig = region_checks_figure(run.checks)
+        fig.savefig(out / "region_checks.png", dpi=110, metadata=png_metadata(fig))
         names.append("region_checks.png")
     for i, c in enumerate(run.checks):
         pts = run.points.get(i)
         if not c.get("analysis") or pts is None or not pts["violating"].any():
             continue
         name = f"region_layer_{i}.png"
-        layer_figure(c, pts).savefig(out / name, dpi=110)
+        fig = layer_figure(c, pts)
+        fig.savefig(out / name, dpi=110, metadata=png_metadata(fig))
         names.append(name)
     return names
 

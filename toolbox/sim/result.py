@@ -39,6 +39,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from toolbox.core import portable as pm
 from toolbox.core import jsonio
 from toolbox.errors import UsageError
 from toolbox.model.references import COLUMNS as REFERENCE_COLUMNS
@@ -282,7 +283,7 @@ class SimulationResult:
             e = np.sqrt(dx * dx + dy * dy)
             if not (np.isfinite(e.sum()) and (e.size == 0 or e.min() >= _TINY_ERROR)):
                 bad = ~((e >= _TINY_ERROR) & (e <= _HUGE))
-                e[bad] = np.hypot(dx[bad], dy[bad])
+                e[bad] = pm.hypot(dx[bad], dy[bad])
         return e
 
     @property
@@ -291,7 +292,7 @@ class SimulationResult:
         with ``e3 = theta_r - theta`` wrapped to ``(-pi, pi]``; shape (N+1, 3)."""
         dx = self.reference[:, 0] - self.q[:, 0]
         dy = self.reference[:, 1] - self.q[:, 1]
-        c, s = np.cos(self.q[:, 2]), np.sin(self.q[:, 2])
+        c, s = pm.cos(self.q[:, 2]), pm.sin(self.q[:, 2])
         return np.column_stack([c * dx + s * dy, -s * dx + c * dy,
                                 wrap_angle(self.reference[:, 2] - self.q[:, 2])])
 

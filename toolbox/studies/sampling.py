@@ -25,9 +25,11 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
+
 from scipy import special
 
 from toolbox.core import checks
+from toolbox.core import portable as pm
 
 __all__ = ["DISTRIBUTIONS", "METHODS", "Distribution", "Fixed", "Uniform", "Normal", "LogNormal", "Choice",
            "parse_distribution", "uniforms"]
@@ -114,7 +116,7 @@ class LogNormal(Distribution):
         mu = math.log(self.median)
         a = _phi((math.log(self.low) - mu) / self.sigma) if self.low > 0 else 0.0
         b = _phi((math.log(self.high) - mu) / self.sigma) if math.isfinite(self.high) else 1.0
-        x = np.exp(mu + self.sigma * special.ndtri(_clip(a + (b - a) * np.asarray(u))))
+        x = pm.exp(mu + self.sigma * special.ndtri(_clip(a + (b - a) * np.asarray(u))))
         return np.clip(x, self.low, self.high)
 
     def support(self):
