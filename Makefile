@@ -14,7 +14,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: study test test-fast lint derivation bench verify clean-cache campaign
+.PHONY: study test test-fast lint derivation bench verify clean-cache campaign check-reproducible
 
 $(STAMP): pyproject.toml requirements.lock
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or run: make PYTHON=python3 ...)"; exit 2; }
@@ -44,6 +44,16 @@ CAMPAIGN_ARGS ?=
 campaign: $(STAMP)
 	$(PY) -m toolbox campaign campaigns/paper.toml --out reports/campaign --threads 2 $(CAMPAIGN_ARGS)
 	$(PY) -m toolbox campaign campaigns/baselines.toml --out reports/campaign-baselines --threads 2 $(CAMPAIGN_ARGS)
+
+# `make study` with NumPy's other SIMD dispatch path (the best x86-64 feature group this CPU has,
+# X86_V4 on AVX-512 machines, X86_V3 on AVX2 ones, disabled through NPY_DISABLE_CPU_FEATURES), then
+# fail if any committed report changed: the committed outputs must not depend on the CPU (README,
+# "The same answer on every machine").  .ci/run runs it after the tests.
+check-reproducible: $(STAMP)
+	@git diff --quiet -- reports || { echo "check-reproducible: reports/ has uncommitted changes before the run"; exit 2; }
+	NPY_DISABLE_CPU_FEATURES="$$($(PY) -c 'from numpy._core._multiarray_umath import __cpu_features__ as f; print(next((g for g in ("X86_V4", "X86_V3") if f.get(g)), ""))')" \
+		$(MAKE) --no-print-directory study
+	@git status --porcelain -- reports | grep . && { echo "check-reproducible: make study with the other dispatch path changed the committed reports above"; exit 1; } || echo "check-reproducible: reports/ unchanged"
 
 test: $(STAMP)
 	$(PY) -m pytest -n 2 -q

@@ -65,14 +65,31 @@ def _other_dispatch_env() -> dict[str, str] | None:
     return None
 
 
-_PROBE = r"""
+# every NumPy transcendental ufunc moved one ULP up (what another CPU's vector kernels look like)
+_PERTURB = r"""
+class _Moved:
+    def __init__(self, f):
+        self.f = f
+
+    def __call__(self, *a, **k):
+        r = self.f(*a, **k)
+        if isinstance(r, (np.ndarray, np.floating)) and r.dtype == np.float64:
+            return np.nextafter(r, np.inf, out=r) if "out" in k else np.nextafter(r, np.inf)
+        return r
+
+    def __getattr__(self, name):
+        return getattr(self.f, name)
+
+
+for _name in ("sin", "cos", "tan", "tanh", "exp", "log", "arctan2", "arctan", "hypot", "power"):
+    setattr(np, _name, _Moved(getattr(np, _name)))
+"""
+
+_PROBE = "PERTURB = " + repr(_PERTURB) + r"""
 import hashlib, json, sys
 import numpy as np
 if "perturb" in sys.argv:  # a CPU whose vector libm rounds differently: every result one ULP up
-    for _name in ("sin", "cos", "tan", "tanh", "exp", "log", "arctan2", "arctan", "hypot", "power"):
-        def _wrap(f):
-            return lambda *a, **k: np.nextafter(f(*a, **k), np.inf)
-        setattr(np, _name, _wrap(getattr(np, _name)))
+    exec(PERTURB)
 from toolbox.core import portable
 from toolbox.model.scenario import load_scenario
 x = np.linspace(-40.0, 40.0, 40001)
@@ -259,3 +276,40 @@ def test_lqr_design_points_inside_the_range_design(v_r):
 
     g = design_kinematic_gains(v_r=v_r, method="lqr")
     assert g.k1 > 0 and g.k2 > 0 and g.k3 > 0
+
+
+# ----------------------------------------------------------------------------- a pipeline on both paths
+_PERTURB_SITE = "import numpy as np\n" + _PERTURB
+
+
+@pytest.mark.slow
+def test_verify_and_linearize_outputs_stay_untouched_on_the_other_dispatch_path(tmp_path, run_cli_subprocess):
+    """What `make check-reproducible` does for the whole study, on two commands: run them, then run
+    them again into the same --out with NumPy's other SIMD path forced and, on top, every NumPy
+    transcendental ufunc moved one ULP (an AVX-512 SVML kernel's kind of difference); no committed
+    kind of file may change its bytes."""
+    env_other = _other_dispatch_env()
+    assert env_other is not None
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_PERTURB_SITE)
+    env_other = {"NPY_DISABLE_CPU_FEATURES": env_other["NPY_DISABLE_CPU_FEATURES"],
+                 "PYTHONPATH": os.pathsep.join([str(ROOT), str(site)])}
+    probe = subprocess.run([sys.executable, "-c", "import numpy as np; print(type(np.sin).__name__)"],
+                           env={**os.environ, **env_other}, capture_output=True, text=True, cwd=tmp_path)
+    assert probe.stdout.strip() == "_Moved", probe.stderr  # the perturbation is in effect in the runs
+    commands = [["verify", "--scenario", "ellipse", "--controller", "nn", "--samples", "2000", "--starts", "1"],
+                ["linearize"]]
+    outs = [tmp_path / "verify", tmp_path / "control"]
+    for argv, out in zip(commands, outs):
+        r = run_cli_subprocess([*argv, "--out", out], timeout=900)
+        assert r.code == 0, r.stderr
+    before = {p: p.read_bytes() for o in outs for p in sorted(o.rglob("*")) if p.is_file()
+              and p.name != "provenance.json"}
+    assert any(p.suffix == ".png" for p in before) and any(p.suffix == ".json" for p in before)
+    for argv, out in zip(commands, outs):
+        r = run_cli_subprocess([*argv, "--out", out], env=env_other, timeout=900)
+        assert r.code == 0, r.stderr
+    after = {p: p.read_bytes() for p in before}
+    changed = [str(p.relative_to(tmp_path)) for p in before if before[p] != after[p]]
+    assert not changed, changed

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from toolbox.core.equivalence import json_equivalent
 from toolbox.design import gains as gd
 from toolbox.design import linearize as lz
 from toolbox.errors import UsageError
@@ -167,7 +168,8 @@ def test_study_gain_sets_reproduce_the_committed_designs():
     committed = json.loads((Path(__file__).resolve().parent.parent / "reports" / "control" / "gains.json").read_text())
     for name, designs in committed["designs"].items():
         fresh = {k: v["design"] for k, v in gain_study.study_gain_sets(name).items()}
-        assert json.loads(json.dumps(fresh)) == designs, name
+        # the committed file is regenerated on any CPU: equal under the output writer's rule (1e-8)
+        assert json_equivalent(json.loads(json.dumps(fresh)), designs), name
         assert list(gd.operating_point(gain_study._scenario(name))) == committed["operating_points"][name]
     assert committed["spec"]["place"] == gain_study.STUDY_PLACE
 
@@ -200,5 +202,5 @@ def test_gains_study_reproduces_the_committed_report_exactly():
     fresh = json.loads(json.dumps(gain_study.run_gains_study(epsilon=committed["epsilon"]), default=_plain))
     assert len(fresh["rows"]) == len(committed["rows"]) == 24
     for a, b in zip(fresh["rows"], committed["rows"]):
-        assert a == b, (a["scenario"], a["gains"], a["robust"])
-    assert fresh == committed
+        assert json_equivalent(a, b), (a["scenario"], a["gains"], a["robust"])
+    assert json_equivalent(fresh, committed)

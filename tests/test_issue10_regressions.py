@@ -138,8 +138,11 @@ def test_lqr_design_at_a_normal_point_is_unchanged():
     from toolbox.core import jsonio
     from toolbox.studies.gain_study import study_gain_sets
 
+    from toolbox.core.equivalence import json_equivalent
+
     committed = jsonio.loads((ROOT / "reports" / "control" / "gains.json").read_text())["designs"]["line"]["lqr"]
-    assert jsonio.dumps(study_gain_sets("line")["lqr"]["design"]) == jsonio.dumps(committed)
+    fresh = jsonio.loads(jsonio.dumps(study_gain_sets("line")["lqr"]["design"]))
+    assert json_equivalent(fresh, committed)  # the output writer's rule: committed on another CPU
 
 
 # ----------------------------------------------------------------------------- 3. bench on a diverging run

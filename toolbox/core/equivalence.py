@@ -47,7 +47,8 @@ import re
 from pathlib import PurePath
 from typing import Any
 
-__all__ = ["RTOL", "PNG_MAX_PIXEL_FRACTION", "PNG_MAX_RMS", "equivalent", "numbers_close", "describe_rule"]
+__all__ = ["RTOL", "PNG_MAX_PIXEL_FRACTION", "PNG_MAX_RMS", "equivalent", "json_equivalent", "numbers_close",
+           "describe_rule"]
 
 #: relative tolerance of two floats that count as the same number: above the spread that BLAS kernels
 #: give LAPACK's results (~1e-13 relative, and ~sqrt(eps) = 1.5e-8 times the conditioning for a
@@ -103,6 +104,12 @@ def equivalent(name: str | PurePath, old: bytes, new: bytes) -> bool:
 
 
 # ----------------------------------------------------------------------------- JSON and CSV
+def json_equivalent(a: Any, b: Any) -> bool:
+    """The JSON rule on parsed documents (plain ``dict``/``list``/numbers, as :func:`json.loads` gives):
+    what a test compares a fresh computation with a committed file by."""
+    return _json_equal(a, b)
+
+
 def _numeric_scale(a: list) -> float | None:
     """The largest finite magnitude in ``a`` if ``a`` is a numeric array (items: numbers, None for a
     non-finite entry, or numeric arrays), else None."""
