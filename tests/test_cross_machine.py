@@ -313,3 +313,17 @@ def test_verify_and_linearize_outputs_stay_untouched_on_the_other_dispatch_path(
     after = {p: p.read_bytes() for p in before}
     changed = [str(p.relative_to(tmp_path)) for p in before if before[p] != after[p]]
     assert not changed, changed
+
+
+def test_parquet_tables_by_column():
+    import pyarrow as pa  # the test extra installs it (requirements.lock)
+    import pyarrow.parquet as pq
+
+    def table(x, names=("nn", "kinematic")):
+        buf = io.BytesIO()
+        pq.write_table(pa.table({"controller": list(names), "iae": x, "n": [1, 2]}), buf)
+        return buf.getvalue()
+    base = table([0.1234567890123, 2.0])
+    assert equivalence.equivalent("c.parquet", base, table([0.1234567890123 * (1 + 1e-13), 2.0]))
+    assert not equivalence.equivalent("c.parquet", base, table([0.1235, 2.0]))
+    assert not equivalence.equivalent("c.parquet", base, table([0.1234567890123, 2.0], names=("nn", "lqr")))

@@ -32,7 +32,9 @@ The rules (``equivalent(name, old, new)``; identical bytes are always equivalent
   :data:`PNG_MAX_RMS` (0–255 scale), the kind of test matplotlib's own image comparison uses.  A curve
   moved by 1e-15 relative changes a few hundred antialiased edge pixels; a curve that moved visibly
   changes thousands.
-* Anything else (``.npz``, ``.parquet``, ``.so``, ...): identical bytes only.
+* **Parquet** (``.parquet``, when pyarrow is installed): the same schema (names, types, metadata)
+  and rows; float columns by the JSON rule for floats (each value on its own), others exactly.
+* Anything else (``.npz``, ``.so``, ...): identical bytes only.
 
 A file that cannot be parsed as its kind is simply not equivalent (the new one is written).
 """
@@ -98,7 +100,9 @@ def equivalent(name: str | PurePath, old: bytes, new: bytes) -> bool:
             return _text_equal(old.decode("utf-8"), new.decode("utf-8"))
         if suffix == ".png":
             return _png_equal(old, new)
-    except (ValueError, UnicodeDecodeError, OSError, SyntaxError):
+        if suffix == ".parquet":
+            return _parquet_equal(old, new)
+    except (ValueError, UnicodeDecodeError, OSError, SyntaxError, ImportError):
         return False
     return False
 
@@ -230,3 +234,28 @@ def _png_equal(a: bytes, b: bytes) -> bool:
         return False
     rms = float(np.sqrt(np.mean(diff.astype(np.float64) ** 2)))
     return rms <= PNG_MAX_RMS
+
+
+# ----------------------------------------------------------------------------- tables
+def _parquet_equal(a: bytes, b: bytes) -> bool:
+    import numpy as np  # noqa: PLC0415
+    import pyarrow as pa  # noqa: PLC0415
+    import pyarrow.parquet as pq  # noqa: PLC0415
+
+    ta, tb = pq.read_table(pa.BufferReader(a)), pq.read_table(pa.BufferReader(b))
+    if not ta.schema.equals(tb.schema, check_metadata=True) or ta.num_rows != tb.num_rows:
+        return False
+    for name in ta.column_names:
+        ca, cb = ta.column(name), tb.column(name)
+        if ca.equals(cb):
+            continue
+        if not pa.types.is_floating(ca.type):
+            return False
+        x = ca.to_numpy(zero_copy_only=False).astype(np.float64)
+        y = cb.to_numpy(zero_copy_only=False).astype(np.float64)
+        same = (x == y) | (np.isnan(x) & np.isnan(y))
+        with np.errstate(invalid="ignore"):
+            close = np.abs(x - y) <= RTOL * np.maximum(np.abs(x), np.abs(y))
+        if not np.all(same | close):
+            return False
+    return True
