@@ -20,6 +20,9 @@ Everything a user needs for a simulation is one attribute away::
   ``path/to/robot.py:function``) checked and made usable as ``plant_model=``/``controller_model=``
   (:mod:`toolbox.model.loader`); ``run_campaign(spec, ...)``: a robustness campaign
   (:mod:`toolbox.studies.campaign`);
+* ``make_controller(name, scenario=..., model=..., **options)``: any registered controller as a
+  step-wise object for a plant of your own (``ctl.reset()``, ``tau = ctl.step(t, q, nu)``,
+  ``ctl.state``, ``ctl.control_period``; :mod:`toolbox.sim.stepwise`);
 * ``UsageError``: bad user input, a ``ValueError`` naming every problem (:mod:`toolbox.errors`).
 
 Importing :mod:`toolbox` is cheap: nothing of the toolbox is imported until a name is first
@@ -47,6 +50,7 @@ _EXPORTS: dict[str, str] = {
     "UsageError": "toolbox.errors",
     "resolve_model": "toolbox.model.loader",
     "run_campaign": "toolbox.studies.campaign",
+    "make_controller": "toolbox.sim.stepwise",
 }
 
 __all__ = list(_EXPORTS)
