@@ -156,7 +156,6 @@ def test_a_user_model_bit_for_bit(controller):
     _assert_same_run(res, plant, closed_loop(ctl, plant))
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("scenario", list(SCENARIOS))
 @pytest.mark.parametrize("controller", SOLVER_CONTROLLERS)
 def test_nmpc_step_is_the_nmpc_loop_bit_for_bit(controller, scenario):

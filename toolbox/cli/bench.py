@@ -29,7 +29,9 @@ shorter than the scenario's), ``max_state_difference`` (route -> max abs state d
 ``compiled``), ``agreement`` (with tolerances), ``speedup_vs_numpy``,
 ``speedup_vs_python_control``, ``targets``, ``warmup_s``, ``profile``, ``metrics``
 (:func:`~toolbox.analysis.metrics.compute_metrics` timed beside the engine call on fresh results,
-single and batched: :mod:`toolbox.studies.metrics_bench`), ``machine`` (cpu count, python, numpy,
+single and batched: :mod:`toolbox.studies.metrics_bench`), ``stepwise`` (one ``ctl.step`` call of
+:func:`toolbox.make_controller`'s controllers from Python, split into the compiled law and the Python
+around it, beside the engine's step: :mod:`toolbox.studies.stepwise_bench`), ``machine`` (cpu count, python, numpy,
 casadi, control versions, load average), ``notes``.
 
 Exit codes: 0 when every route agrees within its tolerance, 1 when one does not (the files

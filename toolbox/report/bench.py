@@ -104,6 +104,28 @@ def metrics_lines(m: dict | None) -> list[str]:
     return out
 
 
+def stepwise_lines(s: dict | None) -> list[str]:
+    """One ``ctl.step`` call of the step-wise controllers (:mod:`toolbox.studies.stepwise_bench`)."""
+    if not s:
+        return []
+    if "error" in s:
+        return [f"* step-wise controllers not measured: {s['error']}"]
+    out = [f"* `ctl.step(t, q, nu)` of `toolbox.make_controller(...)` from Python, replaying a `{s['scenario']}` run "
+           f"(target <= {_fmt_s(s['target'])} for the compiled laws: "
+           f"{'met' if s['met'] else 'MISSED'}, slowest {_fmt_s(s['measured'])}):"]
+    for name, e in s["controllers"].items():
+        if "law_seconds" in e:
+            out.append(f"  * `{name}`: {_fmt_s(e['step_seconds'])} per call, of which the compiled law "
+                       f"{_fmt_s(e['law_seconds'])} and Python around it {_fmt_s(e['python_seconds'])} (checks, "
+                       f"weight sub-step, reference row, copies); one step of the C engine's whole closed loop: "
+                       f"{_fmt_s(e['engine_step_seconds'])}")
+        else:
+            out.append(f"  * `{name}` (every {e['control_period']:g} s): {_fmt_s(e['step_seconds'])} per call, of "
+                       f"which the solve {_fmt_s(e['solve_seconds'])} and Python around it "
+                       f"{_fmt_s(e['python_seconds'])} (OCP parameters, warm-start shift, solver statistics)")
+    return out
+
+
 def render_markdown(doc: dict, cost: dict | None = None) -> str:
     """``bench.md`` (with the compute-cost section when ``cost``, the ``compute-cost.json`` document, is given)."""
     m = doc["machine"]
@@ -145,6 +167,7 @@ def render_markdown(doc: dict, cost: dict | None = None) -> str:
             f"* Speed-up of the engine call alone: {doc['speedup_call_only']['vs_numpy']:.3g}x vs numpy, "
             f"{doc['speedup_call_only']['vs_python_control']:.3g}x vs python-control."]
     out += metrics_lines(doc.get("metrics"))
+    out += stepwise_lines(doc.get("stepwise"))
     p = doc.get("profile") or {}
     if "error" in p:
         out.append(f"* profile not available: {p['error']}")

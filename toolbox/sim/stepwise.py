@@ -387,6 +387,9 @@ class LawController(StepwiseController):
         self._sl_qnu = slice(0, nq + 2)
         self._i_pay = nq + 9 + p
         self._m = np.zeros(nq + 10 + p)
+        self._mv = memoryview(self._m)  # slice assignment between float64 buffers: ~4x cheaper than numpy's
+        self._W = self._m[self._sl_W]  # the weights live in the law's input (a view): no copy per step
+        self._ref_mv = memoryview(self._ref.reshape(-1))
         self._c = np.array(self.constants)
         self._u = np.zeros(2)
         self._Wdot = np.zeros(p)
@@ -405,7 +408,7 @@ class LawController(StepwiseController):
         """Back to the start (weights ``W0``, no step yet), or to a snapshot ``state``."""
         if state is None:
             self._t = None
-            self._W = self._W0.copy()
+            self._W[:] = self._W0
             self._u[:] = 0.0
             self._Wdot[:] = 0.0
             self._vc[:] = 0.0
@@ -419,7 +422,7 @@ class LawController(StepwiseController):
         if problems:
             raise UsageError(problems)
         self._t = state.t
-        self._W = np.array(state.W, dtype=float)
+        self._W[:] = state.W
         self._Wdot[:] = state.Wdot
         self._u[:] = state.u
         self._vc[:] = state.vc
@@ -451,7 +454,7 @@ class LawController(StepwiseController):
             acc = np.empty((n + 1, self._W.size))
             acc[0] = self._W
             acc[1:] = hw
-            self._W = np.add.accumulate(acc, axis=0)[-1].copy()
+            self._W[:] = np.add.accumulate(acc, axis=0)[-1]
 
     def step(self, t: float, q, nu) -> np.ndarray:
         """The command at time ``t`` (s) for the measured coordinates ``q`` (the pose ``x, y,
@@ -464,8 +467,13 @@ class LawController(StepwiseController):
             fast = (len(q) == self.nq and len(nu) == 2 and math.isfinite(t)
                     and (self._t is None or t > self._t))
             if fast:
-                m[self._sl_q] = q
-                m[self._sl_nu] = nu
+                try:
+                    mv = self._mv
+                    mv[self._sl_q] = q  # a float64 1-D array: a buffer copy
+                    mv[self._sl_nu] = nu
+                except (TypeError, ValueError, NotImplementedError):  # a list, another dtype, a strided view
+                    m[self._sl_q] = q
+                    m[self._sl_nu] = nu
         except (TypeError, ValueError):
             fast = False
         if not fast:  # the full check: raises naming every problem, or accepts a pose-only q
@@ -480,9 +488,8 @@ class LawController(StepwiseController):
             else:
                 self._advance(elapsed)
         k = self._row(t)
-        m[self._sl_W] = self._W
         if k >= 0:
-            m[self._sl_ref] = self._ref[k]
+            self._mv[self._sl_ref] = self._ref_mv[7 * k:7 * k + 7]
             m[self._i_pay] = self._s_payload_list[k]
         else:
             m[self._sl_ref] = self.reference(t)

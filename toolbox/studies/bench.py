@@ -594,6 +594,15 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
     metrics = metrics_cost(lambda: _simulate(settings, scn), lambda: simulate_batch(**kw), repeats=settings.repeats,
                            threads=settings.threads)
 
+    # -- one ctl.step call of the step-wise controllers from Python (toolbox.studies.stepwise_bench)
+    from toolbox.studies.stepwise_bench import stepwise_cost
+
+    _progress("stepwise: ctl.step per call, replaying a run", progress)
+    try:
+        stepwise = stepwise_cost(scn, repeats=settings.repeats, model=ctrl_model, plant_model=pl_model)
+    except Exception as exc:  # noqa: BLE001 - optional like the profile: the bench reports why it is missing
+        stepwise = {"error": f"{type(exc).__name__}: {exc}"}
+
     # -- the campaign engine beside the C batch and a Numba loop (toolbox.studies.campaign_bench)
     campaign: dict[str, Any] = {}
     if settings.campaign and model_kwargs(settings):
@@ -689,6 +698,7 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
         "warmup_s": warmup,
         "profile": profile,
         "metrics": metrics,
+        "stepwise": stepwise,
         "campaign": campaign,
         "settings": asdict(settings),
         "machine": _machine(load_before),
