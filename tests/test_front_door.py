@@ -31,6 +31,7 @@ PUBLIC = {
     "resolve_model": "toolbox.model.loader",
     "run_campaign": "toolbox.studies.campaign",
     "make_controller": "toolbox.sim.stepwise",
+    "make_controller_batch": "toolbox.sim.stepwise_batch",
 }
 
 

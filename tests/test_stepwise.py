@@ -346,3 +346,67 @@ def test_ideal_kinematic_returns_the_velocity_command():
     assert ctl.output == "velocity" and ctl.n_weights == 0
     u = ctl.step(0.0, [0.9, 0.1, 1.5], [0.0, 0.0])
     np.testing.assert_array_equal(u, ctl.state.vc)
+
+
+# --------------------------------------------------------------------------- the batch form
+
+
+@pytest.mark.parametrize("controller", ["nn", "fierro-lewis", "computed-torque"])
+def test_a_batch_is_its_runs_bit_for_bit_and_simulate_batch(controller):
+    over = SCENARIOS["circle"]
+    variations = [{}, {"gains.k1": 2.0, "initial.x": 1.1}, {"params.m": 12.0, "gains.W0": [0.1, 0.2, 0.3]}]
+    if controller == "fierro-lewis":
+        variations[2] = {"params.m": 12.0, "fierro_lewis.F": 20.0}
+    batch = toolbox.make_controller_batch(controller, scenario="circle", variations=variations, overrides=over,
+                                          control_period=0.01, threads=2)
+    results = toolbox.simulate_batch(scenario="circle", controller=controller, variations=variations,
+                                     overrides=over, control_period=0.01)
+    plants = [SimulatorPlant("circle", controller, overrides={**over, **v}, control_period=0.01)
+              for v in variations]
+    singles = [toolbox.make_controller(controller, scenario="circle", overrides={**over, **v}, control_period=0.01)
+               for v in variations]
+    H = 10
+    batch.reset()
+    u = vc = None
+    for k in range(plants[0].n):
+        if k % H == 0:
+            meas = [p.measure() for p in plants]
+            Q, NU = np.array([m[0] for m in meas]), np.array([m[1] for m in meas])
+            u = batch.step(plants[0].t[k], Q, NU)
+            vc = batch.state["vc"]
+            for i, single in enumerate(singles):  # each run is the single controller of its variation
+                np.testing.assert_array_equal(single.step(plants[0].t[k], Q[i], NU[i]), u[i])
+                np.testing.assert_array_equal(single.state.W, batch.W[i])
+        for i, p in enumerate(plants):
+            p.advance(u[i], vc[i])
+    for res, p in zip(results, plants):
+        np.testing.assert_array_equal(p.col("q")[:, :3], res.q)
+        np.testing.assert_array_equal(p.col("tau")[:-1], res.tau)
+    assert not np.array_equal(results[0].q, results[1].q)  # the variations differ
+    assert np.all(np.isnan(batch.diverged_at))
+
+
+def test_a_batch_marks_a_diverged_run_and_keeps_the_others():
+    batch = toolbox.make_controller_batch("nn", scenario="circle", variations=[{}, {}])
+    Q, NU = np.array([[0.9, 0.1, 1.5], [0.9, 0.1, 1.5]]), np.array([[0.2, 0.1], [0.2, 0.1]])
+    a = batch.step(0.0, Q, NU)
+    Q[1, 0] = math.nan  # robot 1's plant blew up
+    b = batch.step(0.001, Q, NU)
+    assert np.all(np.isfinite(b[0])) and np.all(np.isnan(b[1])) and np.all(np.isfinite(a))
+    np.testing.assert_array_equal(batch.diverged_at, [math.nan, 0.001])
+    Q[1, 0] = 0.9  # it stays diverged
+    assert np.all(np.isnan(batch.step(0.002, Q, NU)[1]))
+
+
+def test_a_batch_refuses_what_its_runs_cannot_share():
+    with pytest.raises(UsageError) as exc:
+        toolbox.make_controller_batch("nn", scenario="circle", variations=[{}, {"dt": 0.002}, 3], engine="c")
+    text = str(exc.value)
+    assert "variation 2: must be a mapping" in text and "engine do not apply" in text
+    with pytest.raises(UsageError, match="variation 1 changes what the runs share"):
+        toolbox.make_controller_batch("nn", scenario="circle", variations=[{}, {"dt": 0.002}])
+    with pytest.raises(UsageError, match="one make_controller per robot"):
+        toolbox.make_controller_batch("nmpc", scenario="circle", variations=[{}])
+    batch = toolbox.make_controller_batch("kinematic", scenario="circle", variations=[{}, {}])
+    with pytest.raises(UsageError, match=r"Q must have shape \(2, 3\)"):
+        batch.step(0.0, np.zeros((3, 3)), np.zeros((2, 2)))

@@ -22,7 +22,9 @@ Everything a user needs for a simulation is one attribute away::
   (:mod:`toolbox.studies.campaign`);
 * ``make_controller(name, scenario=..., model=..., **options)``: any registered controller as a
   step-wise object for a plant of your own (``ctl.reset()``, ``tau = ctl.step(t, q, nu)``,
-  ``ctl.state``, ``ctl.control_period``; :mod:`toolbox.sim.stepwise`);
+  ``ctl.state``, ``ctl.control_period``; :mod:`toolbox.sim.stepwise`), and
+  ``make_controller_batch(name, scenario=..., variations=[...])``: many of them in one call per step
+  (:mod:`toolbox.sim.stepwise_batch`);
 * ``UsageError``: bad user input, a ``ValueError`` naming every problem (:mod:`toolbox.errors`).
 
 Importing :mod:`toolbox` is cheap: nothing of the toolbox is imported until a name is first
@@ -51,6 +53,7 @@ _EXPORTS: dict[str, str] = {
     "resolve_model": "toolbox.model.loader",
     "run_campaign": "toolbox.studies.campaign",
     "make_controller": "toolbox.sim.stepwise",
+    "make_controller_batch": "toolbox.sim.stepwise_batch",
 }
 
 __all__ = list(_EXPORTS)

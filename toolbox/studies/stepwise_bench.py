@@ -57,17 +57,18 @@ def stepwise_cost(scenario, *, repeats: int = 5, controllers: tuple[str, ...] = 
     ``measured``: the slowest compiled law's ``step_seconds``."""
     import numpy as np
 
-    import toolbox
     from toolbox.model.controllers import get_controller
+    from toolbox.sim.simulate import simulate
+    from toolbox.sim.stepwise import make_controller
 
     plant_model = model if plant_model is None else plant_model
     out: dict[str, Any] = {}
     for name in controllers:
         solver = get_controller(name).engine == "solver"
         period = {} if solver else {"control_period": scenario.dt}
-        ctl = toolbox.make_controller(name, scenario=scenario, model=model, plant_model=plant_model, **period)
+        ctl = make_controller(name, scenario=scenario, model=model, plant_model=plant_model, **period)
         period = ctl.control_period
-        res = toolbox.simulate(scenario=scenario, controller=name, control_period=period, lyapunov=False,
+        res = simulate(scenario=scenario, controller=name, control_period=period, lyapunov=False,
                                controller_model=model, plant_model=plant_model)
         H = round(period / scenario.dt)
         rows = np.arange(0, res.t.size, H)
