@@ -410,3 +410,20 @@ def test_a_batch_refuses_what_its_runs_cannot_share():
     batch = toolbox.make_controller_batch("kinematic", scenario="circle", variations=[{}, {}])
     with pytest.raises(UsageError, match=r"Q must have shape \(2, 3\)"):
         batch.step(0.0, np.zeros((3, 3)), np.zeros((2, 2)))
+
+
+# --------------------------------------------------------------------------- the example
+
+
+@pytest.mark.parametrize("controller, scenario", [("nn", "line"), ("fierro-lewis", "circle"),
+                                                  ("computed-torque-oracle", "ellipse")])
+def test_the_own_plant_example_agrees_with_simulate(controller, scenario, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "examples" / "own_plant.py"
+    spec = importlib.util.spec_from_file_location("own_plant", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(controller, scenario, T=1.0) < 1e-12
+    assert "own plant vs toolbox.simulate" in capsys.readouterr().out

@@ -59,6 +59,8 @@ step's solve statistics are :attr:`StepwiseController.last_solve` and, since ``r
 :attr:`StepwiseController.solves`.  ``control_period`` is the ``[nmpc]`` table's (or the
 option's): the OCP is discretised with it.
 
+Many robots in one call per step: :func:`toolbox.sim.stepwise_batch.make_controller_batch`.
+
 Cost per call (``make bench``, ``toolbox.studies.bench``): a few microseconds of Python around
 the compiled law (argument checks, the buffer copies, the weight sub-steps); the law itself is
 the compiled C of the simulator's arithmetic.
@@ -288,7 +290,8 @@ class StepwiseController:
         self.pinfo = prep.options.pinfo
         self.nq: int = self.cinfo.nq
         self.n_weights: int = len(st.W0)
-        self.control_period: float = (prep.hold_every * self.dt) if st.control_period is not None else self.dt
+        # the period asked for (a multiple of dt, checked by the simulator's binding), else dt
+        self.control_period: float = float(st.control_period) if st.control_period is not None else self.dt
         self._lay = layout(prep.plan, self.cinfo, self.pinfo)
         _, c = S._constants(prep, self._lay)
         c.setflags(write=False)
