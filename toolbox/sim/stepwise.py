@@ -256,7 +256,7 @@ def make_controller(controller: str, *, scenario, model: Any = "paper", cache=No
         prep = S._prepare(scenario, controller, cache=cache, controller_model=model, **kwargs)
     except UsageError as exc:
         problems.extend(exc.problems)
-    if problems:
+    if problems or prep is None:
         raise UsageError(list(dict.fromkeys(problems)))
     if prep.controller.engine == "solver":
         return NMPCController(prep, cache)
@@ -341,7 +341,7 @@ class StepwiseController:
         qa = _vector("q", q, (self.nq, 3) if self.nq > 3 else (3,), problems,
                      "the pose x, y, theta" + (f" or all {self.nq} coordinates of the model" if self.nq > 3 else ""))
         nua = _vector("nu", nu, (2,), problems, "[v, omega]")
-        if problems:
+        if problems or tf is None or qa is None or nua is None:
             raise UsageError([f"{self.name}.step: {p}" for p in problems])
         return tf, qa, nua
 
@@ -410,7 +410,7 @@ class LawController(StepwiseController):
     def reset(self, state: ControllerState | None = None) -> None:
         """Back to the start (weights ``W0``, no step yet), or to a snapshot ``state``."""
         if state is None:
-            self._t = None
+            self._t: float | None = None
             self._W[:] = self._W0
             self._u[:] = 0.0
             self._Wdot[:] = 0.0

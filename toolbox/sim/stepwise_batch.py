@@ -125,7 +125,7 @@ class BatchController(StepwiseController):
         """Back to the start: every run at its ``W0``, no step yet, nothing diverged."""
         if state is not None:
             raise UsageError("reset: a batch restarts from its initial weights only (no snapshot)")
-        self._t = None
+        self._t: float | None = None
         self._W[:] = self._W0
         self._U[:] = 0.0
         self._Wdot[:] = 0.0
@@ -168,7 +168,7 @@ class BatchController(StepwiseController):
         if tf is not None and self._t is not None and not tf > self._t:
             problems.append(f"t = {tf!r} must be after the previous step's t = {self._t!r} (reset() to start over)")
         Qa, NUa = _matrix("Q", Q, self.n, (self.nq, 3), problems), _matrix("NU", NU, self.n, (2,), problems)
-        if problems:
+        if problems or tf is None or Qa is None or NUa is None:
             raise UsageError([f"{self.name} batch step: {p}" for p in problems])
         M = self._M
         if self._t is not None and self.n_weights:

@@ -65,8 +65,8 @@ def stepwise_cost(scenario, *, repeats: int = 5, controllers: tuple[str, ...] = 
     out: dict[str, Any] = {}
     for name in controllers:
         solver = get_controller(name).engine == "solver"
-        period = {} if solver else {"control_period": scenario.dt}
-        ctl = make_controller(name, scenario=scenario, model=model, plant_model=plant_model, **period)
+        asked = {} if solver else {"control_period": scenario.dt}
+        ctl: Any = make_controller(name, scenario=scenario, model=model, plant_model=plant_model, **asked)
         period = ctl.control_period
         res = simulate(scenario=scenario, controller=name, control_period=period, lyapunov=False,
                                controller_model=model, plant_model=plant_model)
