@@ -115,7 +115,8 @@ def stepwise_lines(s: dict | None) -> list[str]:
            f"{'met' if s['met'] else 'MISSED'}, slowest {_fmt_s(s['measured'])}):"]
     for name, e in s["controllers"].items():
         if "law_seconds" in e:
-            out.append(f"  * `{name}`: {_fmt_s(e['step_seconds'])} per call, of which the compiled law "
+            out.append(f"  * `{name}`: {_fmt_s(e['step_seconds'])} per call (best sample "
+                       f"{_fmt_s(e['step_min_seconds'])}), of which the compiled law "
                        f"{_fmt_s(e['law_seconds'])} and Python around it {_fmt_s(e['python_seconds'])} (checks, "
                        f"weight sub-step, reference row, copies); one step of the C engine's whole closed loop: "
                        f"{_fmt_s(e['engine_step_seconds'])}")

@@ -61,9 +61,14 @@ option's): the OCP is discretised with it.
 
 Many robots in one call per step: :func:`toolbox.sim.stepwise_batch.make_controller_batch`.
 
-Cost per call (``make bench``, ``toolbox.studies.bench``): a few microseconds of Python around
-the compiled law (argument checks, the buffer copies, the weight sub-steps); the law itself is
-the compiled C of the simulator's arithmetic.
+Cost per call (``make bench``: :mod:`toolbox.studies.stepwise_bench`).  Measured on this project's
+2-core machine: 6-12 us per ``step`` of the compiled laws (nn 9 us, kinematic 6 us, fierro-lewis
+10-12 us with its 90 weights), up to ~30 us while other jobs load both cores.  The compiled law is
+0.15-0.8 us of it (CasADi's buffer call into the generated C); the rest is Python and NumPy on
+arrays of 2-90 numbers, each operation ~0.3-1.5 us: the argument checks, copying ``q``, ``nu``
+and the reference row into the law's input (memoryview copies), the weight sub-step
+``W += dt Wdot``, one finiteness pass over the input, the output check and the returned copy.
+A step of the simulator's C engine, plant included, is 0.2-5 us.
 """
 from __future__ import annotations
 

@@ -3,7 +3,8 @@
 :func:`stepwise_cost` replays a run through ``ctl.step`` (:func:`toolbox.make_controller`,
 :mod:`toolbox.sim.stepwise`): first ``simulate(control_period=dt)`` of the bench scenario, then
 the controller is called at every step time with that run's measured pose and speeds (the loop
-a user writes around a plant, minus the plant).  Per controller, medians over ``repeats``:
+a user writes around a plant, minus the plant), :data:`REPLAY_STEPS` steps per sample,
+``3 repeats`` samples.  Per controller, medians:
 
 ``step_seconds``          one ``ctl.step(t, q, nu)`` call (the argument checks, the weight
                           sub-step, the reference row, the compiled law, the output checks and copy)
@@ -31,6 +32,10 @@ TARGET_SECONDS = 20e-6
 CONTROLLERS = ("nn", "computed-torque", "kinematic", "fierro-lewis", "nmpc-rti")
 #: steps of the NMPC replay (one solve each)
 NMPC_STEPS = 40
+#: steps of one timed replay of a compiled law (the run's first ones), and replays per repeat: many short
+#: samples, whose median a busy shared machine disturbs less than a few long ones
+REPLAY_STEPS = 2000
+SAMPLES_PER_REPEAT = 3
 
 
 def _replay(ctl, t, q, nu, n: int) -> float:
@@ -72,12 +77,12 @@ def stepwise_cost(scenario, *, repeats: int = 5, controllers: tuple[str, ...] = 
                                controller_model=model, plant_model=plant_model)
         H = round(period / scenario.dt)
         rows = np.arange(0, res.t.size, H)
-        n = min(rows.size, NMPC_STEPS if solver else (steps or rows.size))
+        n = min(rows.size, NMPC_STEPS if solver else (steps or REPLAY_STEPS))
         rows = rows[:n]
         t = res.t[rows].tolist()
         q, nu = np.ascontiguousarray(res.q[rows]), np.ascontiguousarray(res.nu[rows])
         _replay(ctl, t, q, nu, min(n, 200))  # warm-up
-        samples = [_replay(ctl, t, q, nu, n) for _ in range(repeats)]
+        samples = [_replay(ctl, t, q, nu, n) for _ in range(SAMPLES_PER_REPEAT * repeats)]
         step_s = statistics.median(samples)
         timing = res.settings["timing"]
         engine = timing["run_s"] / timing["steps_per_run"] if not solver else None
