@@ -54,7 +54,9 @@ NMPC (``nmpc``, ``nmpc-rti``, ``nmpc-oracle``)
 (the same memoised solver objects, :func:`toolbox.sim.nmpc.solver_for`) with the reference nodes
 ``r(t + j Tc)``, warm started from the shifted previous solution (RTI: also its multipliers; its
 first step iterates to convergence), the failure fallbacks of the loop, the clip to the OCP's
-bound and to the torque limit.  The warm start is :attr:`ControllerState.warm_start`; each
+bound and to the torque limit; where the loop adapts the prediction's RK4 sub-steps to its
+stiffness before the first solve, or continues with IPOPT after a fatrop solve past its wall-time
+limit, so does the controller (the loop's own functions).  The warm start is :attr:`ControllerState.warm_start`; each
 step's solve statistics are :attr:`StepwiseController.last_solve` and, since ``reset``,
 :attr:`StepwiseController.solves`.  ``control_period`` is the ``[nmpc]`` table's (or the
 option's): the OCP is discretised with it.
@@ -147,8 +149,9 @@ class ControllerState:
 
 @dataclass(frozen=True)
 class SolveStats:
-    """One NMPC step's solve: wall time (s), iterations, success, the solver's status and the
-    fallback applied (:data:`toolbox.sim.nmpc.FALLBACKS`)."""
+    """One NMPC step's solve: wall time (s), iterations, success, the solver's status, the
+    fallback applied (:data:`toolbox.sim.nmpc.FALLBACKS`) and whether the solve passed the
+    solver's wall-time limit (where the solver has one)."""
 
     t: float
     solve_time: float
@@ -156,6 +159,7 @@ class SolveStats:
     success: bool
     status: str
     fallback: str
+    time_limit_hit: bool = False
 
 
 # --------------------------------------------------------------------------- the compiled law
@@ -523,36 +527,54 @@ class NMPCController(StepwiseController):
     """A step-wise NMPC controller: one period of :mod:`toolbox.sim.nmpc`'s loop per ``step``."""
 
     def __init__(self, prep, cache=None):
-        from toolbox.sim.nmpc import method_of, nmpc_settings, solver_for  # noqa: PLC0415
+        from toolbox.sim import nmpc as NM  # noqa: PLC0415
 
         super().__init__(prep, cache)
         scn, st = prep.scenario, prep.settings
-        settings = nmpc_settings(scn)
+        settings = NM.nmpc_settings(scn)
         H = prep.hold_every
         Tc = H * self.dt
         if abs(Tc - settings.control_period) > 1e-12 * max(1.0, Tc):
             settings = settings.replace(control_period=Tc)
         self.control_period = Tc
-        self.nmpc_settings = settings
-        self.method = method_of(prep.controller)
+        self.method = NM.method_of(prep.controller)
         self._limit = math.inf if st.torque_limit is None else float(st.torque_limit)
         self.bound = settings.torque_bound if st.torque_limit is None else float(st.torque_limit)
-        self.solver = solver_for(self.model, settings, self.bound, self.method)
-        self._first = self.solver if self.method == "nlp" else solver_for(self.model, settings, self.bound,
-                                                                           self.method, settings.max_iter)
-        self.ocp = self.solver.ocp
         lay, c = self._lay, self.constants
         self._p_nom = np.array([st.controller_params[n] for n in self.cinfo.parameters])
         self._p_before = c[lay.sl("c", "params_before")].copy()
         self._p_after = c[lay.sl("c", "params_after")].copy()
         self._fr = c[lay.sl("c", "friction")].copy()
+        # where the loop of toolbox.sim.nmpc adapts the prediction's RK4 sub-steps to its stiffness
+        # before the first solve, do the same (the same function, on the same parameter sets)
+        stable = getattr(NM, "_stable_settings", None)
+        self.prediction: dict = {}
+        if stable is not None:
+            if self.controller.true_model:
+                p_sets = [self._predicted(self._p_before), self._predicted(self._p_after)]
+                l_sets = [self._fr[:2], self._fr[:2] + self._fr[2]]
+            else:
+                p_sets, l_sets = [self._p_nom], [np.zeros(2)]
+            settings, self.prediction = stable(settings, self.model, p_sets, l_sets)
+        self.nmpc_settings = settings
+        self._solver_for = NM.solver_for
+        self._solver0 = NM.solver_for(self.model, settings, self.bound, self.method)
+        self._first0 = self._solver0 if self.method == "nlp" else NM.solver_for(
+            self.model, settings, self.bound, self.method, settings.max_iter)
+        self.ocp = self._solver0.ocp
         self.reset()
+
+    def _predicted(self, p_true: np.ndarray) -> np.ndarray:
+        """The controller model's parameters an oracle predicts with (nominal where the plant has none)."""
+        return np.array([p_true[self.pinfo.parameters.index(name)] if name in self.pinfo.parameters
+                         else self._p_nom[j] for j, name in enumerate(self.cinfo.parameters)])
 
     def reset(self, state: ControllerState | None = None) -> None:
         """Back to the start (no warm start: the first step solves from a cold guess), or to a
         snapshot ``state``."""
         self.solves: list[SolveStats] = []
         self.last_solve: SolveStats | None = None
+        self.solver, self._first = self._solver0, self._first0  # a run that switched to IPOPT starts over
         if state is None:
             self._t = None
             self._w = self._lam_g = self._lam_x = self._plan_u = None
@@ -588,9 +610,7 @@ class NMPCController(StepwiseController):
         q_m = coords(q, nq_c) if q.size == nq_c else np.concatenate([q, np.zeros(nq_c - q.size)])
         if self.controller.true_model:
             s_pay, s_fr = self._flags(t, k)
-            p_true = self._p_before + s_pay * (self._p_after - self._p_before)
-            params = np.array([p_true[self.pinfo.parameters.index(name)] if name in self.pinfo.parameters
-                               else self._p_nom[j] for j, name in enumerate(self.cinfo.parameters)])
+            params = self._predicted(self._p_before + s_pay * (self._p_after - self._p_before))
             levels = self._fr[:2] + s_fr * self._fr[2]
         else:
             params, levels = self._p_nom, np.zeros(2)
@@ -607,6 +627,10 @@ class NMPCController(StepwiseController):
                 out = self.solver.solve(p, w0, ocp.shift_constraints(self._lam_g), ocp.shift(self._lam_x))
             else:
                 out = self.solver.solve(p, w0)
+        hit = bool(getattr(out, "time_limit_hit", False))
+        if hit and self.solver.solver == "fatrop":  # as the loop does: fatrop cannot stop itself, IPOPT from here on
+            self.solver = self._first = self._solver_for(self.model, self.nmpc_settings.replace(solver="ipopt"),
+                                                         self.bound, self.method)
         if out.success:
             self._w, self._lam_g, self._lam_x = out.w, out.lam_g, out.lam_x
             self._plan_u, self._age = ocp.inputs(out.w), 0
@@ -633,7 +657,7 @@ class NMPCController(StepwiseController):
         self._u = np.fmin(np.fmax(tau, -self._limit), self._limit)
         self._vc = np.array(vc, dtype=float)
         self.last_solve = SolveStats(t, float(out.solve_time), int(out.iterations), bool(out.success), str(out.status),
-                                     fallback)
+                                     fallback, hit)
         self.solves.append(self.last_solve)
         self._t = t
         return self._u.copy()
