@@ -41,12 +41,15 @@ What one ``step(t, q, nu)`` does (``engine = 'step'`` controllers, i.e. all but 
    (torques; the velocity ``[v, omega]`` for ``ideal-kinematic``).
 
 Hence ``step`` every ``control_period`` around the simulator's own plant reproduces
-``simulate(..., control_period=control_period)`` bit for bit (``tests/test_stepwise.py``, every
-controller, line / circle / ellipse, a user model).  ``control_period`` defaults to the
-scenario's ``dt``.  Continuous control (``simulate`` without ``control_period``) evaluates the
-law at every RK4 stage on the plant's intermediate states, which no sampled controller can:
-a step-wise controller at period ``dt`` is then the zero-order-hold approximation, ``O(dt)``
-from the continuous run (measured in the test: halving ``dt`` halves the difference).
+``simulate(..., control_period=control_period)`` bit for bit (``tests/test_stepwise.py``: every
+registered controller, NMPC included, on line / circle / ellipse, and a user model); around an
+independent NumPy plant of the same equations it agrees to round-off (< 1e-12; measured 0 to
+2e-15 over 1-2 s, ``examples/own_plant.py``).  ``control_period`` defaults to the scenario's
+``dt``.  Continuous control (``simulate`` without ``control_period``) evaluates the law at every
+RK4 stage on the plant's intermediate states, which no sampled controller can: a step-wise
+controller at period ``dt`` is then the zero-order-hold approximation, first order in ``dt``
+(measured on the circle over 1 s: 2.4e-4 m from the continuous run at dt = 1e-3, 1.2e-4 at
+5e-4, 5.0e-5 at 2.5e-4).
 
 NMPC (``nmpc``, ``nmpc-rti``, ``nmpc-oracle``)
 ---------------------------------------------
@@ -56,9 +59,9 @@ NMPC (``nmpc``, ``nmpc-rti``, ``nmpc-oracle``)
 first step iterates to convergence), the failure fallbacks of the loop, the clip to the OCP's
 bound and to the torque limit; where the loop adapts the prediction's RK4 sub-steps to its
 stiffness before the first solve, or continues with IPOPT after a fatrop solve past its wall-time
-limit, so does the controller (the loop's own functions).  The warm start is :attr:`ControllerState.warm_start`; each
-step's solve statistics are :attr:`StepwiseController.last_solve` and, since ``reset``,
-:attr:`StepwiseController.solves`.  ``control_period`` is the ``[nmpc]`` table's (or the
+limit, so does the controller (the loop's own functions).  The warm start is
+:attr:`ControllerState.warm_start`; each step's solve statistics are
+:attr:`NMPCController.last_solve` and, since ``reset``, :attr:`NMPCController.solves`.  ``control_period`` is the ``[nmpc]`` table's (or the
 option's): the OCP is discretised with it.
 
 Many robots in one call per step: :func:`toolbox.sim.stepwise_batch.make_controller_batch`.
