@@ -61,8 +61,8 @@ bound and to the torque limit; where the loop adapts the prediction's RK4 sub-st
 stiffness before the first solve, or continues with IPOPT after a fatrop solve past its wall-time
 limit, so does the controller (the loop's own functions).  The warm start is
 :attr:`ControllerState.warm_start`; each step's solve statistics are
-:attr:`NMPCController.last_solve` and, since ``reset``, :attr:`NMPCController.solves`.  ``control_period`` is the ``[nmpc]`` table's (or the
-option's): the OCP is discretised with it.
+:attr:`NMPCController.last_solve` and, since ``reset``, :attr:`NMPCController.solves`.
+``control_period`` is the ``[nmpc]`` table's (or the option's): the OCP is discretised with it.
 
 Many robots in one call per step: :func:`toolbox.sim.stepwise_batch.make_controller_batch`.
 
@@ -433,7 +433,8 @@ class LawController(StepwiseController):
             raise UsageError(f"reset: state must be a ControllerState (ctl.state), got {checks.show(state)}")
         for name, size in (("W", self.n_weights), ("Wdot", self.n_weights), ("u", 2), ("vc", 2)):
             if np.shape(getattr(state, name)) != (size,):
-                problems.append(f"reset: state.{name} must have {size} entries, got shape {np.shape(getattr(state, name))}")
+                problems.append(f"reset: state.{name} must have {size} entries, "
+                                f"got shape {np.shape(getattr(state, name))}")
         if problems:
             raise UsageError(problems)
         self._t = state.t
