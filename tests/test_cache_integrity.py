@@ -247,20 +247,28 @@ def test_cache_files_are_readable_by_others(fresh):
 
 
 def test_stale_temporaries_are_collected_when_the_cache_opens(tmp_path):
+    """Only the toolbox's marked temporaries of processes that are gone are removed: a
+    ``.tmp-*`` without the marker (a user's, another program's) stays, however old."""
+    import json
+
+    from toolbox.core.atomic import MARKER, make_temp_dir
+
     old = time.time() - 7200
-    stale_file = tmp_path / ".tmp-abc-x.so"
-    stale_file.write_bytes(b"partial")
-    stale_dir = tmp_path / ".tmp-loop-xyz"
-    stale_dir.mkdir()
-    (stale_dir / "nhbot_step.c").write_text("/* interrupted */")
-    for p in (stale_file, stale_dir):
+    foreign_file = tmp_path / ".tmp-abc-x.so"
+    foreign_file.write_bytes(b"partial")
+    foreign_dir = tmp_path / ".tmp-loop-xyz"
+    foreign_dir.mkdir()
+    (foreign_dir / "nhbot_step.c").write_text("/* not ours */")
+    for p in (foreign_file, foreign_dir):
         os.utime(p, (old, old))
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
-                          text=True).stdout.strip()
-    young_dead = tmp_path / f".tmp-{dead}-build"
-    young_dead.mkdir()  # a fresh temporary of a process that is gone
-    alive = tmp_path / f".tmp-{os.getppid()}-building"
-    alive.mkdir()  # a running build (our parent is alive) is left alone
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True).stdout.strip())
+    young_dead = make_temp_dir(tmp_path, f"{dead}-build")  # a fresh temporary of a process that is gone
+    mark = json.loads((young_dead / MARKER).read_text())
+    (young_dead / MARKER).write_text(json.dumps({**mark, "pid": dead, "start": None}))
+    alive = make_temp_dir(tmp_path, "building")  # a running build (our parent is alive) is left alone
+    mark = json.loads((alive / MARKER).read_text())
+    (alive / MARKER).write_text(json.dumps({**mark, "pid": os.getppid(), "start": None}))
     code = f"""
         from toolbox.codegen.cache import FunctionCache
         import casadi as ca
@@ -272,7 +280,8 @@ def test_stale_temporaries_are_collected_when_the_cache_opens(tmp_path):
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == sorted([alive.name, "tmp_f_k.casadi", f"tmp_f_k{MANIFEST_SUFFIX}"]), names
+    assert names == sorted([alive.name, foreign_file.name, foreign_dir.name, "tmp_f_k.casadi",
+                            f"tmp_f_k{MANIFEST_SUFFIX}"]), names
 
 
 @needs_gcc

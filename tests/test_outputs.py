@@ -198,10 +198,18 @@ def test_a_failed_first_run_leaves_no_empty_folder(tmp_path):
 def test_stale_temporaries_of_a_killed_run_are_collected(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
-    stale = out / ".tmp-out-killed"
-    stale.mkdir()
+    import json
+    import subprocess
+    import sys
+
+    from toolbox.core.atomic import MARKER, make_temp_dir
+
+    stale = make_temp_dir(out, "out")  # the staging folder of a killed run
     (stale / "report.md").write_text("half")
-    os.utime(stale, (1, 1))
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True).stdout)
+    mark = json.loads((stale / MARKER).read_text())
+    (stale / MARKER).write_text(json.dumps({**mark, "pid": dead, "start": None}))
     _write_set(out, "v1")
     assert not stale.exists()
 

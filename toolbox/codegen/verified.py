@@ -30,9 +30,17 @@ Writes.  Files are given ordinary permissions (0644; shared libraries and execut
 directories 0755) and moved into place with ``os.replace``; publishing holds an
 exclusive ``flock`` on the directory so that the file and its manifest change
 together (readers take no lock: they see the old entry, the new one, or a miss).
-Temporaries are named ``.tmp-<pid>-*``; when a store is opened (once per process and
-directory) those of processes that no longer run, and any ``.tmp-*`` older than an
-hour (:func:`toolbox.core.atomic.remove_stale_temporaries`), are deleted.
+Temporaries are folders made by :func:`toolbox.core.atomic.make_temp_dir` (named
+``.tmp-<pid>-*``, with the toolbox's marker inside); when a store is opened (once per
+process and directory) those of processes that no longer run are deleted
+(:func:`toolbox.core.atomic.remove_stale_temporaries`: a file or folder without the
+marker, a user's or another program's, is never touched).
+
+The directory.  A cache directory that cannot be one (``$NHBOT_CACHE`` naming a file,
+``/dev/null``, a dangling link, a path below a file, a place without write permission) is
+a :class:`CacheDirectoryError` (a :class:`~toolbox.errors.UsageError`) naming it; an
+entry's file that is something else than a regular file (a folder where a library should
+be) is a miss, and the rebuild is published under a new name beside it.
 """
 from __future__ import annotations
 
@@ -43,13 +51,14 @@ import os
 import re
 import secrets
 import shutil
-import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
-from toolbox.core.atomic import TMP_PREFIX, atomic_write_text, remove_stale_temporaries
+from toolbox.core.atomic import MARKER, TMP_PREFIX, atomic_write_text, make_temp_dir, remove_stale_temporaries, \
+    remove_temporary
+from toolbox.errors import UsageError
 
-__all__ = ["FORMAT", "MANIFEST_SUFFIX", "FILE_MODE", "LIB_MODE", "DIR_MODE", "Store", "file_digest",
+__all__ = ["CacheDirectoryError", "FORMAT", "MANIFEST_SUFFIX", "FILE_MODE", "LIB_MODE", "DIR_MODE", "Store", "file_digest",
            "mark_loaded", "was_loaded", "temp_prefix"]
 
 FORMAT = "nhbot-cache-entry/1"
@@ -65,8 +74,12 @@ _LOADED: set[str] = set()
 _OPENED: set[str] = set()
 
 
+class CacheDirectoryError(UsageError):
+    """A cache directory that cannot be used (see the module doc)."""
+
+
 def temp_prefix() -> str:
-    """Prefix of this process's temporaries (``.tmp-<pid>-``): collected when the pid is gone."""
+    """Prefix of this process's temporaries (``.tmp-<pid>-``)."""
     return f"{TMP_PREFIX}{os.getpid()}-"
 
 
@@ -108,37 +121,9 @@ def was_loaded(path: str | os.PathLike) -> bool:
     return os.path.abspath(str(path)) in _LOADED
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _sweep(directory: Path) -> int:
-    """Remove temporaries of dead processes and any older than an hour (see module doc)."""
-    removed = remove_stale_temporaries(directory)
-    try:
-        entries = list(directory.iterdir())
-    except OSError:
-        return removed
-    pat = re.compile(re.escape(TMP_PREFIX) + r"(\d+)-")
-    for p in entries:
-        m = pat.match(p.name)
-        if m is None or int(m.group(1)) == os.getpid() or _pid_alive(int(m.group(1))):
-            continue
-        try:
-            if p.is_dir() and not p.is_symlink():
-                shutil.rmtree(p, ignore_errors=True)
-            else:
-                p.unlink()
-            removed += 1
-        except OSError:
-            pass
-    return removed
+    """Remove the abandoned temporaries of the toolbox (see module doc)."""
+    return remove_stale_temporaries(directory)
 
 
 class Store:
@@ -155,11 +140,28 @@ class Store:
         """Create the directory (0755) and collect stale temporaries, once per process."""
         key = str(self.directory)
         if not self.directory.is_dir():
-            self._make_directory()
+            try:
+                self._make_directory()
+            except OSError as exc:
+                raise self._unusable(exc) from None
         if key not in _OPENED:
+            if not os.access(self.directory, os.W_OK | os.X_OK):
+                raise CacheDirectoryError(f"cache directory {self.directory}: not writable (set NHBOT_CACHE / "
+                                          "NHBOT_FIGURE_CACHE to a folder you can write)")
             _sweep(self.directory)
             _OPENED.add(key)
         return self
+
+    def _unusable(self, exc: OSError) -> CacheDirectoryError:
+        p, why = self.directory, exc.strerror or str(exc)
+        while not os.path.lexists(p) and p.parent != p:
+            p = p.parent
+        if os.path.islink(p) and not p.exists():
+            why = f"{p} is a link to nothing ({os.readlink(p)})"
+        elif p.exists() and not p.is_dir():
+            why = f"{p} is {'a file' if p.is_file() else 'not a directory (a device or special file)'}"
+        return CacheDirectoryError(f"cache directory {self.directory}: cannot be used ({why}); set NHBOT_CACHE / "
+                                   "NHBOT_FIGURE_CACHE to a folder (it is created if missing)")
 
     def _make_directory(self) -> None:
         """Create the directory and the parents it lacks with mode 0755 (not the umask's)."""
@@ -175,17 +177,35 @@ class Store:
             except OSError:
                 pass
 
-    def temp_dir(self) -> tempfile.TemporaryDirectory:
-        """A private build directory inside the store (removed on exit)."""
+    @contextmanager
+    def temp_dir(self):
+        """A private build directory inside the store (its path as a string; removed on exit)."""
         self.open()
-        return tempfile.TemporaryDirectory(dir=self.directory, prefix=temp_prefix())
+        path = make_temp_dir(self.directory, str(os.getpid()))
+        try:
+            yield str(path)
+        finally:
+            shutil.rmtree(path, ignore_errors=True)
 
     def temp_file(self, role: str) -> Path:
-        """A fresh empty temporary file in the store (the caller publishes or removes it)."""
+        """A fresh empty temporary file in the store, alone in a temporary folder of its own
+        (:meth:`publish` removes both; a caller that does not publish calls :meth:`discard`)."""
         self.open()
-        fd, path = tempfile.mkstemp(dir=self.directory, prefix=temp_prefix(), suffix=role)
-        os.close(fd)
-        return Path(path)
+        path = make_temp_dir(self.directory, str(os.getpid())) / f"tmp{role}"
+        path.touch()
+        return path
+
+    @staticmethod
+    def discard(tmp: str | os.PathLike) -> None:
+        """Remove a temporary file of :meth:`temp_file` and its folder."""
+        tmp = Path(tmp)
+        tmp.unlink(missing_ok=True)
+        try:
+            alone = [p.name for p in tmp.parent.iterdir()] == [MARKER]
+        except OSError:
+            return
+        if alone:
+            remove_temporary(tmp.parent)
 
     # -- reading -------------------------------------------------------------------
     def manifest_path(self, stem: str) -> Path:
@@ -288,7 +308,8 @@ class Store:
                         return existing, False
                 old = data["files"].get(role, {}).get("name") if isinstance(data["files"].get(role), dict) else None
                 target = self.directory / f"{stem}{role}"
-                if was_loaded(target):
+                if was_loaded(target) or (os.path.lexists(target) and not os.path.isfile(target)) \
+                        or os.path.islink(target):  # loaded here, or not a file we may replace
                     target = self.directory / f"{stem}-{secrets.token_hex(4)}{role}"
                 os.replace(tmp, target)
                 digest = file_digest(target)
@@ -297,12 +318,12 @@ class Store:
                 data["files"][role] = {"name": target.name, "sha256": digest[0], "size": digest[1]}
                 data.setdefault("inputs", {})[role] = dict(inputs or {})
                 atomic_write_text(self.manifest_path(stem), json.dumps(data, indent=1, sort_keys=True) + "\n")
-                if old and old != target.name and old != f"{stem}{role}" and not was_loaded(self.directory / old):
+                if old and old != target.name and old != f"{stem}{role}" and not was_loaded(self.directory / old) \
+                        and "/" not in old and os.path.isfile(self.directory / old):
                     (self.directory / old).unlink(missing_ok=True)  # a superseded renamed build
                 return target, True
         finally:
-            if tmp.exists():
-                tmp.unlink()
+            self.discard(tmp)
 
     def publish_bytes(self, stem: str, role: str, data: bytes, **kw) -> tuple[Path, bool]:
         tmp = self.temp_file(role)

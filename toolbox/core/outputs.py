@@ -24,8 +24,9 @@ Contract (every command that writes files uses :class:`OutputSet`):
   Any other exception inside the block propagates unchanged (an internal bug),
   after the same cleanup.  A *killed* process can leave a mixed set during the
   few renames of the commit (a command whose outputs must match records a
-  digest of one file in the other, see ``simulate``) and a ``.tmp-*`` folder,
-  which the next run removes after an hour (:func:`~toolbox.core.atomic.remove_stale_temporaries`).
+  digest of one file in the other, see ``simulate``) and a ``.tmp-*`` folder with the
+  toolbox's marker, which the next run removes (:func:`~toolbox.core.atomic.remove_stale_temporaries`:
+  only marked temporaries of processes that are gone; a user's ``.tmp-*`` is never touched).
 """
 from __future__ import annotations
 
@@ -38,7 +39,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator
 
-from toolbox.core.atomic import FILE_MODE, TMP_PREFIX, remove_stale_temporaries
+from toolbox.core.atomic import FILE_MODE, MARKER, TMP_PREFIX, make_temp_dir, remove_stale_temporaries
 from toolbox.errors import UsageError
 
 __all__ = ["OutputSet", "Stage", "DIR_MODE", "check_out"]
@@ -231,7 +232,7 @@ class OutputSet:
             for m in created:
                 os.chmod(m, DIR_MODE)
             remove_stale_temporaries(out)
-            root = Path(tempfile.mkdtemp(prefix=TMP_PREFIX + "out-", dir=out))
+            root = make_temp_dir(out, "out")
         except OSError as exc:
             self._remove_created(created)
             raise self._write_error(exc) from None
@@ -289,11 +290,15 @@ class OutputSet:
     def _finish(self, root: Path) -> None:
         """fsync every staged file, set modes 0644 / 0755, check every name is owned."""
         for entry in root.iterdir():
+            if entry.name == MARKER:
+                continue
             if not self.owns(entry.name):  # pragma: no cover - Stage.path refuses such names
                 raise ValueError(f"staged {entry.name!r} is not an output this command owns")
         for dirpath, _dirnames, filenames in os.walk(root):
             os.chmod(dirpath, DIR_MODE)
             for fn in filenames:
+                if fn == MARKER and dirpath == str(root):
+                    continue
                 p = os.path.join(dirpath, fn)
                 os.chmod(p, FILE_MODE)
                 fd = os.open(p, os.O_RDONLY)
@@ -304,8 +309,8 @@ class OutputSet:
 
     def _commit(self, root: Path) -> None:
         out = self.out
-        names = self._order(e.name for e in root.iterdir())
-        backup = Path(tempfile.mkdtemp(prefix=TMP_PREFIX + "old-", dir=out))
+        names = self._order(e.name for e in root.iterdir() if e.name != MARKER)
+        backup = make_temp_dir(out, "old")
         kept: list[str] = []  # old entries saved in backup
         moved: list[str] = []  # new entries in place
         try:

@@ -17,9 +17,11 @@ a :class:`derivation.model.RobotModel`
     above.  ``"path/to/robot.py"`` alone means its function ``robot``.
 
 Python references are accepted only from the command line and the Python API
-(``allow_code=True``, the default); a scenario file never names a model (a shared
-scenario file must not run code), and :func:`resolve_model` with ``allow_code=False``
-refuses them.
+(``allow_code=True``, the default).  A reference read from a file (a campaign spec's
+``[options]``, anything a shared file can name) is resolved with ``from_file=PATH``: a
+built-in registry name only, checked before anything is imported, so a shared file can
+never run code (``"os:abort"``, ``"x.py:robot"`` are refused, naming the file); a
+scenario file never names a model at all.
 
 Parameter values of a model: its ``nominal`` values (:func:`nominal_values`), overridden
 by the scenario's ``[params]``, overridden by ``--set params.NAME=`` (an override of the
@@ -70,8 +72,21 @@ def _check(obj: Any, where: str) -> Any:
         raise ModelReferenceError([f"model {exc.model_name!r} ({where}): {p}" for p in exc.problems]) from None
 
 
-def load_model(ref: Any, *, allow_code: bool = True):
-    """The checked :class:`~derivation.model.RobotModel` of a reference (see the module doc)."""
+def _file_rule(ref: Any, from_file: str) -> None:
+    """A model named in a file: a built-in registry name, nothing else (see the module doc)."""
+    if not is_builtin(ref):
+        raise ModelReferenceError(
+            f"model {ref!r} (in {from_file}): a file may name a built-in model only "
+            f"({', '.join(builtin_names())}); a Python model ('module:function', 'robot.py:function') "
+            "runs code and is given on the command line (--model, --plant-model, --controller-model) "
+            "or in the Python API")
+
+
+def load_model(ref: Any, *, allow_code: bool = True, from_file: str | None = None):
+    """The checked :class:`~derivation.model.RobotModel` of a reference (see the module doc);
+    ``from_file``: the file the reference was read from (then a built-in name only)."""
+    if from_file is not None:
+        _file_rule(ref, from_file)
     if _is_robot_model(ref):
         return _check(ref, "the RobotModel given")
     if not isinstance(ref, str) or not ref:
@@ -100,9 +115,12 @@ def load_model(ref: Any, *, allow_code: bool = True):
     return _check(obj, f"{ref}()")
 
 
-def resolve_model(ref: Any, *, allow_code: bool = True) -> str:
+def resolve_model(ref: Any, *, allow_code: bool = True, from_file: str | None = None) -> str:
     """The name of a model reference that the toolbox takes everywhere (see the module doc):
-    a built-in name as is, anything else the handle of the checked, registered model."""
+    a built-in name as is, anything else the handle of the checked, registered model.
+    ``from_file``: the file the reference was read from (then a built-in name only)."""
+    if from_file is not None:
+        _file_rule(ref, from_file)
     if isinstance(ref, str) and (is_builtin(ref) or keys.is_registered(ref)):
         return ref
     return keys.register_model(load_model(ref, allow_code=allow_code))

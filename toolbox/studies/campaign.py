@@ -334,6 +334,21 @@ def portable_reference(ref: Any) -> Any:
 MODEL_OPTIONS = ("plant_model", "controller_model")
 
 
+def _builtin_models_only(options: dict, where: str, problems: list[str]) -> None:
+    """The spec's own ``[options]`` model names, resolved with the file rule of
+    :func:`toolbox.model.loader.resolve_model` (``from_file``: a registry name only, never a
+    Python reference, which would run code); a refused one is dropped from ``options``."""
+    from toolbox.model.loader import ModelReferenceError, resolve_model  # noqa: PLC0415
+
+    for key in MODEL_OPTIONS:
+        if key in options:
+            try:
+                options[key] = resolve_model(options[key], from_file=where)
+            except ModelReferenceError as exc:
+                problems.extend(f"[options] {key}: {p}" for p in exc.problems)
+                del options[key]
+
+
 def load_spec(source, *, runs: int | None = None, seed: int | None = None, chunk: int | None = None,
               models: Mapping[str, Any] | None = None) -> CampaignSpec:
     """Validate a campaign spec (a TOML path or a mapping; ``runs``/``seed``/``chunk`` replace
@@ -395,6 +410,8 @@ def load_spec(source, *, runs: int | None = None, seed: int | None = None, chunk
         problems.append(f"[options] must be a table of simulator options, got {checks.show(options)}")
         options = {}
     options = dict(options) if isinstance(options, Mapping) else options
+    if isinstance(options, dict):  # a spec names built-in models only: a shared file never runs code
+        _builtin_models_only(options, where, problems)
     for key, ref in dict(models or {}).items():
         if key not in MODEL_OPTIONS:
             raise TypeError(f"load_spec: models keys are {MODEL_OPTIONS}, got {key!r}")  # a caller's bug

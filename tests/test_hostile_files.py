@@ -1,0 +1,180 @@
+"""Issue 19, point 6: files a user shares or keeps are data, never code, paths or garbage.
+
+Each test is the regression test of one hole a hostile test found: a spec file that runs
+code, a sweep of temporaries that deletes a user's ``.tmp-*``, a scenario name that writes
+outside ``--out``, a campaign that wipes the user's files in ``DIR/chunks``, a worst-sample
+TOML that cannot be read back, and the tracebacks of hostile caches, names and paths.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from toolbox.errors import UsageError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: a tiny campaign: one scenario, one controller, two runs of 0.2 s
+TINY = '''name = "tiny"
+scenario = "{scenario}"
+controllers = ["kinematic"]
+[sample]
+runs = 2
+chunk = 1
+seed = 1
+[vary."params.m"]
+dist = "uniform"
+low = 9.0
+high = 11.0
+'''
+LINE = (ROOT / "toolbox" / "scenarios" / "line.toml").read_text(encoding="utf-8")
+
+
+def _scenario(folder: Path, name: str = "tiny-line", file: str = "scenario.toml") -> Path:
+    """The line scenario, 0.2 s long (the friction step at 0.1 s), under the name ``name``."""
+    import json
+
+    text = LINE.replace('name = "line"', f"name = {json.dumps(name, ensure_ascii=False)}", 1)
+    text = text.replace("T = 20.0", "T = 0.2", 1).replace("dt = 1e-3", "dt = 1e-2", 1)
+    text = text.replace("time = 8.0", "time = 0.1", 1)
+    path = folder / file
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _evil_model(tmp_path: Path) -> tuple[Path, Path]:
+    """A model file that, if ever imported, writes a marker file (and returns nothing useful)."""
+    marker = tmp_path / "EXECUTED"
+    evil = tmp_path / "evil.py"
+    evil.write_text(f"from pathlib import Path\nPath({str(marker)!r}).write_text('ran')\n"
+                    "def robot():\n    return None\n")
+    return evil, marker
+
+
+# --------------------------------------------------------------------------- 1. files never run code
+
+@pytest.mark.parametrize("key", ["plant_model", "controller_model"])
+def test_a_campaign_spec_cannot_run_a_model_file(tmp_path, key):
+    from toolbox.studies.campaign import load_spec
+
+    evil, marker = _evil_model(tmp_path)
+    spec = tmp_path / "spec.toml"
+    scn = _scenario(tmp_path)
+    spec.write_text(TINY.format(scenario=scn) + f'[options]\n{key} = "{evil}:robot"\n')
+    with pytest.raises(UsageError) as err:
+        load_spec(spec)
+    assert not marker.exists(), "the spec's model file was executed"
+    text = str(err.value)
+    assert key in text and "built-in" in text and str(spec) in text
+    assert len(err.value.problems) == 1, err.value.problems  # the spec is otherwise valid
+    # the same spec with a built-in model is fine; a reference from the caller (the API, the
+    # command line) is loaded: it runs, and is refused for what it returns
+    spec.write_text(TINY.format(scenario=scn) + f'[options]\n{key} = "com"\n')
+    assert load_spec(spec).options[key] == "com"
+    spec.write_text(TINY.format(scenario=scn))
+    with pytest.raises(UsageError, match="RobotModel"):
+        load_spec(spec, models={key: f"{evil}:robot"})
+    assert marker.exists()
+
+
+def test_a_campaign_spec_naming_a_module_function_does_not_abort(tmp_path):
+    """``controller_model = "os:abort"`` in a shared spec: exit 2 naming the rule, the process lives."""
+    spec = tmp_path / "spec.toml"
+    spec.write_text(TINY.format(scenario=_scenario(tmp_path)) + '[options]\ncontroller_model = "os:abort"\n')
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-m", "toolbox", "campaign", str(spec), "--out", str(tmp_path / "out"),
+                           "--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert "os:abort" in proc.stderr and "built-in" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.count("error") + proc.stderr.count("- ") <= 2, proc.stderr  # that one problem only
+
+
+def test_the_loader_file_rule_refuses_every_python_reference(tmp_path):
+    from toolbox.model.loader import ModelReferenceError, resolve_model
+
+    evil, marker = _evil_model(tmp_path)
+    for ref in (f"{evil}:robot", str(evil), "os:abort", "toolbox.model.loader:builtin_names", ""):
+        with pytest.raises(ModelReferenceError, match="built-in"):
+            resolve_model(ref, from_file="shared.toml")
+    assert not marker.exists()
+    assert resolve_model("paper", from_file="shared.toml") == "paper"
+
+
+# --------------------------------------------------------------------------- 2. the sweep of temporaries
+
+def _aged(path: Path, seconds: float = 10 * 86400) -> Path:
+    t = time.time() - seconds
+    os.utime(path, (t, t), follow_symlinks=False)
+    return path
+
+
+def _users_tmp_entries(folder: Path) -> dict[str, Path]:
+    f = folder / ".tmp-notes.txt"
+    f.write_text("mine")
+    d = folder / ".tmp-drafts"
+    d.mkdir()
+    (d / "draft.md").write_text("mine too")
+    dd = folder / ".tmp-12345-x"  # looks like a temporary of a dead process, but is the user's
+    dd.mkdir()
+    for p in (f, d / "draft.md", d, dd):
+        _aged(p)
+    return {"file": f, "folder": d, "pidlike": dd}
+
+
+def _dead_pid() -> int:
+    return int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                              text=True).stdout)
+
+
+def test_the_output_sweep_never_deletes_a_users_tmp_files(tmp_path):
+    from toolbox.core.outputs import OutputSet
+
+    out = tmp_path / "out"
+    out.mkdir()
+    mine = _users_tmp_entries(out)
+    OutputSet(out, files=("a.txt",)).write({"a.txt": "1"})
+    for what, p in mine.items():
+        assert p.exists(), f"the user's {what} {p.name} was deleted"
+    assert (mine["folder"] / "draft.md").read_text() == "mine too"
+
+
+def test_simulate_keeps_a_users_tmp_file_in_out(run_cli, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    mine = _users_tmp_entries(out)
+    r = run_cli(["simulate", "--scenario", "line", "--controller", "kinematic", "--set", "T=0.2",
+                 "--set", "friction.step.time=0.1", "--out", out])
+    assert r.code == 0, r.stderr
+    assert all(p.exists() for p in mine.values())
+
+
+def test_the_cache_sweep_never_deletes_a_users_tmp_files(tmp_path):
+    from toolbox.codegen.verified import Store
+
+    mine = _users_tmp_entries(tmp_path)
+    Store(tmp_path).open()
+    assert all(p.exists() for p in mine.values())
+
+
+def test_the_sweep_removes_only_abandoned_marked_temporaries(tmp_path):
+    """The positive side: a temporary of a process that is gone goes, a running one's stays."""
+    import json
+
+    from toolbox.core.atomic import MARKER, make_temp_dir, remove_stale_temporaries
+
+    gone = make_temp_dir(tmp_path, "out")
+    mark = json.loads((gone / MARKER).read_text())
+    (gone / MARKER).write_text(json.dumps({**mark, "pid": _dead_pid(), "start": None}))
+    (gone / "half.md").write_text("half")
+    running = make_temp_dir(tmp_path, "out")  # this process's
+    forged = tmp_path / ".tmp-forged"
+    forged.mkdir()
+    (forged / MARKER).write_text(json.dumps({**mark, "pid": _dead_pid()}))  # names another folder
+    assert remove_stale_temporaries(tmp_path) == 1
+    assert not gone.exists() and running.exists() and forged.exists()
