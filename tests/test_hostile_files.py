@@ -178,3 +178,114 @@ def test_the_sweep_removes_only_abandoned_marked_temporaries(tmp_path):
     (forged / MARKER).write_text(json.dumps({**mark, "pid": _dead_pid()}))  # names another folder
     assert remove_stale_temporaries(tmp_path) == 1
     assert not gone.exists() and running.exists() and forged.exists()
+
+
+# --------------------------------------------------------------------------- 3. names are data, not paths
+
+def _files(folder: Path) -> set[str]:
+    return {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file() or p.is_symlink()}
+
+
+def test_a_scenario_name_never_writes_outside_out(run_cli, tmp_path):
+    """``name = "../../../../x/OUTSIDE"``: every file of the campaign (chunks, figures, worst
+    samples) lands inside ``--out``, and the worst sample's file loads back under that name."""
+    from toolbox.model.scenario import load_scenario
+
+    work = tmp_path / "w"
+    work.mkdir()
+    name = "../../../../x/OUTSIDE"
+    scn = _scenario(work, name)
+    spec = work / "spec.toml"
+    spec.write_text(TINY.format(scenario=scn))
+    out = work / "deep" / "a" / "b" / "out"
+    r = run_cli(["campaign", spec, "--out", out, "--quiet", "--keep-worst", "1"])
+    assert r.code == 0, r.stderr[-3000:]
+    outside = {f for f in _files(tmp_path) if not f.startswith("w/deep/a/b/out/")}
+    assert outside == {"w/scenario.toml", "w/spec.toml"}, outside
+    worst = sorted((out / "worst").iterdir())
+    assert len(worst) == 1 and ".." not in worst[0].name and "/" not in worst[0].name
+    assert load_scenario(str(worst[0])).name == name
+    chunks = [f for f in _files(out / "chunks") if f.endswith(".npz")]
+    assert len(chunks) == 2 and all(".." not in f.split("/") for f in chunks)
+
+
+def test_file_stem_and_identifier_keep_safe_names_and_separate_others():
+    import re
+
+    from toolbox.core.names import file_stem, identifier
+
+    assert [file_stem(n) for n in ("line", "paper-wheels", "a.b_c")] == ["line", "paper-wheels", "a.b_c"]
+    assert [identifier(n) for n in ("paper", "paper-wheels", "pioneer@1a2b3c4d5e6f")] == \
+        ["paper", "paper_wheels", "pioneer_1a2b3c4d5e6f"]
+    hostile = ["../../../../x/OUTSIDE", "", "..", ".", "a/b", "a\\b", "ü", "robot \U0001F916", "$(rm -rf ~)",
+               "a" * 300, "-x", "_x", "a__b", "null", "x\0y", "a;b", "a b", "a-b", "a_b"]
+    stems = [file_stem(n) for n in hostile]
+    idents = [identifier(n) for n in hostile]
+    assert len(set(stems)) == len(hostile)  # distinct names stay distinct files
+    # identifiers too, but for the historic mapping of '-' (paper-wheels -> paper_wheels: a-b and a_b meet;
+    # generated functions are told apart by their content keys, not by this name)
+    assert len(set(idents)) == len(hostile) - 1 and identifier("a-b") == identifier("a_b")
+    for s in stems:
+        assert re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,79}", s) and ".." not in s, s
+    for s in idents:
+        assert re.fullmatch(r"[A-Za-z](_?[A-Za-z0-9])*_?", s) and len(s) <= 64 and s not in ("null", "jac", "hess"), s
+
+
+# --------------------------------------------------------------------------- 4. DIR/chunks
+
+def _campaign(tmp_path: Path, runs: int = 2) -> Path:
+    spec = tmp_path / "spec.toml"
+    spec.write_text(TINY.format(scenario=_scenario(tmp_path)).replace("runs = 2", f"runs = {runs}"))
+    return spec
+
+
+def test_a_campaign_removes_only_its_own_chunks(tmp_path):
+    from toolbox.studies import campaign as C
+
+    out = tmp_path / "out"
+    C.run_campaign(C.load_spec(_campaign(tmp_path, runs=2)), work_dir=out)
+    chunk_dir = out / "chunks" / "00-tiny-line" / "kinematic"
+    assert sorted(p.name for p in chunk_dir.iterdir()) == ["000000.npz", "000001.npz"]
+    mine = {out / "chunks" / "notes.txt": "mine", chunk_dir / "keep.npz": "mine too",
+            out / "chunks" / "00-tiny-line" / "README": "mine", out / "chunks" / "other" / "000000.npz": "mine"}
+    for p, text in mine.items():
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+    C.run_campaign(C.load_spec(_campaign(tmp_path, runs=1)), work_dir=out)  # no resume: starts over
+    for p, text in mine.items():
+        assert p.read_text() == text, p
+    assert sorted(p.name for p in chunk_dir.iterdir()) == ["000000.npz", "keep.npz"]  # 000001: the old run's
+
+
+def test_a_symlinked_chunks_folder_is_refused(run_cli, tmp_path):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "precious.txt").write_text("keep")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "chunks").symlink_to(elsewhere)
+    r = run_cli(["campaign", _campaign(tmp_path), "--out", out, "--quiet"])
+    assert r.code == 2, r.stderr[-3000:]
+    assert "symbolic link" in r.stderr and "chunks" in r.stderr and "Traceback" not in r.stderr
+    assert _files(elsewhere) == {"precious.txt"}
+
+
+# --------------------------------------------------------------------------- 5. worst/*.toml loads back
+
+def test_a_worst_sample_file_loads_back_with_a_name_outside_the_bmp(run_cli, tmp_path):
+    import tomllib
+
+    from toolbox.model.scenario import load_scenario
+
+    name = "robot \U0001F916 \"quoted\" \\ back"
+    spec = tmp_path / "spec.toml"
+    spec.write_text(TINY.format(scenario=_scenario(tmp_path, name)).replace('name = "tiny"',
+                                                                            'name = "camp \U0001F680"'),
+                    encoding="utf-8")
+    out = tmp_path / "out"
+    r = run_cli(["campaign", spec, "--out", out, "--quiet", "--keep-worst", "1"])
+    assert r.code == 0, r.stderr[-3000:]
+    (worst,) = (out / "worst").iterdir()
+    tomllib.loads(worst.read_text(encoding="utf-8"))  # valid TOML
+    got = load_scenario(str(worst))
+    assert got.name == name and "camp \U0001F680" in got.description

@@ -168,11 +168,14 @@ def model_names() -> tuple[str, ...]:
 
 
 def _ident(model) -> str:
-    """The model's name as a C identifier: every character other than a letter, a digit or
-    ``_`` becomes ``_`` (``paper-wheels`` -> ``paper_wheels``; a user model's handle
-    ``pioneer@1a2b..`` -> ``pioneer_1a2b..``); a leading digit gets a ``m_`` prefix."""
-    ident = "".join(ch if (ch.isascii() and ch.isalnum()) or ch == "_" else "_" for ch in keys.model_name(model))
-    return ident if ident[:1].isalpha() or ident[:1] == "_" else f"m_{ident}"
+    """The model's name as a C / CasADi identifier (:func:`toolbox.core.names.identifier`):
+    every character other than a letter, a digit or ``_`` becomes ``_`` (``paper-wheels`` ->
+    ``paper_wheels``; a user model's handle ``pioneer@1a2b..`` -> ``pioneer_1a2b..``), a
+    leading non-letter gets a ``m_`` prefix; a name that would still not be valid (unicode,
+    shell characters, ``../``, empty, too long) gets a digest suffix instead."""
+    from toolbox.core.names import identifier  # noqa: PLC0415
+
+    return identifier(keys.model_name(model))
 
 
 def fierro_lewis_purpose(n_h: int) -> str:

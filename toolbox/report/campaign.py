@@ -31,6 +31,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from toolbox.core.names import file_stem
 from toolbox.report.study import (Bullets, Code, Heading, Image, Para, Table, format_value, render_html,
                                   render_markdown, source_hash, versions)
 
@@ -241,9 +242,35 @@ def _headlines(summ, pairs, anchors: Mapping[str, str]) -> list:
 # =========================================================================== scenario TOML
 
 
-def _toml_value(v: Any) -> str:
-    import json  # noqa: PLC0415
+def _toml_string(text: str) -> str:
+    """A TOML basic string of ``text``: every character as itself (UTF-8, outside the BMP
+    too: no surrogate-pair escapes, which TOML refuses), but ``"``, ``\\`` and the control
+    characters escaped."""
+    out = []
+    for ch in text:
+        o = ord(ch)
+        if ch in '"\\':
+            out.append("\\" + ch)
+        elif o < 0x20 or o == 0x7F:
+            out.append({"\n": "\\n", "\t": "\\t", "\r": "\\r", "\b": "\\b", "\f": "\\f"}.get(ch, f"\\u{o:04X}"))
+        elif 0xD800 <= o <= 0xDFFF:  # a lone surrogate (not text; not encodable)
+            raise ValueError(f"not a TOML string: {text!r} holds a lone surrogate")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
 
+
+def _toml_key(key: str) -> str:
+    return key if key and all(ch.isascii() and (ch.isalnum() or ch in "_-") for ch in key) else _toml_string(key)
+
+
+def _toml_comment(line: str) -> str:
+    """A comment line: control characters (not allowed in a TOML comment) shown as ``?``."""
+    return "# " + "".join("?" if (ord(ch) < 0x20 and ch != "\t") or ord(ch) == 0x7F
+                          or 0xD800 <= ord(ch) <= 0xDFFF else ch for ch in line)
+
+
+def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int):
@@ -255,18 +282,18 @@ def _toml_value(v: Any) -> str:
             return "inf" if v > 0 else "-inf"
         return repr(v)
     if isinstance(v, str):
-        return json.dumps(v)
+        return _toml_string(v)
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, Mapping):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items() if x is not None) + " }"
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items() if x is not None) + " }"
     raise TypeError(f"not a TOML value: {type(v).__name__}")
 
 
 def scenario_toml(data: Mapping[str, Any], *, header: str = "") -> str:
     """A scenario file for ``data`` (:meth:`Scenario.to_dict` layout): ``load_scenario`` of it
     gives a scenario equal to the one ``data`` came from (floats written with ``repr``)."""
-    lines = [f"# {line}" for line in header.splitlines()]
+    lines = [_toml_comment(line) for line in header.splitlines()]
     tables = []
     for k, v in data.items():
         if v is None:
@@ -274,13 +301,13 @@ def scenario_toml(data: Mapping[str, Any], *, header: str = "") -> str:
         if isinstance(v, Mapping):
             tables.append((k, v))
         else:
-            lines.append(f"{k} = {_toml_value(v)}")
+            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
     for k, v in tables:
         lines.append("")
-        lines.append(f"[{k}]")
+        lines.append(f"[{_toml_key(k)}]")
         for kk, vv in v.items():
             if vv is not None:
-                lines.append(f"{kk} = {_toml_value(vv)}")
+                lines.append(f"{_toml_key(kk)} = {_toml_value(vv)}")
     return "\n".join(lines) + "\n"
 
 
@@ -556,18 +583,18 @@ def write_campaign(result, out, *, worst: Mapping[str, Sequence[Mapping]] | None
             stage.mkdir("figures")
             for p in result.spec.scenarios:
                 for kind, fn in (("ecdf", _ecdf_figure), ("box", _box_figure)):
-                    name = f"figures/{kind}_{p.label}.png"
+                    name = f"figures/{kind}_{file_stem(p.label)}.png"
                     stage.write_bytes(name, fn(result, p.label))
                     figs.append(name)
                 if worst.get(p.label):
-                    name = f"figures/worst_{p.label}.png"
+                    name = f"figures/worst_{file_stem(p.label)}.png"
                     stage.write_bytes(name, _worst_figure(p.label, worst[p.label]))
                     figs.append(name)
         stage.mkdir("worst")
         j_of = {p.label: j for j, p in enumerate(result.spec.scenarios)}
         for label, items in worst.items():
             for rank, it in enumerate(items, 1):
-                fname = f"{label}-{rank}-sample{it['sample']}.toml"
+                fname = f"{file_stem(label)}-{rank}-sample{it['sample']}.toml"  # a name is data, not a path
                 it["file"] = fname
                 data = it["scenario"].to_dict()
                 data["description"] = (f"campaign {result.spec.name}: sample {it['sample']} of {label} "

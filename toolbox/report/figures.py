@@ -532,6 +532,9 @@ class FigureJob:
 
             last = re.split(r"[/\\]", self.stem)[-1].replace(".toml", "")
             object.__setattr__(self, "stem", re.sub(r"[^\w.-]+", "_", last).strip("_") or "scenario")
+        from toolbox.core.names import file_stem  # noqa: PLC0415 - a scenario's name is data, not a path
+
+        object.__setattr__(self, "stem", file_stem(self.stem))
 
 
 def _metric(rec, key):

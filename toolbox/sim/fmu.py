@@ -149,7 +149,10 @@ def _bind(scenario, controller, cache, kwargs):
 
 
 def _ident(text: str) -> str:
-    return "".join(ch if ch.isalnum() else "_" for ch in text)
+    """A valid FMI model identifier and file stem for ``text`` (a scenario's name is data)."""
+    from toolbox.core.names import identifier  # noqa: PLC0415
+
+    return identifier(text, max_len=120)
 
 
 def _state_variables(prep, lay, x0: np.ndarray) -> list[Variable]:

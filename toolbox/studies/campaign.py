@@ -58,6 +58,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from toolbox.core import checks
+from toolbox.core.names import file_stem
 from toolbox.errors import UsageError
 from toolbox.studies import sampling
 
@@ -642,7 +643,7 @@ def tasks(spec: CampaignSpec, *, threads: int = 2, engine: str = "streaming",
             rows = range(c * spec.chunk, min((c + 1) * spec.chunk, spec.runs))
             part = {k: _read_only_view(col[rows.start:rows.stop]) for k, col in values.items()}
             for ctrl in spec.controllers:
-                key = f"{j:02d}-{plan.label}/{ctrl}/{c:06d}"
+                key = f"{j:02d}-{file_stem(plan.label)}/{ctrl}/{c:06d}"  # a name is data, not a path
                 out.append(ChunkTask(key, j, c, ctrl, plan.data, plan.source, part, opts[ctrl], threads, engine,
                                      models))
     return out
@@ -849,7 +850,8 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
     have: set[str] = set()
     st = None
     if work_dir is not None:
-        st = store.ChunkStore(Path(work_dir) / "chunks", digest=spec.digest, engine=engine)
+        st = store.ChunkStore(Path(work_dir) / "chunks", digest=spec.digest, engine=engine,
+                              keys=[t.key for t in todo])
         reused = st.open(resume=resume)
         for t in todo:
             got = reused.pop(t.key, None)

@@ -7,17 +7,23 @@ chunk is one ``.npz`` (metric arrays, no pickle) written atomically
 of its task key (``00-line/nn/000003.npz``).  A reader sees a chunk complete or not at
 all; a chunk that cannot be read back is computed again.
 
-``open(resume=True)`` refuses (:class:`~toolbox.errors.UsageError`) chunks made from
-another spec or engine, or by another version of the toolbox's source (a resumed
-campaign after a code change would mix the results of two versions); ``open(resume=False)`` removes the old chunks (this folder
-belongs to the campaign command) and starts a new manifest.
+The manifest also records the *layout* of the chunks (``layout``: the folder of each
+scenario, the controllers, the number of chunks), so the chunk files this campaign wrote
+are known by name: ``open(resume=True)`` reads those only, and refuses
+(:class:`~toolbox.errors.UsageError`) chunks made from another spec or engine, or by
+another version of the toolbox's source (a resumed campaign after a code change would mix
+the results of two versions); ``open(resume=False)`` removes the chunk files the old
+manifest names (and the folders they leave empty), nothing else: a user's file in
+``DIR/chunks`` stays.  A ``chunks`` that is a symbolic link, a file, or holds a link where
+a chunk folder goes is refused before anything is computed.
 """
 from __future__ import annotations
 
 import functools
 import hashlib
 import io
-import shutil
+import os
+import re
 import zipfile
 from pathlib import Path
 from typing import Mapping
@@ -30,7 +36,8 @@ from toolbox.errors import UsageError
 __all__ = ["ChunkStore", "MANIFEST", "source_digest"]
 
 MANIFEST = "manifest.json"
-FORMAT = 2  # 2: with the source digest
+FORMAT = 3  # 2: with the source digest; 3: with the layout (the chunk files by name)
+_CHUNK_FILE = re.compile(r"\d{6}\.npz\Z")
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -55,31 +62,92 @@ def source_digest() -> str:
 class ChunkStore:
     """The chunks folder of one campaign (``digest``: :attr:`CampaignSpec.digest`)."""
 
-    def __init__(self, root: Path, *, digest: str, engine: str, source: str | None = None):
+    def __init__(self, root: Path, *, digest: str, engine: str, source: str | None = None,
+                 keys=()):
         self.root = Path(root)
         self.digest = digest
         self.engine = engine
         #: the source digest the chunks must have been computed with (default: this process's)
         self.source = source_digest() if source is None else source
+        #: the task keys of the campaign (``<scenario folder>/<controller>/<chunk:06d>``)
+        self.keys = tuple(keys)
+
+    def _layout(self) -> dict:
+        folders: dict[str, set[str]] = {}
+        n = 0
+        for key in self.keys:
+            folder, ctrl, chunk = key.split("/")
+            folders.setdefault(folder, set()).add(ctrl)
+            n = max(n, int(chunk) + 1)
+        return {"folders": {f: sorted(c) for f, c in sorted(folders.items())}, "chunks": n}
 
     def _manifest(self) -> dict:
-        return {"format": FORMAT, "spec_sha256": self.digest, "engine": self.engine, "source_sha256": self.source}
+        return {"format": FORMAT, "spec_sha256": self.digest, "engine": self.engine, "source_sha256": self.source,
+                "layout": self._layout()}
+
+    def problems(self) -> list[str]:
+        """Why the chunks folder cannot be used (see the module doc); none when it can."""
+        where = f"{self.root}"
+        if os.path.islink(self.root):
+            return [f"{where} is a symbolic link; the campaign writes its chunks there (a folder it owns): "
+                    "remove the link, or give another --out"]
+        if os.path.lexists(self.root) and not self.root.is_dir():
+            return [f"{where} is a file, but the campaign writes its chunks into a folder of that name"]
+        out = []
+        for key in self.keys:
+            folder, ctrl, _ = key.split("/")
+            for p in (self.root / folder, self.root / folder / ctrl):
+                if os.path.islink(p) or (os.path.lexists(p) and not p.is_dir()):
+                    out.append(f"{p} is {'a symbolic link' if os.path.islink(p) else 'a file'}; the campaign "
+                               "writes chunk files into a folder of that name")
+        return list(dict.fromkeys(out))
+
+    def _remove_old(self, old: dict) -> None:
+        """Remove the chunk files an old manifest's layout names, and the folders left empty."""
+        layout = old.get("layout")
+        if not isinstance(layout, dict) or not isinstance(layout.get("folders"), dict):
+            return  # a manifest without a layout (format 2): its chunks are not known by name, keep them
+        n = layout.get("chunks")
+        n = n if isinstance(n, int) and not isinstance(n, bool) and n >= 0 else 0
+        for folder, ctrls in layout["folders"].items():
+            if not isinstance(folder, str) or not isinstance(ctrls, list) or "/" in folder or folder in ("", ".", ".."):
+                continue
+            base = self.root / folder
+            for ctrl in ctrls:
+                if not isinstance(ctrl, str) or "/" in ctrl or ctrl in ("", ".", ".."):
+                    continue
+                d = base / ctrl
+                if os.path.islink(d) or not d.is_dir():
+                    continue
+                for p in d.iterdir():
+                    if _CHUNK_FILE.match(p.name) and int(p.name[:6]) < n and p.is_file() and not p.is_symlink():
+                        p.unlink()
+                _rmdir_if_empty(d)
+            if not os.path.islink(base):
+                _rmdir_if_empty(base)
 
     def open(self, *, resume: bool) -> dict[str, dict[str, np.ndarray]]:
         """Prepare the folder; with ``resume`` return the chunks already finished (by key)."""
         from toolbox.core.jsonio import dumps, loads  # noqa: PLC0415
 
+        problems = self.problems()
+        if problems:
+            raise UsageError(problems)
         man = self.root / MANIFEST
         found: dict[str, dict[str, np.ndarray]] = {}
-        if resume and man.is_file():
+        old = None
+        if man.is_file() and not man.is_symlink():
             try:
                 old = loads(man.read_text(encoding="utf-8"))
             except (OSError, ValueError, UnicodeDecodeError):
                 old = None
-            if isinstance(old, dict) and old.get("format") == 1:
-                raise UsageError(f"--resume: the chunks in {self.root} were written by an older toolbox that did "
-                                 "not record its source digest, so they may come from other code; run without "
-                                 "--resume to start over (the old chunks are replaced)")
+        if resume and man.is_file():
+            if isinstance(old, dict) and old.get("format") in (1, 2):
+                raise UsageError(f"--resume: the chunks in {self.root} were written by an older toolbox (chunk "
+                                 f"manifest format {old.get('format')}: "
+                                 + ("without its source digest, so they may come from other code"
+                                    if old.get("format") == 1 else "without the names of its chunk files")
+                                 + "); run without --resume to start over (the old chunks are replaced)")
             if not isinstance(old, dict) or old.get("format") != FORMAT:
                 raise UsageError(f"--resume: {man} is not a campaign chunk manifest; run without --resume "
                                  "to start over")
@@ -95,14 +163,15 @@ class ChunkStore:
                     f"(source sha256 {str(old.get('source_sha256'))[:12]}...; this code is {self.source[:12]}...): "
                     "resuming would mix the results of two versions of the code. Run without --resume to start "
                     "over (the old chunks are replaced), or go back to the code that wrote them")
-            for p in sorted(self.root.rglob("*.npz")):
-                got = self._read(p)
+            for key in self.keys:
+                p = self.root / f"{key}.npz"
+                got = self._read(p) if p.is_file() else None
                 if got is not None:
-                    found[p.relative_to(self.root).with_suffix("").as_posix()] = got
+                    found[key] = got
             return found
-        if self.root.exists():
-            shutil.rmtree(self.root)
-        self.root.mkdir(parents=True)
+        if isinstance(old, dict):
+            self._remove_old(old)
+        self.root.mkdir(parents=True, exist_ok=True)
         atomic_write_text(man, dumps(self._manifest()) + "\n")
         return found
 
@@ -121,3 +190,10 @@ class ChunkStore:
         buf = io.BytesIO()
         np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
         return atomic_write_bytes(path, buf.getvalue())
+
+
+def _rmdir_if_empty(path: Path) -> None:
+    try:
+        path.rmdir()
+    except OSError:
+        pass  # not empty (a user's file), or gone
