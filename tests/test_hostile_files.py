@@ -218,7 +218,7 @@ def test_file_stem_and_identifier_keep_safe_names_and_separate_others():
     assert [identifier(n) for n in ("paper", "paper-wheels", "pioneer@1a2b3c4d5e6f")] == \
         ["paper", "paper_wheels", "pioneer_1a2b3c4d5e6f"]
     hostile = ["../../../../x/OUTSIDE", "", "..", ".", "a/b", "a\\b", "ü", "robot \U0001F916", "$(rm -rf ~)",
-               "a" * 300, "-x", "_x", "a__b", "null", "x\0y", "a;b", "a b", "a-b", "a_b"]
+               "a" * 300, "-x", "_x", "x_", "a__b", "null", "x\0y", "a;b", "a b", "a-b", "a_b"]
     stems = [file_stem(n) for n in hostile]
     idents = [identifier(n) for n in hostile]
     assert len(set(stems)) == len(hostile)  # distinct names stay distinct files
@@ -228,7 +228,7 @@ def test_file_stem_and_identifier_keep_safe_names_and_separate_others():
     for s in stems:
         assert re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,79}", s) and ".." not in s, s
     for s in idents:
-        assert re.fullmatch(r"[A-Za-z](_?[A-Za-z0-9])*_?", s) and len(s) <= 64 and s not in ("null", "jac", "hess"), s
+        assert re.fullmatch(r"[A-Za-z](_?[A-Za-z0-9])*", s) and len(s) <= 64 and s not in ("null", "jac", "hess"), s
 
 
 # --------------------------------------------------------------------------- 4. DIR/chunks
@@ -289,3 +289,108 @@ def test_a_worst_sample_file_loads_back_with_a_name_outside_the_bmp(run_cli, tmp
     tomllib.loads(worst.read_text(encoding="utf-8"))  # valid TOML
     got = load_scenario(str(worst))
     assert got.name == name and "camp \U0001F680" in got.description
+
+
+# --------------------------------------------------------------------------- 6. clear errors, not tracebacks
+
+@pytest.mark.parametrize("kind", ["file", "devnull", "dangling", "below-a-file"])
+def test_an_unusable_cache_directory_is_a_usage_error(run_cli, tmp_path, monkeypatch, kind):
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    if kind == "dangling":
+        (tmp_path / "link").symlink_to(tmp_path / "nowhere")
+    cache = {"file": afile, "devnull": Path("/dev/null"), "dangling": tmp_path / "link",
+             "below-a-file": afile / "sub"}[kind]
+    monkeypatch.setenv("NHBOT_CACHE", str(cache))
+    r = run_cli(["simulate", "--scenario", "line", "--controller", "kinematic", "--set", "T=0.2",
+                 "--set", "friction.step.time=0.1", "--out", tmp_path / "out"])
+    assert r.code == 2, r.stderr[-3000:]
+    assert "cache directory" in r.stderr and str(cache) in r.stderr and "Traceback" not in r.stderr
+    assert afile.read_text() == "not a folder" and not (tmp_path / "nowhere").exists()
+
+
+def test_a_folder_where_a_cached_file_should_be_is_a_miss_and_rebuilt(tmp_path):
+    from toolbox.codegen.verified import Store
+
+    store = Store(tmp_path).open()
+    store.publish_bytes("f_k", ".so", b"first")
+    (tmp_path / "f_k.so").unlink()
+    (tmp_path / "f_k.so").mkdir()  # a folder in the library's place
+    (tmp_path / "f_k.so" / "x").write_text("x")
+    assert store.lookup("f_k", ".so") is None
+    path, published = store.publish_bytes("f_k", ".so", b"second")
+    assert published and path.is_file() and path.read_bytes() == b"second"
+    assert store.lookup("f_k", ".so") == path
+    assert (tmp_path / "f_k.so" / "x").read_text() == "x"  # left alone
+
+
+def test_a_damaged_manifest_is_a_miss_and_rebuilt(tmp_path):
+    import json
+
+    from toolbox.codegen.verified import Store
+
+    store = Store(tmp_path).open()
+    store.publish_bytes("g_k", ".json", b"{}")
+    man = store.manifest_path("g_k")
+    for damage in (man.read_bytes()[:25], b"[" * 100_000,
+                   json.dumps({**json.loads(man.read_text()), "inputs": []}).encode()):
+        man.write_bytes(damage)
+        store.lookup("g_k", ".json")  # a miss or the entry, never an exception
+        path, _ = store.publish_bytes("g_k", ".json", b"[1]", keep_existing=False)
+        assert store.read_bytes("g_k", ".json") == b"[1]" and path.read_bytes() == b"[1]"
+
+
+@pytest.mark.parametrize("basename", ["a" * 200, "_x", "a__b", "null", "x_", "é"])
+def test_codegen_basename_outside_casadis_rule_exits_2(run_cli, tmp_path, basename):
+    r = run_cli(["codegen", "--controller", "kinematic", "--basename", basename, "--out", tmp_path / "out"])
+    assert r.code == 2, r.stderr[-3000:]
+    assert "--basename" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_campaign_out_tilde_is_a_folder_named_tilde(run_cli, tmp_path, monkeypatch):
+    """``--out '~'`` (quoted: no shell expansion) is the folder ``./~``, as for every command:
+    pyarrow must not expand it to the home folder."""
+    monkeypatch.chdir(tmp_path)
+    spec = _campaign(tmp_path)
+    r = run_cli(["campaign", spec, "--out", "~", "--quiet", "--keep-worst", "0"])
+    assert r.code == 0, r.stderr[-3000:]
+    assert (tmp_path / "~" / "campaign.parquet").is_file() and (tmp_path / "~" / "campaign.csv").is_file()
+
+
+def test_generated_function_names_of_hostile_model_names_are_valid():
+    """A model's name is data: unicode, shell characters, ``../``, an empty name give valid
+    CasADi function names (distinct for distinct models), never CasADi's own error."""
+    import casadi as ca
+
+    sys.path.insert(0, str(ROOT / "examples" / "robots"))
+    try:
+        from tool_point import robot
+    finally:
+        sys.path.pop(0)
+    from toolbox.codegen import functions as F
+    from toolbox.model.loader import resolve_model
+
+    x = ca.SX.sym("x")
+    names = set()
+    for name in ("ü-robot", "a;rm -rf $HOME", "../../x", "", "x_", "robot \U0001F916"):
+        handle = resolve_model(robot(name))
+        fn_name = F.function_name(handle, "dynamics")
+        ca.Function(fn_name, [x], [x])  # CasADi takes it
+        names.add(fn_name)
+    assert len(names) == 6
+
+
+@pytest.mark.slow
+def test_a_model_with_a_hostile_name_simulates(tmp_path):
+    sys.path.insert(0, str(ROOT / "examples" / "robots"))
+    try:
+        from tool_point import robot
+    finally:
+        sys.path.pop(0)
+    from toolbox.sim.simulate import simulate
+
+    m = robot("ü $(x)/../")
+    res = simulate(scenario=str(ROOT / "examples" / "robots" / "tool_point_route.toml"), controller="kinematic",
+                   plant_model=m, controller_model=m, overrides={"T": 0.1})
+    assert res.t[-1] == pytest.approx(0.1)

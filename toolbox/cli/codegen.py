@@ -127,7 +127,6 @@ def _readme_fierro_lewis(fn, ctrl, info, n_h: int | None) -> str:
 
 
 def run(args) -> int:
-    import re
     import sys
 
     from toolbox.cli.args import Checks
@@ -151,8 +150,12 @@ def run(args) -> int:
             checks.add(f"--n-h applies to controller fierro-lewis only, not {args.controller!r}")
         elif not 1 <= n_h <= FLS.MAX_HIDDEN:
             checks.add(f"--n-h must be an integer in 1..{FLS.MAX_HIDDEN}, got {n_h}")
-    if args.basename is not None and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", args.basename):
-        checks.add(f"--basename must be a C identifier, got {args.basename!r}")
+    from toolbox.core.names import MAX_IDENT, is_identifier
+
+    if args.basename is not None and not is_identifier(args.basename):
+        checks.add(f"--basename must be a C identifier of at most {MAX_IDENT} characters: an ASCII letter, then "
+                   f"letters, digits and single underscores, not ending with '_' (CasADi's rule), got "
+                   f"{args.basename!r}")
     shown = (model or "model").split("@")[0]  # a user model's file stem: its name, not its handle
     stem = args.basename or f"{F._ident(shown)}_{args.controller.replace('-', '_')}_law"
     outputs = OutputSet(args.out, files=(f"{stem}.c", f"{stem}.h", "README.txt"))

@@ -216,7 +216,7 @@ class Store:
         """The entry's manifest as written (not verified), or None when absent or malformed."""
         try:
             data = json.loads(self.manifest_path(stem).read_bytes())
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError):
             return None
         if (not isinstance(data, dict) or data.get("format") != FORMAT or data.get("stem") != stem
                 or not isinstance(data.get("files"), dict)):
@@ -316,7 +316,9 @@ class Store:
                 if digest is None or digest[0] != got[0]:
                     raise OSError(f"{target} changed while being published")
                 data["files"][role] = {"name": target.name, "sha256": digest[0], "size": digest[1]}
-                data.setdefault("inputs", {})[role] = dict(inputs or {})
+                if not isinstance(data.get("inputs"), dict):
+                    data["inputs"] = {}
+                data["inputs"][role] = dict(inputs or {})
                 atomic_write_text(self.manifest_path(stem), json.dumps(data, indent=1, sort_keys=True) + "\n")
                 if old and old != target.name and old != f"{stem}{role}" and not was_loaded(self.directory / old) \
                         and "/" not in old and os.path.isfile(self.directory / old):

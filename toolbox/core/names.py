@@ -12,9 +12,10 @@ function's name it goes through one of these two functions:
     characters plus ``-`` and 10 hex digits of the SHA-256 of the name, so that two
     different names never share a file.
 :func:`identifier`
-    a C / CasADi function-name fragment: an ASCII letter first, then letters, digits and
-    single underscores (CasADi refuses ``__``, a leading ``_`` and ``null``/``jac``/``hess``),
-    at most :data:`MAX_IDENT` characters.  The historic mapping of a model name
+    a C / CasADi function-name fragment (:func:`is_identifier`): an ASCII letter first, then
+    letters, digits and single underscores, no trailing ``_`` (it is joined to others with
+    ``_``; CasADi refuses ``__``, a leading ``_`` and ``null``/``jac``/``hess``), at most
+    :data:`MAX_IDENT` characters.  The historic mapping of a model name
     (``paper-wheels`` -> ``paper_wheels``, a handle ``pioneer@1a2b`` -> ``pioneer_1a2b``) is
     kept where it already gives a valid name; anything else gets the digest suffix.
 """
@@ -23,12 +24,13 @@ from __future__ import annotations
 import hashlib
 import re
 
-__all__ = ["file_stem", "identifier", "MAX_STEM", "MAX_IDENT"]
+__all__ = ["file_stem", "identifier", "is_identifier", "MAX_STEM", "MAX_IDENT"]
 
 MAX_STEM = 80
 MAX_IDENT = 64
 _STEM_OK = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*\Z")
 _CASADI_RESERVED = {"null", "jac", "hess"}
+_IDENT_OK = re.compile(r"[A-Za-z](_?[A-Za-z0-9])*\Z")
 
 
 def _digest(text: str) -> str:
@@ -52,8 +54,15 @@ def identifier(name: str, *, max_len: int = MAX_IDENT) -> str:
     if not mapped[:1].isalpha():
         mapped = f"m_{mapped}"
     historic = re.fullmatch(r"[A-Za-z0-9_.@-]+", text) is not None
-    if (historic and "__" not in mapped and len(mapped) <= max_len
-            and mapped.lower() not in _CASADI_RESERVED):
+    if historic and is_identifier(mapped, max_len=max_len):
         return mapped
     slug = re.sub(r"_+", "_", mapped)[: max_len - 11].rstrip("_")
     return f"{slug}_{_digest(text)}"
+
+
+def is_identifier(text: str, *, max_len: int = MAX_IDENT) -> bool:
+    """Whether ``text`` is a name CasADi and C take, and that joins others with ``_``: an ASCII
+    letter first, then letters, digits and single underscores, no ``_`` at the end, not
+    ``null``/``jac``/``hess``, at most ``max_len`` characters."""
+    return (isinstance(text, str) and len(text) <= max_len and _IDENT_OK.match(text) is not None
+            and text.lower() not in _CASADI_RESERVED)

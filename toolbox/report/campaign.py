@@ -548,7 +548,8 @@ def write_table(result, parquet_path, csv_path, *, chunk: int = TABLE_CHUNK) -> 
                 df.to_csv(fh, index=False, header=start == 0, lineterminator="\n", float_format="%.17g")
                 table = pa.Table.from_pandas(df, preserve_index=False)
                 if writer is None:
-                    writer = pq.ParquetWriter(parquet_path, table.schema, compression="zstd")
+                    # an absolute path: pyarrow expands a leading "~" (--out "~" is a folder named ~ here)
+                    writer = pq.ParquetWriter(os.path.abspath(parquet_path), table.schema, compression="zstd")
                 writer.write_table(table)
     finally:
         if writer is not None:
