@@ -162,6 +162,25 @@ def test_the_cache_sweep_never_deletes_a_users_tmp_files(tmp_path):
     assert all(p.exists() for p in mine.values())
 
 
+def test_the_figure_cache_prune_removes_only_its_own_entries(tmp_path):
+    """``$NHBOT_FIGURE_CACHE`` naming a folder with the user's files: pruning the cache removes
+    its old entries only."""
+    from toolbox.codegen.verified import Store
+    from toolbox.report.figures import _prune
+
+    store = Store(tmp_path).open()
+    old, new = "0" * 32, "f" * 32
+    for stem in (old, new):
+        store.publish_bytes(stem, ".png", b"png")
+    _aged(store.manifest_path(old))
+    mine = [tmp_path / n for n in ("notes.txt", "holiday.png", "README", "0123.png")]
+    for p in mine:
+        p.write_text("mine")
+    _prune(tmp_path, keep=1)
+    assert all(p.read_text() == "mine" for p in mine)
+    assert store.lookup(new, ".png") is not None and not (tmp_path / f"{old}.png").exists()
+
+
 def test_the_sweep_removes_only_abandoned_marked_temporaries(tmp_path):
     """The positive side: a temporary of a process that is gone goes, a running one's stays."""
     import json

@@ -779,17 +779,25 @@ def _warm_up() -> None:
 
 def _prune(cache_dir: Path, keep: int = 300) -> None:
     """Keep the ``keep`` most recently used figure entries (by their manifest's mtime);
-    delete the others' files, manifest first (an entry without a manifest is a miss)."""
-    manifests = sorted(cache_dir.glob(f"*{MANIFEST_SUFFIX}"), key=lambda p: p.stat().st_mtime, reverse=True)
+    delete the others' files, manifest first (an entry without a manifest is a miss).  Only
+    the cache's own names are touched (``<32 hex>[-<8 hex>].png|.svg|.manifest.json``): a
+    user's file in the folder ``$NHBOT_FIGURE_CACHE`` names stays."""
+    import re  # noqa: PLC0415
+
+    own = re.compile(r"([0-9a-f]{32})(-[0-9a-f]{8})?\.(png|svg)\Z")
+    manifests = sorted((m for m in cache_dir.glob(f"*{MANIFEST_SUFFIX}")
+                        if re.fullmatch(r"[0-9a-f]{32}", m.name[: -len(MANIFEST_SUFFIX)])),
+                       key=lambda p: p.stat().st_mtime, reverse=True)
     for m in manifests[keep:]:
         stem = m.name[: -len(MANIFEST_SUFFIX)]
         m.unlink(missing_ok=True)
         for p in cache_dir.glob(f"{stem}*"):
-            p.unlink(missing_ok=True)
+            if own.match(p.name) and p.is_file():
+                p.unlink(missing_ok=True)
     live = {m.name[: -len(MANIFEST_SUFFIX)] for m in manifests[:keep]}
     for p in cache_dir.iterdir():  # figures of the unverified layout (no manifest): never used again
-        if p.is_file() and not p.name.startswith(".") and p.name.split(".", 1)[0].split("-")[0] not in live \
-                and not p.name.endswith(MANIFEST_SUFFIX):
+        hit = own.match(p.name)
+        if hit and p.is_file() and not p.is_symlink() and hit.group(1) not in live:
             p.unlink(missing_ok=True)
 
 
