@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 import os
 import platform
-import re
 from pathlib import Path
 from typing import Sequence
 
@@ -40,8 +39,9 @@ VOLATILE_KEYS = ("timings_s", "wall_time_s")
 def figure_name(scenario: str) -> str:
     """``L_<scenario>.png`` for a scenario name or a TOML path (its stem, made file-name safe)."""
     stem = Path(scenario).stem if scenario.endswith(".toml") or "/" in scenario or os.sep in scenario else scenario
-    stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", stem).strip("._") or "scenario"
-    return f"L_{stem}.png"
+    from toolbox.core.names import file_stem  # noqa: PLC0415 - a scenario's name is data, not a path
+
+    return f"L_{file_stem(stem)}.png"
 
 
 def _fmt(x, digits: int = 4) -> str:
