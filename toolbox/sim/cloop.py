@@ -55,13 +55,13 @@ from __future__ import annotations
 import ctypes
 import os
 import subprocess
-import tempfile
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-from toolbox.codegen.verified import LIB_MODE, mark_loaded, temp_prefix
+from toolbox.codegen.verified import LIB_MODE, mark_loaded
+from toolbox.core.atomic import temp_dir
 
 __all__ = ["DRIVER_SOURCE", "LoopLibrary", "compile_loop_library", "LoopError", "METRICS_DRIVER_SOURCE",
            "MetricsLibrary", "compile_metrics_library"]
@@ -188,13 +188,14 @@ def compile_loop_library(step: ca.Function, so_path: Path, *, compiler: str = "g
                          cflags: tuple[str, ...] = ("-O2", "-fPIC", "-shared")) -> Path:
     """Generate ``step`` to C, compile it with :data:`DRIVER_SOURCE` into ``so_path``.
 
-    Built in a private temporary directory beside ``so_path`` (``.tmp-<pid>-*``, collected
-    by the cache if the process is killed) and moved there with an atomic ``os.replace``
+    Built in a private temporary directory beside ``so_path`` (``.tmp-<pid>-*`` with the
+    toolbox's marker, collected by the cache if the process is killed) and moved there with an atomic ``os.replace``
     (mode 0755).  The cache (:func:`toolbox.sim.steps.loop_function`) compiles into a
     temporary path and publishes it with its manifest."""
     so_path = Path(so_path)
     so_path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=so_path.parent, prefix=temp_prefix()) as tmp:
+    with temp_dir(so_path.parent, str(os.getpid())) as tmp_path:
+        tmp = str(tmp_path)
         gen = ca.CodeGenerator("nhbot_step.c", {"with_header": True})
         gen.add(step)
         gen.generate(tmp + os.sep)
@@ -505,7 +506,8 @@ def compile_metrics_library(step: ca.Function, so_path: Path, *, compiler: str =
 
     so_path = Path(so_path)
     so_path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=so_path.parent, prefix=temp_prefix()) as tmp:
+    with temp_dir(so_path.parent, str(os.getpid())) as tmp_path:
+        tmp = str(tmp_path)
         gen = ca.CodeGenerator("nhbot_step.c", {"with_header": True})
         gen.add(step)
         gen.generate(tmp + os.sep)
