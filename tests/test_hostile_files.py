@@ -289,6 +289,18 @@ def test_a_symlinked_chunks_folder_is_refused(run_cli, tmp_path):
     assert _files(elsewhere) == {"precious.txt"}
 
 
+def test_a_folder_in_place_of_a_chunk_file_or_the_manifest_is_refused_before_running(tmp_path):
+    from toolbox.studies import campaign as C
+
+    spec = C.load_spec(_campaign(tmp_path, runs=1))
+    for where in ("chunks/manifest.json", "chunks/00-tiny-line/kinematic/000000.npz"):
+        out = tmp_path / where.replace("/", "_")
+        (out / where).mkdir(parents=True)
+        with pytest.raises(UsageError, match="not a file"):
+            C.run_campaign(spec, work_dir=out)
+        assert (out / where).is_dir()
+
+
 # --------------------------------------------------------------------------- 5. worst/*.toml loads back
 
 def test_a_worst_sample_file_loads_back_with_a_name_outside_the_bmp(run_cli, tmp_path):

@@ -94,12 +94,23 @@ class ChunkStore:
         if os.path.lexists(self.root) and not self.root.is_dir():
             return [f"{where} is a file, but the campaign writes its chunks into a folder of that name"]
         out = []
+        man = self.root / MANIFEST
+        if os.path.islink(man) or (os.path.lexists(man) and not man.is_file()):
+            out.append(f"{man} is not a file; the campaign writes its chunk manifest under that name")
+        dirs = {}
         for key in self.keys:
             folder, ctrl, _ = key.split("/")
+            dirs.setdefault((folder, ctrl), None)
+        for folder, ctrl in dirs:
             for p in (self.root / folder, self.root / folder / ctrl):
                 if os.path.islink(p) or (os.path.lexists(p) and not p.is_dir()):
                     out.append(f"{p} is {'a symbolic link' if os.path.islink(p) else 'a file'}; the campaign "
                                "writes chunk files into a folder of that name")
+            d = self.root / folder / ctrl
+            if d.is_dir() and not os.path.islink(d):
+                for p in d.iterdir():
+                    if _CHUNK_FILE.match(p.name) and (p.is_symlink() or not p.is_file()):
+                        out.append(f"{p} is not a file; the campaign writes a chunk file under that name")
         return list(dict.fromkeys(out))
 
     def _remove_old(self, old: dict) -> None:
