@@ -62,6 +62,11 @@ class Dynamics:
 
 
 def kinetic_energy(model: RobotModel) -> sp.Expr:
+    return tidy(sp.expand(kinetic_energy_raw(model)))
+
+
+def kinetic_energy_raw(model: RobotModel) -> sp.Expr:
+    """The kinetic energy as built (not simplified): :func:`kinetic_energy` before ``tidy``."""
     heading_rate = model.rate_of(model.pose[2])
     T = sp.Integer(0)
     for body in model.bodies:
@@ -70,7 +75,7 @@ def kinetic_energy(model: RobotModel) -> sp.Expr:
         T += sp.Rational(1, 2) * body.inertia * heading_rate**2
         for inertia, angle in body.spins:
             T += sp.Rational(1, 2) * inertia * model.rate_of(angle) ** 2
-    return tidy(sp.expand(T))
+    return T
 
 
 def inertia_matrix(model: RobotModel, T: sp.Expr) -> sp.Matrix:
@@ -115,10 +120,8 @@ def velocity_basis(model: RobotModel, A: sp.Matrix) -> tuple[sp.Matrix, sp.Matri
     frame = A.col_join(V)
     det = tidy(frame.det())
     if is_zero(det):
-        raise ValueError(
-            f"ill-posed robot model {model.name!r}:\n  - the velocity definitions do not complete the constraints "
-            "to a basis (det [A; V] = 0): S does not span the admissible velocities"
-        )
+        raise ModelError(model.name, ["the velocity definitions do not complete the constraints to a basis "
+                                      "(det [A; V] = 0): S does not span the admissible velocities"])
     k = A.rows
     inverse = tidy(frame.LUsolve(sp.eye(frame.rows)))
     return inverse[:, k:], V, inverse[:, :k], det

@@ -5,7 +5,9 @@ directory), calls the factory with no arguments and returns what it gives, check
 a :class:`~derivation.model.RobotModel` (not checked against the supported class: that is
 :func:`derivation.models.check_model`).  ``path/to/robot.py`` alone means its function
 ``robot``.  Every failure is a :class:`ReferenceProblem` (a ValueError) naming it; the
-user's code raising anything is reported with the exception's type and message.
+user's code raising anything is reported with the exception's type and message, and its
+``sys.exit()`` (``SystemExit``, at import or in the factory) is a problem too, never the
+exit of the calling command.
 """
 from __future__ import annotations
 
@@ -48,6 +50,10 @@ def _load_file(path: Path):
     sys.modules[name] = module
     try:
         spec.loader.exec_module(module)
+    except SystemExit as exc:  # sys.exit() at the top of the file: not an exit of the toolbox
+        sys.modules.pop(name, None)
+        raise ReferenceProblem(f"model file {str(path)!r} called sys.exit({exc.code!r}) while being imported: a "
+                               "model file must define its factory, not exit") from None
     except Exception as exc:  # the user's file: any error is bad input, reported with its type
         sys.modules.pop(name, None)
         raise ReferenceProblem(f"model file {str(path)!r} failed to import: {type(exc).__name__}: {exc}") from exc
@@ -65,6 +71,9 @@ def load_reference(ref: str) -> RobotModel:
     else:
         try:
             module = importlib.import_module(head)
+        except SystemExit as exc:
+            raise ReferenceProblem(f"model module {head!r} called sys.exit({exc.code!r}) while being imported: a "
+                                   "model module must define its factory, not exit") from None
         except Exception as exc:
             raise ReferenceProblem(f"model module {head!r} cannot be imported: {type(exc).__name__}: {exc}") \
                 from exc
@@ -75,6 +84,9 @@ def load_reference(ref: str) -> RobotModel:
         raise ReferenceProblem(f"{head!r} has no function {func!r} (functions: {', '.join(found) or 'none'})")
     try:
         obj = fn()
+    except SystemExit as exc:  # the factory must return a model: its sys.exit() is not the toolbox's exit
+        raise ReferenceProblem(f"model factory {ref!r} called sys.exit({exc.code!r}) instead of returning a "
+                               "derivation.model.RobotModel") from None
     except Exception as exc:
         raise ReferenceProblem(f"model factory {ref!r} raised {type(exc).__name__}: {exc}") from exc
     if not isinstance(obj, RobotModel):

@@ -181,8 +181,13 @@ class RobotModel:
 
     # -- validation -----------------------------------------------------------------
     def problems(self) -> list[str]:
-        """Every problem of the model description (empty when well posed)."""
-        found: list[str] = []
+        """Every problem of the model description (empty when well posed).  An expression too
+        large (:func:`derivation.wellposed.size_problems`) is reported alone, before any work."""
+        from .wellposed import size_problems
+
+        found: list[str] = size_problems(self)
+        if found:
+            return found
         q = [c.symbol for c in self.coordinates]
         rates = [c.rate for c in self.coordinates]
         if len(set(q)) != len(q):
@@ -251,8 +256,12 @@ class RobotModel:
         return found
 
     def validate(self) -> "RobotModel":
-        """``self`` when :meth:`problems` finds nothing, else :class:`ModelError` (a ValueError)."""
-        found = self.problems()
+        """``self`` when :meth:`problems` and then the well-posedness checks of the derivation's
+        solves (:func:`derivation.wellposed.problems`) find nothing, else :class:`ModelError`
+        (a ValueError)."""
+        from .wellposed import problems as wellposed_problems
+
+        found = self.problems() or wellposed_problems(self)
         if found:
             raise ModelError(self.name, found)
         return self

@@ -133,6 +133,8 @@ SUPPORTED_CLASS = (
     "parameters are plain symbols, not named like the toolbox's own symbols (gains, errors, reference, ...)",
     "nominal values (optional) are finite numbers for parameters of the model; a mass or an inertia "
     "(a parameter that is a body's mass, yaw inertia or spin inertia) must be > 0",
+    "well posed (derivation.wellposed): expressions of bounded size; masses and inertias constant, >= 0 "
+    "and carrying a parameter; [A; V] invertible and Mbar = S^T M S positive definite",
 )
 
 
@@ -256,7 +258,9 @@ def check_model(model) -> RobotModel:
     """``model`` checked against the well-posedness rules (:meth:`RobotModel.problems`) and
     the supported class (:data:`SUPPORTED_CLASS`), with user-named speeds and inputs renamed
     to ``v, omega`` and ``tau_r, tau_l``.  Raises :class:`~derivation.model.ModelError` (a
-    ValueError) naming every problem; does no derivation work (cheap)."""
+    ValueError) naming every problem; does no derivation work (cheap): then the well-posedness
+    of the derivation's solves (:mod:`derivation.wellposed`: expression size, masses and
+    inertias, ``[A; V]`` invertible and ``Mbar`` positive definite at random exact points)."""
     if not isinstance(model, RobotModel):
         raise ModelError(getattr(model, "name", type(model).__name__),
                          [f"a model must be a derivation.model.RobotModel, got {type(model).__name__}"])
@@ -265,6 +269,10 @@ def check_model(model) -> RobotModel:
     clash = sorted(str(s) for s in ({S.v, S.omega, S.tau_r, S.tau_l} & set(model.parameters)))
     if clash:
         found.append(f"parameters: {', '.join(clash)} are the speeds'/inputs' names")
+    if not found:
+        from .wellposed import problems as wellposed_problems
+
+        found = wellposed_problems(model)
     if found:
         raise ModelError(model.name, found)
     return _renamed(model)
