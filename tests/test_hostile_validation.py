@@ -153,3 +153,230 @@ def test_cli_singular_model_exits_2_without_traceback(tmp_path):
         res = run_cli([*argv, "--model", f"{path}:robot", "--out", str(tmp_path / "out")])
         assert res.code == 2, (argv, res.code, res.stderr[-2000:])
         assert "not positive definite" in res.stderr and "Traceback" not in res.stderr
+
+
+# --------------------------------------------------------------------------- 3. type checks at the front door
+
+
+@pytest.mark.parametrize("bad", [None, 1, "x", {}])
+def test_compute_metrics_names_a_wrong_argument(bad):
+    import toolbox
+
+    with pytest.raises(UsageError, match=r"compute_metrics: result must be a toolbox.SimulationResult .*got "
+                                         + type(bad).__name__):
+        toolbox.compute_metrics(bad)
+
+
+def test_compute_metrics_batch_names_each_wrong_entry():
+    import toolbox
+
+    with pytest.raises(UsageError) as exc:
+        toolbox.compute_metrics_batch([None, 1], threads=0)
+    text = str(exc.value)
+    assert "results[0] must be a toolbox.SimulationResult, got NoneType" in text
+    assert "results[1] must be a toolbox.SimulationResult, got int" in text and "threads" in text
+
+
+def test_simulate_cache_must_be_a_function_cache():
+    import toolbox
+
+    with pytest.raises(UsageError, match=r"cache must be a toolbox.codegen.cache.FunctionCache or None.*got str "
+                                         r"'/tmp/x'"):
+        toolbox.simulate(scenario="circle", controller="nn", cache="/tmp/x", overrides={"T": 0.01})
+
+
+@pytest.mark.parametrize("option, value, n", [("gamma", [1.0] * 1000, 1000), ("W0", [0.0] * 4, 4),
+                                              ("gamma", [1.0, 1.0], 2)])
+def test_weight_options_are_a_scalar_or_one_value_per_weight(option, value, n):
+    import toolbox
+
+    with pytest.raises(UsageError) as exc:
+        toolbox.simulate(scenario="circle", controller="nn", overrides={"T": 0.01}, **{option: value})
+    assert (f"{option} has {n} entries but the controller model 'paper' has 3 weights: give one number (the same "
+            "for every weight) or exactly 3 values") in str(exc.value)
+
+
+def test_weight_options_keep_their_meaning():
+    """A scalar is every weight's value; three values are one per weight (unchanged)."""
+    import toolbox
+
+    res = toolbox.simulate(scenario="circle", controller="nn", overrides={"T": 0.01}, gamma=2.0, W0=[0.1, 0.2, 0.3])
+    assert res.settings["gamma"] == [2.0, 2.0, 2.0] and res.settings["W0"] == [0.1, 0.2, 0.3]
+    assert res.W[0].tolist() == [0.1, 0.2, 0.3]
+
+
+def test_run_campaign_names_its_arguments():
+    import toolbox
+
+    with pytest.raises(UsageError) as exc:
+        toolbox.run_campaign(None, work_dir=3, workers=0)
+    text = str(exc.value)
+    assert "the campaign spec must be a CampaignSpec, a mapping (the TOML's tables) or the path of a TOML file, " \
+           "got NoneType None" in text
+    assert "work_dir must be the path of a directory" in text and "got int 3" in text
+    assert "workers must be an integer >= 1, got 0" in text
+
+
+def test_run_campaign_work_dir_that_is_a_file_is_refused_before_any_run(tmp_path):
+    import toolbox
+
+    spec = {"controllers": ["nn"], "sample": {"runs": 2, "chunk": 2}, "scenario": [{"base": "circle"}]}
+    for bad in ("/dev/null", tmp_path / "file" / "below"):
+        (tmp_path / "file").write_text("mine")
+        with pytest.raises(UsageError, match="is not a directory"):
+            toolbox.run_campaign(spec, work_dir=bad)
+    assert (tmp_path / "file").read_text() == "mine"
+
+
+# --------------------------------------------------------------------------- 4. study --verify-report
+
+
+def _verify_pair(folder, *, md="# Lyapunov decrease\n", doc=None):
+    import json
+
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "verify.md").write_text(md)
+    doc = {"format": "nhbot-lyapunov-verify/1", "checks": [{"controller": "nn", "verdict": "ok"}],
+           "trajectories": [], "notes": []} if doc is None else doc
+    (folder / "verify.json").write_text(doc if isinstance(doc, str) else json.dumps(doc))
+    return folder / "verify.md"
+
+
+@pytest.mark.parametrize("md, doc, text", [
+    ("", None, "verify.md: empty"),
+    ("# ok\n", "[1, 2]", "must be an object with format 'nhbot-lyapunov-verify/1'"),
+    ("# ok\n", "NaN", "not a JSON document (NaN is not JSON"),
+    ("# ok\n", "garbage{", "not a JSON document"),
+    ("# ok\n", {"format": "x", "checks": [3]}, "'format' must be 'nhbot-lyapunov-verify/1', got the string 'x'"),
+    ("# ok\n", {"format": "nhbot-lyapunov-verify/1", "checks": [3], "trajectories": [], "notes": []},
+     "checks[0]: must be an object, got the number 3"),
+])
+def test_verify_report_is_checked_before_the_study(tmp_path, md, doc, text):
+    from tests.conftest import run_cli
+
+    path = _verify_pair(tmp_path / "lyapunov", md=md, doc=doc)
+    res = run_cli(["study", "--quick", "--scenario", "line", "--controller", "nn", "--out", tmp_path / "study",
+                   "--verify-report", path, "--errata", "none", "--linearization", "none", "--quiet"])
+    assert res.code == 2, (res.code, res.stderr[-1500:])
+    assert "--verify-report:" in res.stderr and text in res.stderr, res.stderr
+    assert not (tmp_path / "study").exists()
+
+
+def test_verify_report_garbage_and_a_lone_file_are_named(tmp_path):
+    from toolbox.report.inputs import verify_report_problems
+
+    (tmp_path / "garbage.md").write_bytes(b"\xff\xfe\x00 not text")
+    problems, link = verify_report_problems(tmp_path / "garbage.md")
+    assert link is None
+    assert any("garbage.json: missing" in p for p in problems)
+    assert any("garbage.md: not UTF-8 text" in p for p in problems)
+    good = _verify_pair(tmp_path / "ok")
+    assert verify_report_problems(good) == ([], good)
+    assert verify_report_problems(good.with_suffix(".json")) == ([], good)
+
+
+# --------------------------------------------------------------------------- 5. absurd values, metrics of 1 step
+
+
+@pytest.mark.parametrize("setting, text", [
+    ("params.r=1e-320", "params.r = 1e-320 is a subnormal number"),
+    ("params.r=1e-12", "params.r = 1e-12 is below 1e-09"),
+    ("params.m=1e300", "params.m = 1e+300 is beyond 1e+09 in magnitude"),
+    ("initial.v=1e308", "initial.v = 1e+308 is beyond 1e+09 in magnitude"),
+    ("gains.k1=5e-324", "gains.k1 = 5e-324 is a subnormal number"),
+])
+def test_absurd_values_are_errors(setting, text):
+    from tests.conftest import run_cli
+
+    res = run_cli(["simulate", "--scenario", "circle", "--controller", "nn", "--set", "T=0.01", "--set", setting])
+    assert res.code == 2, (res.code, res.stderr)
+    assert text in res.stderr and "Traceback" not in res.stderr
+
+
+def test_absurd_plant_parameters_are_errors():
+    import toolbox
+
+    with pytest.raises(UsageError) as exc:
+        toolbox.simulate(scenario="circle", controller="nn", overrides={"T": 0.01},
+                         plant_params={"r": 1e-320, "m": 1e12})
+    text = str(exc.value)
+    assert "plant_params.r = 1e-320 is a subnormal number" in text
+    assert "plant_params.m = 1000000000000.0 is beyond 1e+09" in text
+
+
+def test_ordinary_small_values_stay_valid():
+    from toolbox.core import checks
+
+    problems: list[str] = []
+    assert checks.finite_number("x", 1e-300, problems) == 1e-300 and checks.finite_number("x", 0.0, problems) == 0.0
+    assert checks.finite_vector("v", [0.0, 1e-12], problems) == (0.0, 1e-12)
+    assert checks.physical_magnitude("params.d", 1e-12, problems) and not problems
+
+
+def _one_step(n_steps: int, tau):
+    import numpy as np
+
+    from toolbox.sim.result import SimulationResult
+
+    t = np.arange(n_steps + 1) * 0.001
+    ref = np.zeros((n_steps + 1, 7))
+    ref[:, 0] = t
+    ref[:, 3] = 1.0
+    q = np.column_stack([t, np.full_like(t, 0.5), np.zeros_like(t)])
+    nu = np.tile([1.0, 0.0], (n_steps + 1, 1))
+    return SimulationResult(scenario="s", controller="c", t=t, q=q, nu=nu, W=np.zeros((n_steps + 1, 0)),
+                            tau=np.asarray(tau, dtype=float), reference=ref, vc=nu.copy())
+
+
+@pytest.mark.parametrize("backend", ["numpy", "auto"])
+def test_torque_variation_needs_two_counted_steps(backend):
+    """T = 2 dt: the second half holds one step, there is no consecutive pair: None (it was 0.0,
+    a variation measured over no pair).  T = 4 dt: steps 2 and 3 are counted, |dtau| = 3 + 4
+    over t_N - t_2 = 0.002 s = 3500 N m/s."""
+    from toolbox.analysis.metrics import compute_metrics, undefined_metrics
+
+    for res in (_one_step(1, [[1.0, 2.0]]), _one_step(2, [[1.0, 2.0], [5.0, 9.0]])):
+        m = compute_metrics(res, backend=backend)
+        assert m["torque_variation_rate"] is None
+        why = undefined_metrics(res, m)["torque_variation_rate"]
+        assert why.startswith("needs at least two steps in the second half of the run"), why
+    res = _one_step(4, [[0.0, 0.0], [0.0, 0.0], [1.0, 2.0], [4.0, 6.0]])
+    assert compute_metrics(res, backend=backend)["torque_variation_rate"] == pytest.approx(3500.0, rel=1e-12)
+
+
+def test_cli_says_why_a_metric_is_null(tmp_path):
+    from tests.conftest import run_cli
+
+    res = run_cli(["simulate", "--scenario", "circle", "--controller", "nn", "--set", "T=0.001", "--set", "dt=0.001"])
+    assert res.code == 0, res.stderr
+    assert '"torque_variation_rate": null' in res.stdout
+    assert "note: torque_variation_rate is null: needs at least two steps in the second half" in res.stderr
+    assert "NaN" not in res.stdout
+
+
+# --------------------------------------------------------------------------- 6. campaign distributions
+
+
+def test_campaign_distribution_fields_are_type_and_range_checked_at_once():
+    from toolbox.studies.campaign import load_spec
+
+    spec = {"controllers": ["nn"], "sample": {"runs": 4, "chunk": 4}, "scenario": [{"base": "circle"}],
+            "vary": {"inertia": {"keys": ["params.I"], "dist": "uniform", "low": 0.7, "high": -5, "mode": "scale"},
+                     "x": {"keys": ["initial.x"], "dist": "uniform", "low": "0.7", "high": 1.3},
+                     "mass": {"keys": ["params.m"], "dist": "uniform", "low": 1e-320, "high": 1.3,
+                              "mode": "scale"}}}
+    with pytest.raises(UsageError) as exc:
+        load_spec(spec)
+    text = str(exc.value)
+    assert "vary.inertia: low = 0.7 must be < high = -5.0" in text
+    assert "vary.x.low must be a finite number, got '0.7'" in text
+    assert "vary.mass.low = 1e-320 is a subnormal number" in text
+
+
+def test_campaign_support_beyond_physical_values_is_refused():
+    from toolbox.studies.campaign import load_spec
+
+    spec = {"controllers": ["nn"], "sample": {"runs": 4, "chunk": 4}, "scenario": [{"base": "circle"}],
+            "vary": {"mass": {"keys": ["params.m"], "dist": "uniform", "low": 0.5, "high": 1e300, "mode": "scale"}}}
+    with pytest.raises(UsageError, match=r"params.m = .* is beyond 1e\+09 in magnitude"):
+        load_spec(spec)

@@ -9,6 +9,8 @@ Each function returns a plain Python value (float, bool, list or None) so that
 ``rms_wheel_torque``                ``sqrt(mean_k (tau_r,k^2 + tau_l,k^2) / 2)`` over the steps
 ``torque_variation_rate``           ``sum (|d tau_r| + |d tau_l|)`` between consecutive steps of the
                                     second half of the run, divided by the time those steps cover
+                                    (None when the second half has fewer than two steps: there is
+                                    no variation to measure; :func:`undefined_metrics` says so)
 ``diverged`` / ``diverged_at``      whether / when the run blew up
 ``weights_final``                   the network weights at the end (``[]`` without weights)
 
@@ -25,6 +27,10 @@ the blow-up would not be comparable with complete runs (an early blow-up would
 even score a small integral error).  ``diverged`` and ``diverged_at`` are always
 defined.  A metric is never a non-finite number: the RMS torque is recomputed with
 scaling when the plain sum overflows, and a value beyond the float range is ``None``.
+:func:`undefined_metrics` gives the reason of every ``None`` (the CLI prints them).
+
+The argument is checked first: anything but a :class:`~toolbox.sim.result.SimulationResult`
+(``None``, a number, a path, a dict) is a :class:`~toolbox.errors.UsageError` naming it.
 
 Two implementations.  The functions below are the definition, in NumPy.  When the
 compiled kernel of :mod:`toolbox.analysis.metrics_kernel` is available (a C compiler, or
@@ -43,6 +49,8 @@ from typing import Sequence
 import numpy as np
 
 from toolbox.analysis import metrics_kernel
+from toolbox.core import checks
+from toolbox.errors import UsageError
 from toolbox.sim.result import SimulationResult, divergence_index
 
 __all__ = [
@@ -58,6 +66,7 @@ __all__ = [
     "max_position_error_after_event",
     "rms_wheel_torque",
     "torque_variation_rate",
+    "undefined_metrics",
     "weights_final",
 ]
 
@@ -77,11 +86,20 @@ METRIC_NAMES = (
 BACKENDS = ("auto", "c", "numpy")
 
 
+def _require_result(result, where: str = "compute_metrics") -> None:
+    """A :class:`UsageError` naming ``result`` when it is not a SimulationResult."""
+    if not isinstance(result, SimulationResult):
+        hint = (" (load a saved run with SimulationResult.from_npz(path))" if isinstance(result, (str, bytes))
+                or hasattr(result, "__fspath__") else "")
+        raise UsageError(f"{where}: result must be a toolbox.SimulationResult (what toolbox.simulate returns), "
+                         f"got {type(result).__name__} {checks.show(result)}{hint}")
+
+
 def _kernel(backend: str = "auto") -> "metrics_kernel.MetricsKernel | None":
     if backend == "numpy":
         return None
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise UsageError(f"backend must be one of {', '.join(BACKENDS)}, got {checks.show(backend)}")
     k = metrics_kernel.kernel()
     if k is None and backend == "c":
         raise RuntimeError("the compiled metrics kernel is not available here (no compiler and no cached library)")
@@ -172,6 +190,7 @@ def diverged_at(result: SimulationResult) -> float | None:
     simulator) and the first sample at which a recorded value is not finite (the rule of
     :func:`toolbox.sim.result.divergence_index`: a non-finite torque counts at the end of
     its step), else None."""
+    _require_result(result, "diverged_at")
     return _diverged_at(result, _kernel())
 
 
@@ -187,6 +206,7 @@ def diverged(result: SimulationResult) -> bool:
 
 def is_complete(result: SimulationResult) -> bool:
     """True when ``success`` is set and the run did not diverge: the metrics are defined."""
+    _require_result(result, "is_complete")
     return bool(result.success) and not diverged(result)
 
 
@@ -273,11 +293,20 @@ def torque_variation_rate(result: SimulationResult) -> float | None:
     variation is ``sum |tau_r,k+1 - tau_r,k| + |tau_l,k+1 - tau_l,k|`` over
     consecutive counted steps (the jump into the first counted step is not
     included), divided by the time those steps cover, ``t_N - t_first``.
-    A measure of chattering: 0 for constant torques.
+    A measure of chattering: 0 for constant torques; None when fewer than two steps are
+    counted (a run of one or two steps).
     """
     if not is_complete(result):
         return None
     return _tracking(result, _kernel())["torque_variation_rate"]
+
+
+def _counted_steps(result: SimulationResult) -> int:
+    """The number of steps :func:`torque_variation_rate` counts (those of the second half)."""
+    if result.n_steps == 0:
+        return 0
+    t = result.t
+    return int(np.count_nonzero(t[:-1] >= t[0] + (t[-1] - t[0]) / 2 - _time_tol(result)))
 
 
 def _variation_rate(result: SimulationResult) -> float | None:
@@ -286,7 +315,7 @@ def _variation_rate(result: SimulationResult) -> float | None:
     t = result.t
     half = t[0] + (t[-1] - t[0]) / 2
     steps = np.flatnonzero(t[:-1] >= half - _time_tol(result))
-    if steps.size == 0:
+    if steps.size < 2:  # no consecutive pair of steps: no variation to measure
         return None
     first, last = int(steps[0]), int(steps[-1])
     # the counted steps are one range on a sorted time grid: a slice (np.diff makes a new
@@ -330,7 +359,7 @@ def _tracking(result: SimulationResult, kernel, block: np.ndarray | None = None)
         if not _RMS_TINY <= rms <= _RMS_HUGE:  # squares that may have over- or underflowed: the scaled form
             rms = _rms_scaled(result.tau)
     rate = None
-    if n and k_first < n:
+    if n and k_first < n - 1:  # at least two counted steps (one consecutive pair)
         with np.errstate(over="ignore", invalid="ignore"):
             rate = variation / float(t[-1] - t[k_first])
     return {"final_position_error": _finite(e_fin), "iae_position": _finite(iae),
@@ -342,7 +371,9 @@ def _tracking(result: SimulationResult, kernel, block: np.ndarray | None = None)
 def compute_metrics(result: SimulationResult, *, backend: str = "auto") -> dict:
     """All metrics, keyed by :data:`METRIC_NAMES` (JSON-able: floats or None, bool, list):
     the values of the functions above, with the divergence check and the position error
-    computed once for all of them.  ``backend``: one of :data:`BACKENDS` (module doc)."""
+    computed once for all of them.  ``backend``: one of :data:`BACKENDS` (module doc).
+    ``result`` must be a SimulationResult (else a :class:`~toolbox.errors.UsageError`)."""
+    _require_result(result)
     kernel = _kernel(backend)
     if kernel is not None and result.success and result.diverged_at is None:
         # the simulator's results: the block's finiteness and the metrics in one pass
@@ -370,9 +401,18 @@ def compute_metrics_batch(results: "Sequence[SimulationResult]", *, threads: int
     For the results of a :func:`~toolbox.sim.simulate.simulate_batch` call: a 64-run batch of
     the 20 s line leaves ~130 MB of output, out of the caches by the time the metrics read it;
     reading it is then bound by memory bandwidth, which two threads about double."""
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+    problems: list[str] = []
+    checks.integer("threads", threads, problems, minimum=1)
+    if isinstance(results, (str, bytes, SimulationResult)) or not hasattr(results, "__iter__"):
+        problems.append(f"compute_metrics_batch: results must be a list of toolbox.SimulationResult, got "
+                        f"{type(results).__name__} {checks.show(results)}")
+        results = []
     results = list(results)
+    problems += [f"compute_metrics_batch: results[{i}] must be a toolbox.SimulationResult, got "
+                 f"{type(r).__name__} {checks.show(r)}" for i, r in enumerate(results)
+                 if not isinstance(r, SimulationResult)][:10]
+    if problems:
+        raise UsageError(problems)
     _kernel(backend)  # a bad backend fails here, once, and the kernel is built before the threads start
     if threads == 1 or len(results) < 2 or _kernel(backend) is None:
         return [compute_metrics(r, backend=backend) for r in results]
@@ -380,3 +420,28 @@ def compute_metrics_batch(results: "Sequence[SimulationResult]", *, threads: int
 
     with ThreadPoolExecutor(max_workers=min(threads, len(results))) as pool:
         return list(pool.map(lambda r: compute_metrics(r, backend=backend), results))
+
+
+def undefined_metrics(result: SimulationResult, metrics: dict | None = None) -> dict[str, str]:
+    """``{metric: why it is None}`` for each performance metric of :func:`compute_metrics` that
+    is None (``metrics``: its output, if already computed), e.g. a torque variation of a run
+    whose second half has fewer than two steps.  Empty when every metric is defined."""
+    _require_result(result, "undefined_metrics")
+    metrics = compute_metrics(result) if metrics is None else metrics
+    at = metrics.get("diverged_at")
+    if not result.success or at is not None:
+        why = f"the run diverged at t = {at:g}" if at is not None else "the run did not succeed"
+        return {k: f"{why}: the metrics of an incomplete run are not defined"
+                for k in METRIC_NAMES if metrics.get(k) is None and k not in ("diverged", "diverged_at")}
+    n = int(result.n_steps)
+    reasons = {
+        "final_position_error": "not a finite number",
+        "iae_position": "not a finite number (beyond the float range)",
+        "max_position_error_after_event": ("the scenario has no event (friction step or payload drop)"
+                                           if result.event_time is None else "no sample at or after the event"),
+        "rms_wheel_torque": "the run has no step" if n == 0 else "beyond the float range",
+        "torque_variation_rate": (f"needs at least two steps in the second half of the run (consecutive "
+                                  f"torques to compare); the run has {n} step{'s' if n != 1 else ''}"
+                                  if _counted_steps(result) < 2 else "beyond the float range"),
+    }
+    return {k: why for k, why in reasons.items() if metrics.get(k) is None}

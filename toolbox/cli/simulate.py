@@ -21,7 +21,9 @@ after it, so even a kill between the two moves leaves a mismatch that
 ``sha256sum DIR/result.npz`` detects.  The metrics are printed to stdout either way
 (JSON; non-finite numbers as ``null``, :mod:`toolbox.core.jsonio`).  ``--dt`` and
 ``--set dt=`` together are an error (give one).  A diverging run is not an error: its metrics
-say so (exit code 0); bad input exits with 2.
+say so (exit code 0); bad input exits with 2.  A metric that is null for a complete run
+gets a note on stderr saying why (:func:`toolbox.analysis.metrics.undefined_metrics`, e.g. a
+torque variation of a run with fewer than two steps in its second half).
 """
 from __future__ import annotations
 
@@ -145,7 +147,7 @@ def _override_key_problems(overrides: dict) -> list[str]:
 
 
 def run(args) -> int:
-    from toolbox.analysis.metrics import compute_metrics
+    from toolbox.analysis.metrics import compute_metrics, undefined_metrics
     from toolbox.cli.args import Checks
     from toolbox.core import jsonio
     from toolbox.core.outputs import OutputSet
@@ -212,6 +214,10 @@ def run(args) -> int:
               + (f"; {rec['note']}" if rec["note"] else ""), file=sys.stderr)
     if not result.success:
         print(f"note: {result.message}", file=sys.stderr)
+    else:
+        for name, why in undefined_metrics(result, metrics).items():  # a null metric is never silent
+            if not (name == "max_position_error_after_event" and result.event_time is None):  # by design
+                print(f"note: {name} is null: {why}", file=sys.stderr)
     return 0
 
 

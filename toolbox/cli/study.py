@@ -16,7 +16,10 @@ and ``--verify-report`` (``verify``'s ``verify.md``, linked); ``--cost`` (the be
 ``python -m toolbox bench``; the study times nothing itself) has no default.  Left out, each of the other three defaults
 to the folder layout of ``make study``, *next to* ``--out``: ``OUT/../derivation/errata.json``,
 ``OUT/../control/linearization.json``, ``OUT/../lyapunov/verify.md``, used when present;
-``none`` leaves an input out.  A path given explicitly must exist.
+``none`` leaves an input out.  A path given explicitly must exist.  Every input is checked
+before the first simulation, the verify report too although it is only linked: its
+``verify.json`` (beside the ``verify.md``) must be the document ``verify`` writes
+(:func:`toolbox.report.inputs.verify_report_problems`).
 """
 from __future__ import annotations
 
@@ -141,6 +144,11 @@ def run(args) -> int:
                 errata = value
             else:
                 linearization = value
+    if inputs["--verify-report"] is not None:  # linked, not read: checked to be verify's report
+        from toolbox.report.inputs import verify_report_problems
+
+        bad, inputs["--verify-report"] = verify_report_problems(inputs["--verify-report"])
+        checks.extend([f"--verify-report: {p}" for p in bad])
     cost = None
     if args.cost is not None:
         if args.cost == "" or not Path(args.cost).is_file():

@@ -9,6 +9,11 @@ It returns the normalised value (a ``float``, a ``tuple`` of floats, an ``int``)
 the value received, and returns ``None``.  Nothing is raised, so a validator can
 collect every problem and raise once (``toolbox.errors.UsageError``).
 
+A subnormal number (non-zero, below ``sys.float_info.min`` ~ 2.2e-308 in magnitude, e.g.
+``1e-320``) is never a usable input: :func:`finite_number` and :func:`finite_vector` refuse
+it.  :func:`physical_magnitude` bounds physical values (SI units) to
+``[PHYSICAL_MIN, PHYSICAL_MAX]`` in magnitude.
+
 The checks never raise on hostile values: integers too large for a float
 (``10**400``), ``bool`` (not a number here), NaN/inf, nested containers, objects
 whose ``repr`` is huge (shortened in messages), deep nesting (:func:`nesting_depth`
@@ -17,6 +22,7 @@ walks iteratively, without recursion).
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Mapping
 from typing import Any
 
@@ -30,6 +36,9 @@ __all__ = [
     "integer",
     "one_of",
     "nesting_depth",
+    "physical_magnitude",
+    "PHYSICAL_MAX",
+    "PHYSICAL_MIN",
     "show",
 ]
 
@@ -37,6 +46,14 @@ __all__ = [
 MAX_NESTING = 32
 
 _SHOW_LIMIT = 80
+
+#: Largest magnitude of a physical value (SI units: a mass in kg, a length in m, a speed in m/s,
+#: an initial position): beyond it the value is absurd for a wheeled robot and its squares
+#: overflow within a few steps (a run that "diverges at step 0" instead of an error).
+PHYSICAL_MAX = 1e9
+#: Smallest magnitude of a physical value that must be > 0 (a mass, an inertia, a wheel radius
+#: the equations divide by).
+PHYSICAL_MIN = 1e-9
 
 
 def show(value: Any) -> str:
@@ -76,6 +93,9 @@ def finite_number(name: str, value: Any, problems: list[str], *, minimum: float 
     if out is None:
         problems.append(f"{name} must be a finite number, got {show(value)}")
         return None
+    if _subnormal(out):
+        problems.append(_subnormal_message(name, value))
+        return None
     if minimum is not None:
         if strict and not out > minimum:
             problems.append(f"{name} must be > {minimum:g}, got {show(value)}")
@@ -87,6 +107,33 @@ def finite_number(name: str, value: Any, problems: list[str], *, minimum: float 
         problems.append(f"{name} must be <= {maximum:g}, got {show(value)}")
         return None
     return out
+
+
+def _subnormal(x: float) -> bool:
+    return x != 0.0 and abs(x) < sys.float_info.min
+
+
+def _subnormal_message(name: str, value: Any) -> str:
+    return (f"{name} = {show(value)} is a subnormal number (non-zero, below {sys.float_info.min:.3g} in "
+            "magnitude): not a usable value (give 0 or a normal number)")
+
+
+def physical_magnitude(name: str, value: float, problems: list[str], *, positive: bool = False) -> bool:
+    """False (and a problem naming ``name``) when the finite number ``value`` is beyond
+    :data:`PHYSICAL_MAX` in magnitude, or, with ``positive`` (a value the equations divide by:
+    a mass, an inertia, a wheel radius), below :data:`PHYSICAL_MIN`.  A subnormal ``value`` is
+    False without a problem: :func:`finite_number` has reported it."""
+    if _subnormal(value):
+        return False
+    if abs(value) > PHYSICAL_MAX:
+        problems.append(f"{name} = {show(value)} is beyond {PHYSICAL_MAX:g} in magnitude: not a physical value "
+                        "of a wheeled robot (SI units)")
+        return False
+    if positive and 0 < value < PHYSICAL_MIN:
+        problems.append(f"{name} = {show(value)} is below {PHYSICAL_MIN:g}: not a physical value of a wheeled "
+                        "robot (SI units; the equations divide by it)")
+        return False
+    return True
 
 
 def finite_positive(name: str, value: Any, problems: list[str], *, maximum: float | None = None) -> float | None:
@@ -119,7 +166,9 @@ def finite_vector(name: str, value: Any, problems: list[str], *, length: int | N
         return None
     n0 = len(problems)
     for i, v in enumerate(vals):
-        if rule == ">0" and not v > 0:
+        if _subnormal(v):
+            problems.append(_subnormal_message(f"{name}[{i}]", value[i]))
+        elif rule == ">0" and not v > 0:
             problems.append(f"{name}[{i}] must be > 0, got {show(value[i])}")
         elif rule == ">=0" and not v >= 0:
             problems.append(f"{name}[{i}] must be >= 0, got {show(value[i])}")

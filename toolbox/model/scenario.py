@@ -120,13 +120,17 @@ class ScenarioError(UsageError):
 
 def check_physical_parameter(name: str, key: str, value: Any, problems: list[str]) -> float | None:
     """The value of physical parameter ``key`` (shown as ``name``): a finite number, > 0 for
-    :data:`POSITIVE_PARAMETERS`, any sign for :data:`SIGNED_PARAMETERS`, else >= 0; or a
-    problem and None."""
+    :data:`POSITIVE_PARAMETERS`, any sign for :data:`SIGNED_PARAMETERS`, else >= 0, within the
+    physical magnitudes of :func:`toolbox.core.checks.physical_magnitude`; or a problem and None."""
     if key in SIGNED_PARAMETERS:
-        return checks.finite_number(name, value, problems)
-    if key in POSITIVE_PARAMETERS:
-        return checks.finite_positive(name, value, problems)
-    return checks.finite_nonnegative(name, value, problems)
+        out = checks.finite_number(name, value, problems)
+    elif key in POSITIVE_PARAMETERS:
+        out = checks.finite_positive(name, value, problems)
+    else:
+        out = checks.finite_nonnegative(name, value, problems)
+    if out is not None and not checks.physical_magnitude(name, out, problems, positive=key in POSITIVE_PARAMETERS):
+        return None
+    return out
 
 
 # --------------------------------------------------------------------------- data
@@ -374,6 +378,9 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
     if init is not None:
         vals = {k: c.number(init, k, "initial", default=0.0 if k in ("v", "omega") else None)
                 for k in ("x", "y", "theta", "v", "omega")}
+        for k in ("x", "y", "v", "omega"):  # absurd magnitudes (the heading's range is a plausibility matter)
+            if vals[k] is not None and not checks.physical_magnitude(f"initial.{k}", vals[k], c.problems):
+                vals[k] = None
         if all(v is not None for v in vals.values()):
             initial = InitialState(**vals)
 
@@ -396,6 +403,11 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
         vals = {k: c.number(par, k, "params", rule=None if k in SIGNED_PARAMETERS else ">0")
                 for k in ("m", "I", "R", "r")}
         vals["d"] = c.number(par, "d", "params", default=0.0, rule=None if "d" in SIGNED_PARAMETERS else ">0")
+        for k, v in [*vals.items(), *extra_params.items()]:  # absurd magnitudes (1e-320, 1e300)
+            if v is not None and not checks.physical_magnitude(f"params.{k}", v, c.problems,
+                                                               positive=k in POSITIVE_PARAMETERS):
+                if k in vals:
+                    vals[k] = None
         if all(v is not None for v in vals.values()):
             params = RobotParams(**vals)
 

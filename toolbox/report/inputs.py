@@ -1,4 +1,5 @@
-"""Checks of the study report's inputs from the other commands (``--errata``, ``--linearization``).
+"""Checks of the study report's inputs from the other commands (``--errata``, ``--linearization``,
+``--verify-report``).
 
 The files are data written by ``python -m derivation`` (``errata.json``) and ``python -m toolbox
 linearize`` (``linearization.json``), but a user may point the report at any file.  Each
@@ -17,14 +18,23 @@ What is required (what :mod:`toolbox.report.study` reads, nothing more):
 * linearization: an object with a list ``scenarios``; each scenario an object with a string
   ``scenario`` and an object ``loops``; each loop an object with a list ``samples``; each
   sample an object with the numbers ``max_real`` and ``min_zeta``, ``wn_range`` a pair of
-  numbers, and the boolean ``stable``.
+  numbers, and the boolean ``stable``;
+* verify report (linked, not read, by the report): the ``verify.json`` that ``python -m toolbox
+  verify`` writes beside its ``verify.md``: an object with ``format`` = :data:`VERIFY_FORMAT`,
+  a non-empty list ``checks`` of objects, each with the string ``controller`` and the string
+  ``verdict``, and the lists ``trajectories`` and ``notes``; and the linked ``verify.md``
+  non-empty UTF-8 text (:func:`verify_report_problems`).
 """
 from __future__ import annotations
 
 from collections.abc import Mapping
 from typing import Any
 
-__all__ = ["MAX_LISTED", "VERDICTS", "ERRATA_FIELDS", "errata_rows", "errata_problems", "linearization_problems"]
+__all__ = ["MAX_LISTED", "VERDICTS", "ERRATA_FIELDS", "VERIFY_FORMAT", "errata_rows", "errata_problems",
+           "linearization_problems", "verify_document_problems", "verify_report_problems"]
+
+#: ``format`` of the ``verify.json`` that ``python -m toolbox verify`` writes
+VERIFY_FORMAT = "nhbot-lyapunov-verify/1"
 
 #: verdicts ``python -m derivation`` writes
 VERDICTS = ("matches", "differs", "holds-only-if", "inconsistent")
@@ -140,3 +150,69 @@ def linearization_problems(raw: Any) -> list[str]:
                 if not isinstance(s.get("stable"), bool):
                     problems.append(f"{sw}.stable: must be true or false, got {_got(s, 'stable')}")
     return _capped(problems)
+
+
+def verify_document_problems(raw: Any) -> list[str]:
+    """Every problem of a parsed ``verify.json`` (see the module docstring)."""
+    if not isinstance(raw, Mapping):
+        return [f"must be an object with format {VERIFY_FORMAT!r} (python -m toolbox verify writes one), "
+                f"got {_kind(raw)}"]
+    problems: list[str] = []
+    if raw.get("format") != VERIFY_FORMAT:
+        problems.append(f"'format' must be {VERIFY_FORMAT!r}, got {_got(raw, 'format')}")
+    checks = raw.get("checks")
+    if not isinstance(checks, list) or not checks:
+        problems.append(f"'checks' must be a non-empty list of objects, got {_got(raw, 'checks')}")
+        checks = []
+    for i, c in enumerate(checks):
+        if not isinstance(c, Mapping):
+            problems.append(f"checks[{i}]: must be an object, got {_kind(c)}")
+            continue
+        for key in ("controller", "verdict"):
+            if not isinstance(c.get(key), str):
+                problems.append(f"checks[{i}].{key}: must be a string, got {_got(c, key)}")
+    for key in ("trajectories", "notes"):
+        if not isinstance(raw.get(key), list):
+            problems.append(f"'{key}' must be a list, got {_got(raw, key)}")
+    return _capped(problems)
+
+
+def verify_report_problems(path) -> tuple[list[str], "object | None"]:
+    """``(problems, path to link)`` of the verify report named by ``path``: ``NAME.md`` or
+    ``NAME.json`` of the pair ``python -m toolbox verify`` writes (``verify.md``, ``verify.json``);
+    the other file of the pair is looked up beside it, and the ``.md`` is linked.  Problems
+    name the file; none means the pair is one that ``verify`` wrote."""
+    import json  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    path = Path(path)
+    doc = path.with_suffix(".json")
+    md = path.with_suffix(".md")
+    problems: list[str] = []
+    if path.suffix not in (".md", ".json"):
+        problems.append(f"{path}: not verify's report (give its verify.md, or its verify.json)")
+    if not doc.is_file():
+        problems.append(f"{doc}: missing (python -m toolbox verify writes verify.json beside verify.md: the "
+                        "report linked must be one it wrote)")
+    else:
+        try:
+            raw = json.loads(doc.read_text(encoding="utf-8"), parse_constant=_refuse_constant)
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+            problems.append(f"{doc}: not a JSON document ({exc})")
+        else:
+            problems += [f"{doc}: {p}" for p in verify_document_problems(raw)]
+    if not md.is_file():
+        problems.append(f"{md}: missing (the verify report to link)")
+    else:
+        try:
+            text = md.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            problems.append(f"{md}: not UTF-8 text ({exc})")
+        else:
+            if not text.strip():
+                problems.append(f"{md}: empty")
+    return problems, (None if problems else md)
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not JSON (a non-finite number)")

@@ -166,10 +166,19 @@ def _as_scenario(scenario) -> Scenario:
     raise UsageError(f"scenario must be a Scenario, a scenario name or a TOML path, got {type(scenario).__name__}")
 
 
-def _weights(problems, name, value, n, *, source=""):
-    """A per-weight vector of length ``n``; a vector of one repeated value is broadcast."""
+def _weights(problems, name, value, n, *, source="", option=False, model=""):
+    """A per-weight vector of length ``n``.  The ``gamma`` / ``W0`` option (``option``): one
+    number (the same for every weight) or exactly ``n`` values.  A scenario's ``gains.Gamma``
+    / ``gains.W0`` (written for the paper's 3 weights): a vector of one repeated value is also
+    broadcast to the model's weight count."""
     if len(value) == n:
         return tuple(value)
+    if option:
+        if len(value) == 1:
+            return tuple(value * n)
+        problems.append(f"{name}{source} has {len(value)} entries but the controller model{model} has {n} "
+                        f"weights: give one number (the same for every weight) or exactly {n} values")
+        return None
     if len(value) >= 1 and len(set(value)) == 1:
         return tuple(value[:1] * n)  # a uniform vector is broadcast to the model's weight count
     problems.append(f"{name}{source} has {len(value)} entries but the controller model has {n} weights "
@@ -259,6 +268,9 @@ class _Prepared:
 def _options(controller, sim: SimOptions | None, *, cache=None, problems: list[str]) -> _Options | None:
     """Bind ``sim`` to ``controller``; problems go to ``problems`` (None if any)."""
     n0 = len(problems)
+    if cache is not None and not isinstance(cache, FunctionCache):
+        problems.append(f"cache must be a toolbox.codegen.cache.FunctionCache or None (the default cache; its "
+                        f"directory is NHBOT_CACHE), got {type(cache).__name__} {checks.show(cache)}")
     ctrl = None
     try:
         ctrl = get_controller(controller)
@@ -319,10 +331,13 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
     if ctrl.family == "fierro_lewis":  # its own weights (W, V) and tuning gains: the [fierro_lewis] table
         fls, gam, w0 = _fierro_lewis_weights(problems, scn, sim)
     else:
+        model = f" {model_loader.describe(opts.controller_model)}"
         gam = _weights(problems, "gamma", g.Gamma if sim.gamma is None else sim.gamma, p,
-                       source="" if sim.gamma is not None else " (scenario gains.Gamma)")
+                       source="" if sim.gamma is not None else " (scenario gains.Gamma)",
+                       option=sim.gamma is not None, model=model)
         w0 = _weights(problems, "W0", g.W0 if sim.W0 is None else sim.W0, p,
-                      source="" if sim.W0 is not None else " (scenario gains.W0)")
+                      source="" if sim.W0 is not None else " (scenario gains.W0)", option=sim.W0 is not None,
+                      model=model)
     hold_every = 1
     period = sim.control_period
     what = "control_period"
@@ -386,10 +401,11 @@ def _fierro_lewis_weights(problems: list[str], scn: Scenario, sim: SimOptions):
         problems.append("gamma does not apply to controller 'fierro-lewis' (its tuning gains are "
                         "fierro_lewis.F and fierro_lewis.G: --set fierro_lewis.F=VALUE)")
     if sim.W0 is not None:
-        w0 = _weights(problems, "W0", sim.W0, fls.n_weights)
+        w0 = _weights(problems, "W0", sim.W0, fls.n_weights, option=True)
         if w0 is None:
             problems[-1] = (f"W0 has {len(sim.W0)} entries but controller 'fierro-lewis' with n_h = {fls.n_h} has "
-                            f"{fls.n_weights} weights (W: 2 n_h, then V: 7 n_h; or equal entries to broadcast)")
+                            f"{fls.n_weights} weights (W: 2 n_h, then V: 7 n_h): give one number (the same for "
+                            f"every weight) or exactly {fls.n_weights} values")
     else:
         w0 = tuple(float(w) for w in fls.initial_weights())
     return fls, (), w0
@@ -689,8 +705,9 @@ def simulate(*, scenario, controller: str, plant_model: str = DEFAULTS["plant_mo
     ``'paper-wheels'``, or any model reference of :mod:`toolbox.model.loader`: a RobotModel,
     ``'module:function'``, ``'path/to/robot.py:function'``), ``plant`` (``'reduced'`` | ``'full'``; ignored for
     ``ideal-kinematic``, whose robot is kinematic), ``robust``, ``epsilon`` (the robust
-    term of the ``nn`` laws), ``gamma``, ``W0`` (default: the scenario's; a uniform
-    vector is broadcast to the controller model's weight count), ``control_period``
+    term of the ``nn`` laws), ``gamma``, ``W0`` (default: the scenario's, whose vector of one
+    repeated value is broadcast to the controller model's weight count; given here: one
+    number for every weight, or exactly one value per weight), ``control_period``
     (``None``: continuous control, evaluated at every RK4 stage; else a zero-order hold
     with that period, a multiple of dt), ``overrides`` (scenario overrides,
     ``{"gains.k1": 2.0, "dt": 0.002}``), ``plant_params`` / ``controller_params`` (true /

@@ -222,6 +222,9 @@ def _read_spec(source) -> tuple[dict, Path | None, str]:
 
     if isinstance(source, Mapping):
         return copy.deepcopy(dict(source)), None, "<spec>"
+    if not isinstance(source, (str, os.PathLike)) or source == "":
+        raise UsageError(f"the campaign spec must be a CampaignSpec, a mapping (the TOML's tables) or the path "
+                         f"of a TOML file, got {type(source).__name__} {checks.show(source)}")
     path = Path(os.fspath(source))
     try:
         text = path.read_text(encoding="utf-8")
@@ -798,6 +801,27 @@ def check_scheduler(scheduler: str, problems: list[str]) -> None:
                     "(valid: local, dask, tcp://HOST:PORT)")
 
 
+def work_dir_problems(work_dir, problems: list[str]) -> None:
+    """``work_dir`` of :func:`run_campaign`: None, or a path (str / os.PathLike) that is a directory
+    or can become one, and whose ``chunks`` is a directory or absent (checked before any run)."""
+    if work_dir is None:
+        return
+    if not isinstance(work_dir, (str, os.PathLike)) or work_dir == "":
+        problems.append(f"work_dir must be the path of a directory (or None: no chunks kept), got "
+                        f"{type(work_dir).__name__} {checks.show(work_dir)}")
+        return
+    path = Path(os.fspath(work_dir))
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                problems.append(f"work_dir {str(path)!r}: {str(p)!r} is not a directory (the chunks are written "
+                                f"to {str(path / 'chunks')!r})")
+            elif p == path and (path / "chunks").exists() and not (path / "chunks").is_dir():
+                problems.append(f"work_dir {str(path)!r}: its 'chunks' is not a directory (the chunks are "
+                                "written there)")
+            return
+
+
 def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: str | os.PathLike | None = None,
                  resume: bool = False, scheduler: str = "local", workers: int = 1, threads: int = 2,
                  engine: str = "streaming", quiet: bool = True, dask_processes: bool = False,
@@ -816,14 +840,19 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
     from toolbox.studies import chunks as store  # noqa: PLC0415
 
     t_start = time.perf_counter()
-    spec = spec if isinstance(spec, CampaignSpec) else load_spec(spec)
     problems: list[str] = []
+    if not isinstance(spec, CampaignSpec):
+        try:
+            spec = load_spec(spec)
+        except UsageError as exc:  # with the other arguments' problems, at once
+            problems += exc.problems
     check_scheduler(scheduler, problems)
     checks.integer("workers", workers, problems, minimum=1, maximum=1024)
     checks.integer("threads", threads, problems, minimum=1, maximum=256)
     checks.one_of("engine", engine, ENGINES, problems)
     if resume and work_dir is None:
         problems.append("resume needs a work directory (--out DIR) holding the chunks of the earlier run")
+    work_dir_problems(work_dir, problems)
     if problems:
         raise UsageError(problems)
     table = _Table(spec)  # the draws, once, into the table's columns
