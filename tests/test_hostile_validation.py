@@ -380,3 +380,38 @@ def test_campaign_support_beyond_physical_values_is_refused():
             "vary": {"mass": {"keys": ["params.m"], "dist": "uniform", "low": 0.5, "high": 1e300, "mode": "scale"}}}
     with pytest.raises(UsageError, match=r"params.m = .* is beyond 1e\+09 in magnitude"):
         load_spec(spec)
+
+
+def test_streaming_metrics_agree_on_a_run_too_short_for_the_torque_variation():
+    """The campaign's engine (streaming metrics) follows the same rule: NaN (its None) for T = 2 dt."""
+    import math
+
+    import toolbox
+    from toolbox.analysis.streaming import simulate_metrics
+
+    over = {"T": 0.002, "dt": 0.001}
+    got = simulate_metrics(scenario="circle", controller="nn", variations=[{}], overrides=over, metrics_engine="scalar")
+    assert math.isnan(got["torque_variation_rate"][0])
+    want = toolbox.compute_metrics(toolbox.simulate(scenario="circle", controller="nn", overrides=over))
+    assert want["torque_variation_rate"] is None
+    assert got["rms_wheel_torque"][0] == pytest.approx(want["rms_wheel_torque"], rel=1e-12)
+
+
+@pytest.mark.parametrize("key, value, text", [("params.m", 1e300, "beyond 1e+09"),
+                                              ("params.r", 1e-320, "subnormal"),
+                                              ("initial.v", 1e308, "beyond 1e+09")])
+def test_fast_binding_refuses_absurd_values_like_the_validator(key, value, text):
+    """The campaign's sample binding (toolbox.model.scenario_fast) checks a sample by the
+    validator's rules, the magnitudes too; before, a sample after the first one ran."""
+    from toolbox.analysis.streaming import simulate_metrics
+    from toolbox.model.scenario import load_scenario
+    from toolbox.model.scenario_fast import fast_overrides
+
+    ok = 1.0 if key != "initial.v" else 0.0
+    scn = load_scenario("circle")
+    assert fast_overrides(scn, {key: ok}) is not None and fast_overrides(scn, {key: value}) is None
+    with pytest.raises(UsageError) as exc:
+        simulate_metrics(scenario="circle", controller="nn", overrides={"T": 0.01},
+                         variations=[{key: ok}, {key: ok}, {key: value}, {key: ok}])
+    assert all(p.startswith("variation 2:") for p in exc.value.problems), exc.value.problems
+    assert text in str(exc.value)

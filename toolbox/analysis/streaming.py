@@ -415,7 +415,7 @@ def _finish(out, idx, raw, t, N, k_half, kev) -> None:
             rms = np.where(np.isfinite(rms), rms, scaled)
         else:
             rms = np.full(raw.shape[0], np.nan)
-        if k_half < N + 1 and N > 0:
+        if k_half < N - 1:  # at least two counted steps (a consecutive pair), as compute_metrics
             rate = raw[:, 5] / float(t[-1] - t[k_half])
         else:
             rate = np.full(raw.shape[0], np.nan)

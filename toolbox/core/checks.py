@@ -35,6 +35,7 @@ __all__ = [
     "finite_vector",
     "integer",
     "one_of",
+    "is_subnormal",
     "nesting_depth",
     "physical_magnitude",
     "PHYSICAL_MAX",
@@ -109,8 +110,12 @@ def finite_number(name: str, value: Any, problems: list[str], *, minimum: float 
     return out
 
 
-def _subnormal(x: float) -> bool:
+def is_subnormal(x: float) -> bool:
+    """True for a non-zero float below ``sys.float_info.min`` in magnitude (``1e-320``)."""
     return x != 0.0 and abs(x) < sys.float_info.min
+
+
+_subnormal = is_subnormal
 
 
 def _subnormal_message(name: str, value: Any) -> str:

@@ -55,8 +55,10 @@ def fast_overrides(tmpl, var: Mapping[str, Any]):
     for key, value in var.items():
         table, sub, name, rule = FAST_KEYS[key]
         v = checks.as_float(value)
-        if v is None or (rule == ">0" and not v > 0) or (rule == ">=0" and not v >= 0):
+        if v is None or (rule == ">0" and not v > 0) or (rule == ">=0" and not v >= 0) or checks.is_subnormal(v):
             return None
+        if key in _PHYSICAL and not checks.physical_magnitude(key, v, [], positive=key in _PHYSICAL_POSITIVE):
+            return None  # the validator's magnitude rule (toolbox.model.scenario._parse)
         if notes:
             label = f"{key} = "
             notes = [n for n in notes if not n.startswith(label)]
@@ -99,6 +101,10 @@ def fast_overrides(tmpl, var: Mapping[str, Any]):
 
 
 _KEY_PARTS = {k: tuple(k.split(".")) for k in FAST_KEYS}
+#: keys whose values the validator bounds to physical magnitudes (:func:`toolbox.core.checks.physical_magnitude`)
+_PHYSICAL = frozenset({*(f"params.{n}" for n in ("m", "I", "R", "r", "d")),
+                       *(f"initial.{n}" for n in ("x", "y", "v", "omega"))})
+_PHYSICAL_POSITIVE = frozenset(f"params.{n}" for n in ("m", "I", "R", "r"))
 
 
 def _replaced(obj, values: Mapping[str, Any], *, validate: bool = True):
