@@ -9,8 +9,8 @@ traceback (``NonInvertibleMatrixError`` from ``LUsolve``) or minutes of algebra:
 ``size``  (:func:`size_problems`)
     every expression of the model (a body's mass, inertia, mass centre, spins; a
     constraint; a velocity definition; an input's point, direction, scale) has at most
-    :data:`MAX_NODES` nodes, the model at most :data:`MAX_TOTAL_NODES` and
-    :data:`MAX_COORDINATES` coordinates: the derived
+    :data:`MAX_NODES` nodes and no integer power above :data:`MAX_POWER` of a compound base,
+    the model at most :data:`MAX_TOTAL_NODES` and :data:`MAX_COORDINATES` coordinates: the derived
     quantities grow much faster than the model (an inertia with 300 nodes costs minutes).
     Counted without recursion, stopping at the limit.
 ``bodies``  (:func:`body_problems`)
@@ -52,6 +52,8 @@ MAX_NODES = 120
 MAX_TOTAL_NODES = 1200
 #: Most generalized coordinates accepted (the frame [A; V] is inverted symbolically).
 MAX_COORDINATES = 16
+#: Highest integer power of a compound base (``(m + d)**1000`` has 5 nodes but expands to 1001 terms).
+MAX_POWER = 12
 #: Usable random points at which the solves are checked.
 POINTS = 4
 _DRAWS = 40
@@ -61,14 +63,23 @@ _DIGITS = 60
 
 def _count_nodes(expr, limit: int) -> int:
     """Nodes of a SymPy tree, counted iteratively, stopping past ``limit`` (returns limit + 1)."""
-    count, stack = 0, [expr]
+    return _walk(expr, limit)[0]
+
+
+def _walk(expr, limit: int):
+    """``(nodes, first power of a compound base above MAX_POWER or None)``, counted iteratively,
+    stopping past ``limit`` nodes (then the count is ``limit + 1``)."""
+    count, stack, power = 0, [expr], None
     while stack:
         node = stack.pop()
         count += 1
         if count > limit:
-            return limit + 1
+            return limit + 1, power
+        if (power is None and isinstance(node, sp.Pow) and node.exp.is_Integer and abs(int(node.exp)) > MAX_POWER
+                and not node.base.is_Atom):
+            power = node
         stack.extend(getattr(node, "args", ()))
-    return count
+    return count, power
 
 
 def _items(value) -> tuple:
@@ -104,6 +115,11 @@ def _labelled_expressions(model):
                 yield f"input {getattr(u, 'input', u)}: {what}", getattr(u, what)
 
 
+def _short(expr, limit: int = 60) -> str:
+    text = str(expr)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def size_problems(model) -> list[str]:
     """An expression larger than :data:`MAX_NODES`, a model larger than :data:`MAX_TOTAL_NODES`, more
     coordinates than :data:`MAX_COORDINATES`."""
@@ -117,12 +133,16 @@ def size_problems(model) -> list[str]:
             expr = sp.sympify(raw)
         except (sp.SympifyError, TypeError, ValueError, SyntaxError):
             continue  # not an expression: named by RobotModel.problems()
-        size = _count_nodes(expr, MAX_NODES)
+        size, power = _walk(expr, MAX_NODES)
         total += size
         if size > MAX_NODES:
             found.append(f"{label}: expression too large (more than {MAX_NODES} nodes, the limit of a model "
                          "expression; the derived equations grow much faster): simplify it or give the "
                          "quantity its own parameter")
+        elif power is not None:
+            base = _short(power.base)
+            found.append(f"{label}: the power ({base})**{power.exp} is too high (a compound base to more than "
+                         f"the power {MAX_POWER} expands to too many terms): give the quantity its own parameter")
     if not found and total > MAX_TOTAL_NODES:
         found.append(f"model too large: its expressions have {total} nodes together (limit {MAX_TOTAL_NODES})")
     return found

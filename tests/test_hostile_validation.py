@@ -415,3 +415,13 @@ def test_fast_binding_refuses_absurd_values_like_the_validator(key, value, text)
                          variations=[{key: ok}, {key: ok}, {key: value}, {key: ok}])
     assert all(p.startswith("variation 2:") for p in exc.value.problems), exc.value.problems
     assert text in str(exc.value)
+
+
+def test_high_power_of_a_compound_base_is_refused_at_once():
+    """``(I + m d^2)**1000`` has 7 nodes but expands to 1001 terms."""
+    model = _with_chassis("power", inertia=(S.I + S.m * S.d**2) ** 1000)
+    t0 = time.perf_counter()
+    with pytest.raises(ModelError, match=r"body chassis: inertia: the power \(I \+ d\*\*2\*m\)\*\*1000 is too high"):
+        check_model(model)
+    assert time.perf_counter() - t0 < 5
+    check_model(_with_chassis("square", inertia=(S.I + S.m * S.d**2) ** 2 / S.I))  # a modest power is fine
