@@ -285,8 +285,8 @@ def solve_problems(model) -> list[str]:
             break
     if usable and singular == usable:
         return [f"velocities: the frame [A; V] (constraint rows A, velocity definitions V) is singular at every "
-                f"one of {usable} random configurations tried: the velocity definitions do not complete the "
-                "constraints to a basis, so S (qdot = S nu) does not exist"]
+                f"one of {usable} random configurations tried (det = 0): the velocity definitions do not complete "
+                "the constraints to a basis, S (qdot = S nu) does not span the admissible velocities"]
     return []
 
 
