@@ -14,6 +14,9 @@ def configure(parser, name: str = "scenarios") -> None:
     if name == "scenarios":
         parser.add_argument("--template", metavar="NAME", default=None,
                             help="print a commented scenario file to start from (e.g. line) and exit")
+        parser.add_argument("--model", default=None, metavar="MODEL",
+                            help="with --template: a scenario for this robot model (path/to/robot.py:function): "
+                                 "its [params] are the model's parameters with their nominal values")
         parser.add_argument("--reference", action="store_true",
                             help="print the reference of every scenario key (docs/scenario-format.md) and exit")
     parser.set_defaults(listing=name)
@@ -46,10 +49,27 @@ def run(args) -> int:
         from toolbox.model.scenario import list_scenarios
         from toolbox.model.scenario_keys import template_toml
 
+        from toolbox.errors import UsageError
+
+        problems: list[str] = []
+        model = None
         if args.template not in list_scenarios():
-            raise unknown_name("scenario", args.template, list_scenarios())
-        print(template_toml(args.template), end="")
+            problems += unknown_name("scenario", args.template, list_scenarios()).problems
+        if getattr(args, "model", None) is not None:
+            from toolbox.cli.models import resolve_one
+            from toolbox.model.loader import is_builtin
+
+            model = resolve_one("--model", args.model, problems)
+            if model is not None and is_builtin(model):
+                model = None  # a built-in model takes the scenario's own [params]
+        if problems:
+            raise UsageError(problems)
+        print(template_toml(args.template, model=model), end="")
         return 0
+    if getattr(args, "model", None) is not None:
+        from toolbox.errors import UsageError
+
+        raise UsageError("--model applies only with --template (a scenario template for that model)")
     entries = _entries(kind)
     if args.json:
         print(json.dumps(entries, indent=2))

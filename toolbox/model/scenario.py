@@ -44,7 +44,7 @@ TOML layout (all tables required unless marked optional)::
     torque_limit = 20.0          # optional: max |wheel torque| [N m]
     [reference]                  # see toolbox.model.references.reference_from_spec
     [initial]   x, y, theta, v = 0, omega = 0
-    [params]    m, I, R, r, d = 0
+    [params]    m, I, R, r, d = 0 (the paper's robot; a user model: its own names, toolbox.model.params)
     [gains]     k1, k2, k3, K4 = [.,.], kd = [.,.], Gamma = [...], W0 = [...]   (len Gamma == len W0)
     [friction]  f1, f2, step = {time, value}      # optional; step optional
     [payload]   time, m, I                        # optional: new m, I from `time` on
@@ -392,12 +392,18 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
                 v = c.number(par, k, "params")
                 if v is not None:
                     extra_params[k] = v
-        c.keys(par, "params", _TABLES["params"][0], (*_TABLES["params"][1], *extra))
+        # m, I, R, r are the paper robot's: required only when a built-in model is run (the
+        # simulator names them then); a user model takes its own (toolbox.model.params)
+        c.keys(par, "params", (), (*_TABLES["params"][0], *_TABLES["params"][1], *extra))
         vals = {k: c.number(par, k, "params", rule=None if k in SIGNED_PARAMETERS else ">0")
                 for k in ("m", "I", "R", "r")}
         vals["d"] = c.number(par, "d", "params", default=0.0, rule=None if "d" in SIGNED_PARAMETERS else ">0")
         if all(v is not None for v in vals.values()):
             params = RobotParams(**vals)
+        else:  # the paper's parameters given in part: kept by name, as a user model's
+            for k in ("m", "I", "R", "r", "d"):
+                if vals.get(k) is not None and k in par:
+                    extra_params[k] = vals[k]
 
     # gains
     g = sub("gains")
@@ -528,7 +534,8 @@ class Scenario:
     payload: Payload | None = None
     noise: Noise | None = None
     torque_limit: float | None = None
-    #: ``[params]`` entries beyond m, I, R, r, d: parameters of a user's robot model
+    #: ``[params]`` entries beyond m, I, R, r, d (all of them when m, I, R, r are not all given):
+    #: parameters of a user's robot model
     extra_params: Mapping[str, float] = field(default_factory=dict)
     #: ``[fierro_lewis]``: settings of the fierro-lewis controller (None: its defaults)
     fierro_lewis: FLS.FierroLewisSettings | None = None
@@ -590,8 +597,22 @@ class Scenario:
         ev = self.events
         return ev[0][0] if ev else None
 
-    def params_at(self, t: float) -> RobotParams:
-        """The true physical parameters in force at time ``t`` (after a payload change)."""
+    @property
+    def param_values(self) -> dict[str, float]:
+        """Every ``[params]`` entry the scenario gives (the paper's and a user model's, by
+        name; ``d`` only when given).  :mod:`toolbox.model.params` turns them into a model's values."""
+        vals = {} if self.params is None else _fields_of(self.params)
+        vals.update(self.extra_params)
+        given = (self._input or {}).get("params") if isinstance(self._input, Mapping) else None
+        if not isinstance(given, Mapping):
+            return vals
+        return {k: float(vals[k]) for k in given if k in vals}
+
+    def params_at(self, t: float) -> RobotParams | None:
+        """The true physical parameters in force at time ``t`` (after a payload change);
+        None when the scenario does not give the paper's ``m, I, R, r``."""
+        if self.params is None:
+            return None
         if self.payload is not None and t >= self.payload.time:
             return RobotParams(self.payload.m, self.payload.I, self.params.R, self.params.r, self.params.d)
         return self.params
@@ -610,7 +631,8 @@ class Scenario:
             "reference": copy.deepcopy(dict(self.reference_spec)) if isinstance(self.reference_spec, Mapping)
             else self.reference_spec,
             "initial": _fields_of(self.initial),
-            "params": None if self.params is None else {**_fields_of(self.params), **dict(self.extra_params)},
+            "params": dict(self.extra_params) if self.params is None else
+            {**_fields_of(self.params), **dict(self.extra_params)},
             "gains": None if self.gains is None else {
                 "k1": self.gains.k1, "k2": self.gains.k2, "k3": self.gains.k3,
                 "K4": vec(self.gains.K4), "kd": vec(self.gains.kd),

@@ -40,8 +40,8 @@ DESCRIPTIONS: dict[str, tuple[str, str, str, str]] = {
     "initial.theta": ("number", "rad", "", "initial heading"),
     "initial.v": ("number", "m/s", "0", "initial forward speed"),
     "initial.omega": ("number", "rad/s", "0", "initial heading rate"),
-    "params": ("table", "", "", "physical parameters of the robot model run (any further name: a parameter of "
-                                "a user model; it must be one of the model's parameters when the scenario runs)"),
+    "params": ("table", "", "", "physical parameters of the robot model run (a user model: its own names, "
+                                "each one of the model's parameters; m, I, R, r, d: the built-in models')"),
     "params.m": ("number > 0", "kg", "", "mass (the built-in models)"),
     "params.I": ("number > 0", "kg m^2", "", "yaw inertia (about the pose point for `paper`, about the mass "
                                              "centre for `com`)"),
@@ -147,8 +147,8 @@ def _validator_keys() -> dict[str, str]:
     for k in sc._TOP_OPTIONAL:
         out[k] = "no"
     for table, (req, opt) in sc._TABLES.items():
-        for k in req:
-            out[f"{table}.{k}"] = "yes"
+        for k in req:  # the paper robot's m, I, R, r: required by the built-in models only
+            out[f"{table}.{k}"] = "built-in models" if table == "params" else "yes"
         for k in opt:
             out[f"{table}.{k}"] = "no"
     for k in sc._STEP_KEYS:
@@ -185,11 +185,15 @@ def reference_markdown() -> str:
         "model files are given on the command line (`--model path/to/robot.py:robot`), so a shared",
         "scenario file cannot run code.",
         "",
-        "Parameter values of the robot model run: the model file's nominal values, overridden by",
-        "`[params]`, overridden by `--set params.NAME=VALUE`.  `m, I, R, r` are required (the",
-        "built-in models use them); a user model uses those it shares by name, and any further name",
-        "in `[params]` must be one of its parameters (an error lists them).  Masses and inertias of a",
-        "user model must be > 0.",
+        "Parameter values of the robot model run, one rule for every command: the model file's",
+        "nominal values, overridden by `[params]`, overridden by `--set params.NAME=VALUE`.  The",
+        "built-in models (`paper`, `com`, `paper-wheels`) require `m, I, R, r` (`d` defaults to 0).",
+        "A user model takes only its own parameters: every name in `[params]` must be one of them",
+        "(an error lists them; `m, I, R, r, d` are accepted only when a built-in model is run), and",
+        "a built-in scenario's own `[params]` (the paper's robot's) never reach it: its wheel radius",
+        "and half-track stay its own unless you set them.  `python -m toolbox scenarios --template",
+        "line --model FILE:robot` writes a scenario whose `[params]` are the model's, with its nominal",
+        "values.  Masses and inertias of a user model must be > 0.",
         "",
         "| key | required | type | unit | default | meaning |",
         "|---|---|---|---|---|---|",
@@ -202,16 +206,39 @@ def reference_markdown() -> str:
     return "\n".join(lines)
 
 
-def template_toml(name: str = "line") -> str:
+def template_toml(name: str = "line", model: str | None = None) -> str:
     """A commented scenario file to start from: the built-in scenario ``name`` as shipped
-    (its comments mark every choice), headed by how to use and where the keys are documented."""
-    from toolbox.model.scenario import scenario_toml_text
-
-    head = ("# A scenario to start from (python -m toolbox scenarios --template {name}).\n"
-            "# Every key: docs/scenario-format.md.  Run it:\n"
-            "#   python -m toolbox simulate --scenario my.toml --controller nn [--model path/to/robot.py:robot]\n"
-            "# For your own model, add its parameters to [params] (names as in the model file).\n\n")
+    (its comments mark every choice), headed by how to use and where the keys are documented.
+    ``model`` (a resolved user model): its ``[params]`` are the model's parameters with their
+    nominal values (the paper's ``m, I, R, r, d`` do not apply to it)."""
     import re
 
+    from toolbox.model.scenario import scenario_toml_text
+
     body = re.sub(r'^name = "[^"]*"', 'name = "my-scenario"', scenario_toml_text(name), count=1, flags=re.M)
-    return head.format(name=name) + body
+    if model is None:
+        head = ("# A scenario to start from (python -m toolbox scenarios --template {name}).\n"
+                "# Every key: docs/scenario-format.md.  Run it:\n"
+                "#   python -m toolbox simulate --scenario my.toml --controller nn\n"
+                "# For your own model: python -m toolbox scenarios --template {name} --model FILE:robot\n\n")
+        return head.format(name=name) + body
+    from toolbox.model import loader
+    from toolbox.model.params import template_params
+
+    m = loader.load_model(model)
+    rows = ["[params]   # the parameters of model " + repr(m.name) + " (its nominal values; --set params.NAME=)"]
+    for key, value, note in template_params(model):
+        val = repr(float(value)) if value is not None else "nan  # NO NOMINAL VALUE: give one"
+        rows.append(f"{key} = {val}" + (f"   # {note}" if note and value is not None else ""))
+    block = "\n".join(rows) + "\n"
+    body, n = re.subn(r"^\[params\]\n(?:(?!\[).*\n)*?(?=\n|\[)", lambda _m: block, body, count=1, flags=re.M)
+    if n != 1:  # pragma: no cover - every shipped scenario has a [params] table
+        raise RuntimeError(f"scenario {name!r} has no [params] table to replace")
+    body = body.replace("# choice: the paper prints Gamma = I_2, but there are 3 weights; we use I_3",
+                        "# equal entries broadcast to the model's weight count")
+    body = body.replace("# choice: the paper states no initial weights; no prior knowledge",
+                        "# equal entries broadcast to the model's weight count")
+    head = (f"# A scenario for model {m.name!r} (python -m toolbox scenarios --template {name} --model ...).\n"
+            "# Every key: docs/scenario-format.md.  Run it:\n"
+            "#   python -m toolbox simulate --scenario my.toml --controller nn --model FILE:robot\n\n")
+    return head + body

@@ -66,6 +66,7 @@ from toolbox.core import checks, jsonio
 from toolbox.errors import UsageError
 from toolbox.model import fierro_lewis as FLS
 from toolbox.model import loader as model_loader
+from toolbox.model import params as RP
 from toolbox.model.controllers import Controller, Signals, get_controller
 from toolbox.model.plant import Plant
 from toolbox.model.scenario_fast import FAST_KEYS, fast_overrides
@@ -203,10 +204,14 @@ def controller_parameters(controller: Controller, model: str, cache=None) -> tup
 
 
 def _params(problems, what, names, valid, base: Mapping[str, float], given: Mapping[str, float] | None, *,
-            model: str, user: str = ""):
-    """Values of the parameters ``names`` of ``model``: ``given`` (only ``valid`` names
-    accepted: the others are not parameters of the model, or not used by ``user``), else
-    the scenario's, else :data:`~toolbox.sim.options.PARAMETER_DEFAULTS`."""
+            model: str, user: str = "", needed: Sequence[str] | None = None,
+            fallback: Mapping[str, float] | None = None):
+    """Values of the parameters ``names`` of ``model``: ``given`` (only ``valid`` names, the
+    model's parameters, accepted), else the scenario's / the model's nominal (``base``, see
+    :mod:`toolbox.model.params`), else :data:`~toolbox.sim.options.PARAMETER_DEFAULTS`.
+    ``needed`` (None: all) are the names that must have a value, the ``valid`` ones: one that
+    need not (the controller's law does not use it, so a value given for it is refused) and has
+    none takes ``fallback``'s value (the plant's; it is recorded, never used)."""
     given = dict(given or {})
     bad = sorted(set(given) - set(valid))
     for n in bad:
@@ -220,10 +225,12 @@ def _params(problems, what, names, valid, base: Mapping[str, float], given: Mapp
             out[n] = float(base[n])
         elif n in PARAMETER_DEFAULTS:
             out[n] = float(PARAMETER_DEFAULTS[n])
+        elif needed is not None and n not in needed and fallback is not None and n in fallback:
+            out[n] = float(fallback[n])  # not used by the law: recorded as the plant's value
         else:  # a user model's parameter without a nominal value
             problems.append(f"{what}: no value for parameter {n} of model {model_loader.describe(model)} "
-                            f"(give it in the model's nominal values, the scenario's [params] or "
-                            f"--set params.{n}=VALUE)")
+                            f"(give it in the model's nominal values, the scenario's [params], "
+                            f"--set params.{n}=VALUE or {what}={{'{n}': VALUE}})")
     return out
 
 
@@ -306,6 +313,8 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
     n0 = len(problems)
     sim = opts.sim
     ctrl, cinfo, pinfo = opts.controller, opts.cinfo, opts.pinfo
+    # a built-in scenario's own [params] (the paper's robot's) never reach a user model
+    scn = RP.for_models(scn, (opts.controller_model, opts.plant_model), keep=tuple(overrides or ()))
     if ctrl.gain_design == "lqr":
         # designed gains replace the scenario's k1..k3, unless the user set them explicitly
         from toolbox.design.gains import lqr_kinematic_overrides
@@ -340,22 +349,27 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
             if hold_every < 1 or abs(ratio - hold_every) > 1e-9 * max(1.0, ratio):
                 problems.append(f"{what} = {period!r} must be a multiple of dt = {scn.dt!r}")
     limit = scn.torque_limit if sim.torque_limit is None else sim.torque_limit
-    base = {"m": scn.params.m, "I": scn.params.I, "d": scn.params.d, "R": scn.params.R, "r": scn.params.r,
-            **dict(scn.extra_params)}
-    known = set(cinfo.parameters) | set(pinfo.parameters)
-    for n in sorted(set(scn.extra_params) - known):  # m, I, R, r, d are the format's: never refused
-        problems.append(f"params.{n} is not a parameter of the models run (controller model "
-                        f"{model_loader.describe(opts.controller_model)}: {', '.join(cinfo.parameters)}; plant model "
-                        f"{model_loader.describe(opts.plant_model)}: {', '.join(pinfo.parameters)})")
-    nominal = _nominal_parameters(opts) if sim.controller_params else cinfo.parameters
-    # a user model's nominal values, overridden by the scenario's [params] (and --set params.NAME=)
-    cpar = _params(problems, "controller_params", cinfo.parameters, nominal,
-                   {**model_loader.nominal_values(opts.controller_model), **base}, sim.controller_params,
-                   model=opts.controller_model,
-                   user=f"controller {ctrl.name!r} on model {opts.controller_model!r}")
-    ppar = _params(problems, "plant_params", pinfo.parameters, pinfo.parameters,
-                   {**model_loader.nominal_values(opts.plant_model), **base}, sim.plant_params,
-                   model=opts.plant_model)
+    # one rule for every model (toolbox.model.params): a built-in model takes the scenario's m, I, R,
+    # r, d; a user model its nominal values < the scenario's [params] < --set params.NAME=
+    problems += RP.unknown_key_problems(scn, {"controller": (opts.controller_model, cinfo.parameters),
+                                              "plant": (opts.plant_model, pinfo.parameters)})
+    missing = RP.missing_paper_problems(opts.controller_model, scn, "controller model")
+    missing += [p for p in RP.missing_paper_problems(opts.plant_model, scn, "plant model") if p not in missing]
+    problems += missing
+    ppar = cpar = {}
+    if not missing:
+        ppar = _params(problems, "plant_params", pinfo.parameters, pinfo.parameters,
+                       RP.model_values(opts.plant_model, scn, builtin_scenario=False), sim.plant_params,
+                       model=opts.plant_model)
+        # controller_params: only the parameters the controller's law uses (a value it would
+        # ignore is refused); only those need a value
+        cbase = RP.model_values(opts.controller_model, scn, builtin_scenario=False)
+        lacking = [n for n in cinfo.parameters if n not in cbase and n not in PARAMETER_DEFAULTS]
+        used = _nominal_parameters(opts) if sim.controller_params or lacking else cinfo.parameters
+        cpar = _params(problems, "controller_params", cinfo.parameters,
+                       used if sim.controller_params else cinfo.parameters, cbase, sim.controller_params,
+                       model=opts.controller_model, needed=used, fallback=ppar,
+                       user=f"controller {ctrl.name!r} on model {opts.controller_model!r}")
     problems += model_loader.parameter_problems("controller parameter", opts.controller_model, cpar)
     problems += [p for p in model_loader.parameter_problems("plant parameter", opts.plant_model, ppar)
                  if p not in problems]
