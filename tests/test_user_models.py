@@ -112,10 +112,10 @@ def test_parameter_values_nominal_then_scenario_then_set():
 
     h = resolve_model(TOOL)
     common = dict(controller="nn", plant_model=h, controller_model=h)
-    # a built-in scenario: m_t, J, p from the model file; R, r are the scenario's (shared names)
+    # a built-in scenario: every value from the model file (the paper's R, r never reach it: issue 19)
     res = simulate(scenario="line", overrides={"T": 0.05, "friction": None}, **common)
     pp = res.settings["plant_params"]
-    assert pp == {"m_t": 4.0, "J": 0.08, "p": 0.15, "R": 0.5, "r": 0.05}
+    assert pp == {"m_t": 4.0, "J": 0.08, "p": 0.15, "R": 0.12, "r": 0.04}
     # its own scenario: J = 0.1 from its [params]; then --set params.J=0.2
     res = simulate(scenario=ROUTE, overrides={"T": 0.05}, **common)
     assert res.settings["plant_params"]["J"] == 0.1

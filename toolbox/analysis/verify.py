@@ -226,12 +226,11 @@ def tolerance(scale, tol_rel: float, tol_abs: float):
 
 
 def _params_with_d(fns: LyapunovFunctions, scenario: Scenario, d: float) -> np.ndarray:
-    from toolbox.model.loader import nominal_values
+    from toolbox.model.params import model_values
 
-    p = scenario.params
-    # a user model's nominal values < the scenario's [params]; the condition's d (if the model has one)
-    values = {**nominal_values(fns.model), "m": p.m, "I": p.I, "R": p.R, "r": p.r,
-              **dict(scenario.extra_params), "d": d}
+    # one rule (toolbox.model.params): a user model's nominal values < the scenario's [params];
+    # the condition's d (if the model has one)
+    values = {**model_values(fns.model, scenario), "d": d}
     missing = [n for n in fns.param_names if n not in values]
     if missing:
         raise UsageError(f"the scenario gives no value for the model parameters {', '.join(missing)}")
@@ -527,17 +526,15 @@ def run_trajectory_check(fns: LyapunovFunctions, result, scenario: Scenario, con
     also how much of the run lies inside the region box (e3 taken modulo 2 pi).
 
     Returns (JSON-able summary, arrays for the figures)."""
-    cond = Condition("trajectory", controller, d=scenario.params.d, robust=robust, epsilon=epsilon)
+    from toolbox.model.params import model_values, values_at
+
+    values = model_values(fns.model, scenario)  # one rule: a user model's nominal < the scenario's [params]
+    cond = Condition("trajectory", controller, d=values.get("d", 0.0), robust=robust, epsilon=epsilon)
     sw = cond.switches()
     t = result.t
     n1 = t.size
     gains = fns.gains_vector(scenario.gains)
-    from dataclasses import asdict
-
-    from toolbox.model.loader import scenario_parameter_values
-
-    values = scenario_parameter_values(fns.model, scenario)  # a user model's nominal < the scenario's [params]
-    params = np.array([fns.params_vector({**values, **asdict(scenario.params_at(float(tk)))}) for tk in t])
+    params = np.array([fns.params_vector(values_at(fns.model, scenario, float(tk), values)) for tk in t])
     taud, taud_source = _taud_along(result, scenario)
     W = result.W if result.W.shape[1] == fns.n_weights else np.zeros((n1, fns.n_weights))
     ev = evaluate_state(fns, pose=result.q, nu=result.nu, W=W, ref=result.reference, taud=taud,
@@ -555,7 +552,7 @@ def run_trajectory_check(fns: LyapunovFunctions, result, scenario: Scenario, con
         if k < n1:
             before = evaluate_state(fns, pose=result.q[k:k + 1], nu=result.nu[k:k + 1], W=W[k:k + 1],
                                     ref=result.reference[k:k + 1], taud=taud[k:k + 1], gains=gains,
-                                    params=fns.params_vector(scenario.params), switches=sw)
+                                    params=fns.params_vector(values), switches=sw)
             jumps.append({"time": float(t[k]), "label": f"payload change m = {scenario.payload.m:g}, "
                                                           f"I = {scenario.payload.I:g} (phi jumps)",
                           "L_before": float(before["L"][0]), "L_after": float(L[k]),

@@ -47,8 +47,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epsilon", type=float, default=0.05, help="tanh boundary layer of the tanh check (default 0.05)")
     parser.add_argument("--allow-outside-assumptions", action="store_true",
                         help="accept a region with v_r_min <= 0 or b_d >= k_d (the proof's assumptions fail there)")
-    parser.add_argument("--gains-scenario", default="line",
-                        help="scenario whose gains and m, I, R, r the region checks use (default line)")
+    parser.add_argument("--gains-scenario", default=None,
+                        help="scenario whose gains and parameters the region checks use (default: the first "
+                             "--scenario given, else line)")
     from toolbox.cli.models import REFERENCE_HELP
 
     parser.add_argument("--model", default="paper", help=f"robot model of the derivation: {REFERENCE_HELP} "
@@ -100,8 +101,10 @@ def _settings(args):
 
     model = resolve_one("--model", args.model, problems)
     gains_scenario = None
+    # the region checks take the gains of the scenario the user names (the first --scenario)
+    gains_name = args.gains_scenario or (args.scenario[0] if args.scenario else "line")
     try:
-        gains_scenario = load_scenario(args.gains_scenario)
+        gains_scenario = load_scenario(gains_name)
     except (UsageError, ScenarioError) as exc:
         problems.extend(f"--gains-scenario: {p}" for p in exc.problems)
     region = None
@@ -116,7 +119,7 @@ def _settings(args):
     checks.done()
     return outputs, VerifySettings(controllers=controllers, scenarios=scenarios, samples=args.samples, seed=args.seed,
                           starts=args.starts, tol_rel=args.tol_rel, tol_abs=args.tol_abs, region=region,
-                          gains_scenario=args.gains_scenario, model=model, epsilon=args.epsilon,
+                          gains_scenario=gains_name, model=model, epsilon=args.epsilon,
                           threads=args.threads, region_checks=not args.no_region,
                           trajectories=not args.no_trajectories)
 

@@ -129,11 +129,11 @@ def nominal_values(name: str) -> dict[str, float]:
 
 
 def scenario_parameter_values(name: str, scenario) -> dict[str, float]:
-    """The parameter values a scenario gives a resolved model: the model's nominal values,
-    overridden by the scenario's ``[params]`` (m, I, R, r, d and any other name)."""
-    p = scenario.params
-    return {**nominal_values(name), "m": p.m, "I": p.I, "R": p.R, "r": p.r, "d": p.d,
-            **dict(getattr(scenario, "extra_params", {}))}
+    """The parameter values a scenario gives a resolved model (one rule:
+    :func:`toolbox.model.params.model_values`)."""
+    from toolbox.model.params import model_values
+
+    return model_values(name, scenario)
 
 
 def parameter_kinds(name: str) -> dict[str, str]:

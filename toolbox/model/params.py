@@ -138,3 +138,16 @@ def template_params(name: str) -> list[tuple[str, Any, str]]:
                 "positive": "declared positive, > 0"}.get(kind, "")
         out.append((k, nominal.get(k), note))
     return out
+
+
+def values_at(name: str, scn: Scenario, t: float, values: Mapping[str, float] | None = None) -> dict[str, float]:
+    """The true values at time ``t`` of the parameters of the resolved model ``name``:
+    :func:`model_values` (or ``values``), with the payload's ``m``, ``I`` from its time on
+    (as the simulator applies them: only to a model that has parameters of those names)."""
+    out = dict(model_values(name, scn) if values is None else values)
+    pl = scn.payload
+    if pl is not None and t >= pl.time:
+        for k, v in (("m", pl.m), ("I", pl.I)):
+            if k in out or loader.is_builtin(name):
+                out[k] = v
+    return out

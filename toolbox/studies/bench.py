@@ -232,7 +232,8 @@ def _params(names, params, values: dict | None = None) -> np.ndarray:
     :func:`model_values`) or the scenario's m, I, d, R, r and the defaults of the extra ones."""
     from toolbox.codegen.functions import EXTRA_PARAM_DEFAULTS
 
-    base = {"m": params.m, "I": params.I, "d": params.d, "R": params.R, "r": params.r, **(values or {})}
+    base = {} if params is None else {"m": params.m, "I": params.I, "d": params.d, "R": params.R, "r": params.r}
+    base.update(values or {})
     return np.array([base[n] if n in base else EXTRA_PARAM_DEFAULTS[n] for n in names], dtype=float)
 
 
@@ -381,11 +382,17 @@ class _UserModelScenario:
     change replaces m and I where the model has them).  Every other attribute is the scenario's."""
 
     def __init__(self, scn, model: str, plant_model: str):
+        from toolbox.model.params import model_values as values  # one rule for every model
+
         self._scn = scn
-        self.params = _values_by_name(model, scn, scn.params)
+        self.params = values(model, scn) if scn.params is None else _values_by_name(model, scn, scn.params)
         self._plant = plant_model
 
     def params_at(self, t: float):
+        from toolbox.model.params import values_at
+
+        if self._scn.params is None:
+            return values_at(self._plant, self._scn, t)
         return _values_by_name(self._plant, self._scn, self._scn.params_at(t))
 
     def __getattr__(self, name):
