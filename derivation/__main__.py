@@ -51,11 +51,14 @@ def _one_model(name: str):
     from .errata import errata
     from .export import model_outputs
 
+    from . import models
+
     t0 = time.perf_counter()
     robot = _robot(name)
     d = derive(robot)
+    # the printed paper's equations are its robot's: only the built-in models are compared with them
+    out = model_outputs(d, errata(d) if name in models.registry() else [])
     name = robot.name
-    out = model_outputs(d, errata(d))
     return name, time.perf_counter() - t0, out
 
 

@@ -172,7 +172,11 @@ def errata_markdown(by_model: dict[str, list[dict]]) -> str:
         "`matches`, `differs` (with the difference), `inconsistent` (cannot be evaluated as printed, e.g. "
         "dimensions), `holds-only-if` (with the condition).\n",
     ]
-    names = list(by_model)
+    names = [n for n, rows in by_model.items() if rows]  # the paper's models (a user model has no errata)
+    others = [n for n, rows in by_model.items() if not rows]
+    if others:
+        lines.append("Not compared (not one of the paper's robot models; the printed equations are the paper's "
+                     "robot's): " + ", ".join(f"`{n}`" for n in others) + ".\n")
     if len(names) > 1:
         lines.append("## Verdicts side by side\n")
         lines.append("| eq. | quantity | " + " | ".join(f"`{n}`" for n in names) + " |")
@@ -182,7 +186,8 @@ def errata_markdown(by_model: dict[str, list[dict]]) -> str:
             cells = [by_model[n][i]["verdict"] if i < len(by_model[n]) else "" for n in names]
             lines.append(f"| {r['equation']} | {_cell(r['quantity'])} | " + " | ".join(cells) + " |")
         lines.append("")
-    for name, rows in by_model.items():
+    for name in names:
+        rows = by_model[name]
         lines.append(f"## Model `{name}`\n")
         lines.append(errata_table(rows))
     return "\n".join(lines)

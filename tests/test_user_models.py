@@ -193,7 +193,8 @@ def test_tool_point_through_every_stage(tmp_path):
     res = subprocess.run([sys.executable, "-m", "derivation", "--model", TOOL, "--out", str(out), "--jobs", "1",
                           "--quiet"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert res.returncode == 0, res.stderr
-    assert "## Model `tool-point`" in (out / "errata.md").read_text()
+    errata_md = (out / "errata.md").read_text()  # the paper's errata are its robot's: not compared (issue 19)
+    assert "## Model `tool-point`" not in errata_md and "Not compared" in errata_md and "`tool-point`" in errata_md
     derived = json.loads((out / "derived.json").read_text())
     assert "tool-point" in json.dumps(derived)[:100000]
     # simulation, reduced and full plant

@@ -95,12 +95,12 @@ def _param_vector(names, params, extra=None) -> np.ndarray:
 
 
 def _gain_vector(gains, n_weights: int, learns: bool) -> np.ndarray:
-    gamma = list(gains.Gamma) if learns else [0.0] * n_weights
-    if learns and len(gamma) != n_weights:
-        if len(set(gamma)) == 1:
-            gamma = gamma[:1] * n_weights
-        else:
-            raise UsageError(f"Gamma has {len(gamma)} entries, the controller model has {n_weights} weights")
+    from toolbox.core.broadcast import per_weight
+
+    problems: list[str] = []
+    gamma = per_weight("gains.Gamma", gains.Gamma, n_weights, problems) if learns else (0.0,) * n_weights
+    if gamma is None:  # the one broadcasting rule (toolbox.core.broadcast)
+        raise UsageError(problems)
     return np.array([gains.k1, gains.k2, gains.k3, *gains.K4, *gains.kd, *gamma], dtype=float)
 
 
@@ -425,7 +425,12 @@ def initial_state(scenario: Any, controller: str = "nn", *, model: str = "paper"
         xp = np.concatenate([q, nu])
     W0 = (list(sc.gains.W0) if fl_W0 is None else list(fl_W0)) if ctrl.learns else []
     if ctrl.learns and len(W0) != n_weights:
-        W0 = W0[:1] * n_weights
+        from toolbox.core.broadcast import per_weight
+
+        problems: list[str] = []
+        W0 = per_weight("gains.W0", W0, n_weights, problems)  # the one broadcasting rule
+        if W0 is None:
+            raise UsageError(problems)
     x0 = np.concatenate([xp, np.asarray(W0, dtype=float)])
     if sys is None:
         return x0

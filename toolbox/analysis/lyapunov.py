@@ -281,12 +281,13 @@ class LyapunovFunctions:
     # -- vectors of constants
     def gains_vector(self, gains) -> np.ndarray:
         """``gains`` (a :class:`toolbox.model.scenario.Gains`) in the order of the input ``gains``."""
-        Gamma = tuple(gains.Gamma)
-        if len(Gamma) != self.n_weights and len(set(Gamma)) == 1:
-            Gamma = Gamma[:1] * self.n_weights  # a uniform learning rate, broadcast to this model's weights
-        if len(Gamma) != self.n_weights:
-            raise ValueError(f"the model has {self.n_weights} weights; the gains give "
-                             f"{len(gains.Gamma)} (non-uniform) learning rates")
+        from toolbox.core.broadcast import per_weight
+        from toolbox.errors import UsageError
+
+        problems: list[str] = []
+        Gamma = per_weight("gains.Gamma", gains.Gamma, self.n_weights, problems)  # the one broadcasting rule
+        if Gamma is None:
+            raise UsageError(problems)
         return np.asarray([gains.k1, gains.k2, gains.k3, *gains.K4, *gains.kd, *Gamma], dtype=float)
 
     def params_vector(self, params) -> np.ndarray:

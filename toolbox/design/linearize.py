@@ -52,6 +52,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from toolbox.core.broadcast import per_weight
 from toolbox.errors import UsageError
 from toolbox.model.loader import scenario_parameter_values
 
@@ -345,10 +346,27 @@ def gains_vector(gains: Any, model: str = "paper") -> np.ndarray:
     k = [scalar("k1"), scalar("k2"), scalar("k3")]
     k4 = vector("K4", 2, None) if _get(gains, "K4") is not None else [1.0, 1.0]
     kd = vector("kd", 2, [1.0, 1.0])
-    gamma = vector("Gamma", n, [1.0] * n)
+    gamma = _gamma(_get(gains, "Gamma"), n, problems)
     if problems:
         raise UsageError(problems)
     return np.array([*k, *k4, *kd, *gamma])
+
+
+def _gamma(val: Any, n: int, problems: list[str]) -> list[float]:
+    """The learning rates for ``n`` weights: the scenario's rule (entries >= 0; one entry per
+    weight, or equal entries broadcast: :func:`toolbox.core.broadcast.per_weight`)."""
+    if val is None:
+        return [1.0] * n
+    try:
+        arr = np.asarray(val, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        problems.append(f"gain Gamma must be {n} numbers, got {val!r}")
+        return [math.nan] * n
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        problems.append(f"gain Gamma must be finite numbers >= 0, got {val!r}")
+        return [math.nan] * n
+    out = per_weight("gain Gamma", [float(x) for x in arr], n, problems)
+    return [math.nan] * n if out is None else list(out)
 
 
 def _reference_point(v_r, omega_r, vdot_r, omegadot_r) -> tuple[np.ndarray, list[str]]:
@@ -540,7 +558,7 @@ def scenario_poles(scenario: Any, *, loops: Sequence[str] = ("kinematic", "close
     out = {"scenario": scenario.name, "constant_reference": constant,
            "gains": {"k1": _get(g, "k1"), "k2": _get(g, "k2"), "k3": _get(g, "k3"),
                      "K4": list(_get(g, "K4") or []), "kd": list(_get(g, "kd") or [])},
-           "params": {k: getattr(scenario.params, k) for k in ("m", "I", "R", "r", "d")},
+           "params": scenario_parameter_values(model, scenario),
            "epsilon": epsilon, "loops": {}}
     for loop in loops:
         variants = robust if loop.startswith("closed") else ("none",)

@@ -70,13 +70,9 @@ def model_values(name: str, scn: Scenario, *, builtin_scenario: bool | None = No
     scenario, the scenario's own ``[params]`` are left out (as :func:`for_models` does)."""
     given = dict(scn.param_values)
     if loader.is_builtin(name):
-        out = dict(given)
-        if scn.params is not None:
-            p = scn.params
-            out.update(m=p.m, I=p.I, R=p.R, r=p.r, d=p.d)
-        else:
-            out.setdefault("d", 0.0)
-        return out
+        p = scn.params
+        out = {"d": 0.0} if p is None else {"m": p.m, "I": p.I, "R": p.R, "r": p.r, "d": p.d}
+        return {**out, **{k: v for k, v in given.items() if k not in out}}
     if builtin_scenario is None:
         builtin_scenario = is_builtin_scenario(scn)
     if builtin_scenario:

@@ -63,6 +63,7 @@ import numpy as np
 from toolbox.codegen import functions as F
 from toolbox.codegen.cache import FunctionCache
 from toolbox.core import checks, jsonio
+from toolbox.core.broadcast import per_weight
 from toolbox.errors import UsageError
 from toolbox.model import fierro_lewis as FLS
 from toolbox.model import loader as model_loader
@@ -168,14 +169,8 @@ def _as_scenario(scenario) -> Scenario:
 
 
 def _weights(problems, name, value, n, *, source=""):
-    """A per-weight vector of length ``n``; a vector of one repeated value is broadcast."""
-    if len(value) == n:
-        return tuple(value)
-    if len(value) >= 1 and len(set(value)) == 1:
-        return tuple(value[:1] * n)  # a uniform vector is broadcast to the model's weight count
-    problems.append(f"{name}{source} has {len(value)} entries but the controller model has {n} weights "
-                    "(give one entry per weight, or equal entries to broadcast)")
-    return None
+    """A per-weight vector of length ``n``: the one broadcasting rule (:mod:`toolbox.core.broadcast`)."""
+    return per_weight(name, value, n, problems, source=source)
 
 
 _LAW_PARAMETERS: dict[tuple[str, str, int], tuple[str, ...]] = {}
