@@ -12,7 +12,7 @@ committed ``docs/scenario-format.md``).
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Mapping, NamedTuple
 
 __all__ = ["DESCRIPTIONS", "KeyRow", "table_rows", "reference_markdown", "template_toml"]
 
@@ -223,17 +223,9 @@ def template_toml(name: str = "line", model: str | None = None) -> str:
                 "# For your own model: python -m toolbox scenarios --template {name} --model FILE:robot\n\n")
         return head.format(name=name) + body
     from toolbox.model import loader
-    from toolbox.model.params import template_params
 
     m = loader.load_model(model)
-    rows = ["[params]   # the parameters of model " + repr(m.name) + " (its nominal values; --set params.NAME=)"]
-    for key, value, note in template_params(model):
-        val = repr(float(value)) if value is not None else "nan  # NO NOMINAL VALUE: give one"
-        rows.append(f"{key} = {val}" + (f"   # {note}" if note and value is not None else ""))
-    block = "\n".join(rows) + "\n"
-    body, n = re.subn(r"^\[params\]\n(?:(?!\[).*\n)*?(?=\n|\[)", lambda _m: block, body, count=1, flags=re.M)
-    if n != 1:  # pragma: no cover - every shipped scenario has a [params] table
-        raise RuntimeError(f"scenario {name!r} has no [params] table to replace")
+    body = with_model_params(body, model)
     body = body.replace("# choice: the paper prints Gamma = I_2, but there are 3 weights; we use I_3",
                         "# equal entries broadcast to the model's weight count")
     body = body.replace("# choice: the paper states no initial weights; no prior knowledge",
@@ -242,3 +234,26 @@ def template_toml(name: str = "line", model: str | None = None) -> str:
             "# Every key: docs/scenario-format.md.  Run it:\n"
             "#   python -m toolbox simulate --scenario my.toml --controller nn --model FILE:robot\n\n")
     return head + body
+
+
+def with_model_params(text: str, model: str, values: Mapping[str, float] | None = None) -> str:
+    """``text`` (a scenario file's) with its ``[params]`` table replaced by the parameters of the
+    resolved user model ``model``: ``values`` (default: its nominal values), each one a line."""
+    import re
+
+    from toolbox.model import loader
+    from toolbox.model.params import template_params
+
+    m = loader.load_model(model)
+    head = "the values of this run" if values is not None else "its nominal values; --set params.NAME="
+    rows = [f"[params]   # the parameters of model {m.name!r} ({head})"]
+    for key, value, note in template_params(model):
+        value = values.get(key, value) if values is not None else value
+        val = repr(float(value)) if value is not None else "nan  # NO NOMINAL VALUE: give one"
+        rows.append(f"{key} = {val}" + (f"   # {note}" if note and value is not None else ""))
+    block = "\n".join(rows) + "\n"
+    out, n = re.subn(r"^\[params\][^\n]*\n(?:(?!\[).*\n)*?(?=\n|\[|\Z)", lambda _m: block, text, count=1,
+                     flags=re.M)
+    if n != 1:  # a file without a [params] table: the model's table is added at the end
+        out = text.rstrip("\n") + "\n\n" + block
+    return out

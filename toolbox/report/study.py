@@ -420,6 +420,7 @@ class ReportData:
     linearization: list[dict] | None = None  # summary rows of `linearize`'s linearization.json
     linearization_source: str | None = None
     compute_cost: dict | None = None  # bench's compute-cost.json (study --cost), as read
+    model: str | None = None  # a user's robot (its name) that every run simulates; None: the paper's models
 
     def metrics_json(self) -> dict:
         """The deterministic record of the study (committed): the same checkout and lock give
@@ -515,6 +516,26 @@ def load_compute_cost(path: str | os.PathLike) -> dict:
     return raw
 
 
+def study_model(study) -> str | None:
+    """The user model (resolved name) every run of ``study`` simulates, or None (a built-in model)."""
+    from toolbox.model.loader import is_builtin  # noqa: PLC0415
+
+    names = {dict(r.spec.options).get("plant_model") for r in study.records}
+    names |= {dict(r.spec.options).get("controller_model") for r in study.records}
+    names.discard(None)
+    users = [n for n in names if not is_builtin(n)]
+    return users[0] if len(users) == 1 and len(names) == 1 else None
+
+
+def _model_label(model: str | None) -> str | None:
+    if model is None:
+        return None
+    from toolbox.model.loader import _registered  # noqa: PLC0415
+
+    m = _registered(model)
+    return m.name if m is not None else str(model)
+
+
 def report_data(study, *, command: str = "", errata: Sequence[Mapping] | str | os.PathLike | None = None,
                 links: Mapping[str, str] | None = None,
                 linearization: Sequence[Mapping] | str | os.PathLike | None = None,
@@ -531,6 +552,7 @@ def report_data(study, *, command: str = "", errata: Sequence[Mapping] | str | o
     from toolbox.model.scenario import scenario_toml_text  # noqa: PLC0415
     from toolbox.studies.study import controller_descriptions  # noqa: PLC0415
 
+    model = study_model(study)
     scen = {}
     for name in study.scenario_names:
         sc = study.scenarios[name]
@@ -538,10 +560,25 @@ def report_data(study, *, command: str = "", errata: Sequence[Mapping] | str | o
             text = scenario_toml_text(sc.source or name)
         except Exception:  # noqa: BLE001 - a scenario built in memory has no file
             text = ""
+        choices = scenario_choices(text)
+        if model is None:
+            params = {"m": sc.params.m, "I": sc.params.I, "d": sc.params.d, "R": sc.params.R, "r": sc.params.r}
+        else:  # a user's robot: its own values (one rule: toolbox.model.params), its own choices
+            from toolbox.model.params import is_builtin_scenario, model_values  # noqa: PLC0415
+
+            params = model_values(model, sc)
+            builtin = is_builtin_scenario(sc)
+            given = () if builtin else tuple(sc.param_values)
+            choices = [c for c in choices if not c.startswith("[params] ") or
+                       c[len("[params] "):].lstrip("`").split(" ", 1)[0] in given]
+            if builtin and text:  # the paper's [params] do not apply: the file as this robot runs it
+                from toolbox.model.scenario_keys import with_model_params  # noqa: PLC0415
+
+                text = with_model_params(text, model, params)
         scen[name] = {
             "description": sc.description, "toml": text, "source": sc.source and Path(sc.source).name,
-            "notes": list(sc.notes), "events": [[t, lab] for t, lab in sc.events], "choices": scenario_choices(text),
-            "params": {"m": sc.params.m, "I": sc.params.I, "d": sc.params.d, "R": sc.params.R, "r": sc.params.r},
+            "notes": list(sc.notes), "events": [[t, lab] for t, lab in sc.events], "choices": choices,
+            "params": params,
             "payload": None if sc.payload is None else {"time": sc.payload.time, "m": sc.payload.m, "I": sc.payload.I},
             "dt": sc.dt, "T": sc.T, "n_steps": sc.n_steps,
         }
@@ -553,7 +590,7 @@ def report_data(study, *, command: str = "", errata: Sequence[Mapping] | str | o
     if isinstance(compute_cost, (str, os.PathLike)):
         compute_cost = load_compute_cost(compute_cost)
     return ReportData(
-        rows=study.rows(), scenarios=scen, controllers=controller_descriptions(),
+        rows=study.rows(), scenarios=scen, controllers=controller_descriptions(), model=_model_label(model),
         errata=list(errata) if errata is not None else None,
         errata_source=errata_src, versions=versions(), source_hash=source_hash(), git_commit=_git_describe(),
         command=command, quick=study.quick, timings=dict(study.timings), links=dict(links or {}),
@@ -863,6 +900,13 @@ def _fig(data: ReportData, key: str, caption: str) -> list[Block]:
     return [Image(path, caption)] if path else []
 
 
+def _title(data: ReportData) -> str:
+    """The report's title: the paper's study, or the user's robot under the paper's controllers."""
+    if data.model is None:
+        return "Hu & Yang (2001): comparative study"
+    return f"Robot `{data.model}`: comparative study of the Hu & Yang (2001) controllers"
+
+
 def build_document(data: ReportData) -> list[Block]:
     """The report as blocks (see :func:`render_markdown`, :func:`render_html`)."""
     rows = data.rows
@@ -870,7 +914,7 @@ def build_document(data: ReportData) -> list[Block]:
     n_fail = sum(r["status"] != "ok" for r in rows)
     scen_names = _scenario_order(rows)
     controllers = list(dict.fromkeys(r["controller"] for r in rows if "main" in _tables_of(r)))
-    B.append(Heading(1, "Hu & Yang (2001): comparative study" + (" (quick run)" if data.quick else "")))
+    B.append(Heading(1, _title(data) + (" (quick run)" if data.quick else "")))
     B.append(Heading(2, "Headlines"))
     heads = study_headlines(rows)
     B.append(Bullets(headline_items(heads) or ["No headline: the runs the rules need did not complete."]))
@@ -1443,7 +1487,8 @@ def write_report(study, out, *, command: str = "", animate: bool = False, worker
             data.timings["total"] = t2 - started
         blocks = build_document(data)
         stage.write_text("report.md", render_markdown(blocks))
-        page = render_html(blocks, title="Hu & Yang comparative study",
+        page = render_html(blocks, title="Hu & Yang comparative study" if data.model is None
+                           else f"{data.model}: comparative study",
                            image_loader=lambda rel: (tmp / rel).read_bytes())
         stage.write_text("report.html", page)
         if _fail_after == "report":

@@ -208,6 +208,33 @@ class CampaignSpec:
         return hashlib.sha256(dumps(self.to_dict(), indent=None, sort_keys=True).encode()).hexdigest()
 
 
+def _for_user_models(scn, options: Mapping[str, Any], vary: Sequence[Vary], problems: list[str], where: str):
+    """The base scenario as the run's user models see it (one rule: :mod:`toolbox.model.params`):
+    a built-in scenario's own ``[params]`` left out, and each sampled ``params.NAME`` that the
+    scenario does not give restated with the plant model's value (its nominal one), so that
+    ``mode = "scale"`` / ``"offset"`` scale the robot's own value."""
+    from toolbox.model import loader  # noqa: PLC0415
+    from toolbox.model import params as RP  # noqa: PLC0415
+    from toolbox.model.scenario import ScenarioError  # noqa: PLC0415
+    from toolbox.sim.options import DEFAULTS  # noqa: PLC0415
+
+    models = tuple(options.get(k, DEFAULTS[k]) for k in MODEL_OPTIONS)
+    if any(loader.is_builtin(m) for m in models):
+        return scn
+    scn = RP.for_models(scn, models)
+    given = scn.param_values
+    values = RP.model_values(options.get("plant_model", DEFAULTS["plant_model"]), scn, builtin_scenario=False)
+    fill = {k: values[k.split(".", 1)[1]] for v in vary for k in v.keys
+            if k.startswith("params.") and k.split(".", 1)[1] not in given and k.split(".", 1)[1] in values}
+    if not fill:
+        return scn
+    try:
+        return scn.with_overrides(fill)
+    except ScenarioError as exc:  # pragma: no cover - the model's own values passed its checks
+        problems.extend(f"{where}: {p}" for p in exc.problems)
+        return scn
+
+
 def _get(data: Mapping, key: str):
     node: Any = data
     for part in key.split("."):
@@ -447,6 +474,8 @@ def load_spec(source, *, runs: int | None = None, seed: int | None = None, chunk
             if v.name in names:
                 problems.append(f"{w}.vary.{v.name}: also in the common [vary] (give it once)")
         vary = (*common, *[v for v in own if v.name not in names])
+        if options_ok and isinstance(options, Mapping):
+            scn = _for_user_models(scn, options, vary, problems, w)
         median = _check_vary(scn.name, scn, vary, problems)
         medians.append(median)
         plans.append(ScenarioPlan(scn.name, base, scn.to_dict(), tuple(vary)))
