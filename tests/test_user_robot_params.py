@@ -75,6 +75,17 @@ def test_a_builtin_scenario_keeps_the_models_wheel_radius_and_half_track(handle)
     assert res.settings["plant_params"]["r"] == 0.07 and res.settings["controller_params"]["r"] == 0.07
 
 
+@pytest.mark.slow
+def test_a_user_plant_beside_the_paper_controller_keeps_its_own_values(handle):
+    """The paper's controller takes the scenario's m, I, R, r, d; the user's plant its own."""
+    from toolbox.sim.simulate import simulate
+
+    res = simulate(scenario="line", controller="nn", plant_model=handle, controller_model="paper", overrides=SHORT)
+    assert res.settings["controller_params"] == {"m": 10.0, "I": 5.0, "d": 0.0, "R": 0.5, "r": 0.05}
+    pp = res.settings["plant_params"]
+    assert pp["r"] == R_WHEEL and pp["R"] == R_HALF_TRACK and pp["m_b"] == M_CHASSIS
+
+
 @pytest.mark.parametrize("key", ["params.m", "params.d", "params.I"])
 def test_the_papers_parameters_are_an_error_naming_the_models_keys(handle, key):
     with pytest.raises(UsageError) as exc:
@@ -162,7 +173,6 @@ def test_verify_takes_the_gains_of_the_users_scenario(robot_file, tmp_path):
 
 
 def test_one_broadcasting_rule_for_gamma(handle):
-    from toolbox.core.broadcast import per_weight
     from toolbox.design.linearize import gains_vector
 
     gains = {"k1": 1.0, "k2": 3.0, "k3": 2.0, "K4": [18.0, 18.0], "kd": [1.0, 1.0]}
@@ -176,6 +186,8 @@ def test_one_broadcasting_rule_for_gamma(handle):
         _sim(handle, overrides={"gains.Gamma": [1.0, 2.0, 3.0], "gains.W0": [0.0, 0.0, 0.0]})
     assert "has 3 entries but the controller model has 12 weights" in str(lin.value)
     assert "has 3 entries but the controller model has 12 weights" in str(sim.value)
+    from toolbox.core.broadcast import per_weight
+
     problems: list[str] = []
     assert per_weight("x", [2.0, 2.0], 4, problems) == (2.0,) * 4 and not problems
 

@@ -63,11 +63,13 @@ def for_models(scn: Scenario, models: Sequence[str], keep: Sequence[str] = ()) -
     return scn.with_overrides(drop) if drop else scn
 
 
-def model_values(name: str, scn: Scenario, *, builtin_scenario: bool | None = None) -> dict[str, float]:
+def model_values(name: str, scn: Scenario, *, builtin_scenario: bool | None = None,
+                 keep: Sequence[str] = ()) -> dict[str, float]:
     """The values ``scn`` gives the parameters of the resolved model ``name`` (see the module
     doc; nothing is checked here: :func:`unknown_key_problems`, :func:`missing_paper_problems`
     and the simulator's binding name the problems).  For a user model and a built-in
-    scenario, the scenario's own ``[params]`` are left out (as :func:`for_models` does)."""
+    scenario, the scenario's own ``[params]`` are left out (as :func:`for_models` does; ``keep``:
+    the run's override keys, which stay)."""
     given = dict(scn.param_values)
     if loader.is_builtin(name):
         p = scn.params
@@ -76,7 +78,7 @@ def model_values(name: str, scn: Scenario, *, builtin_scenario: bool | None = No
     if builtin_scenario is None:
         builtin_scenario = is_builtin_scenario(scn)
     if builtin_scenario:
-        given = dict(for_models(scn, [name]).param_values)
+        given = dict(for_models(scn, [name], keep=keep).param_values)
     return {**loader.nominal_values(name), **given}
 
 

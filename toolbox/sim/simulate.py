@@ -353,12 +353,14 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
     problems += missing
     ppar = cpar = {}
     if not missing:
+        # (a user model run beside a built-in one on a built-in scenario: still its own values)
+        keep = tuple(overrides or ())
         ppar = _params(problems, "plant_params", pinfo.parameters, pinfo.parameters,
-                       RP.model_values(opts.plant_model, scn, builtin_scenario=False), sim.plant_params,
+                       RP.model_values(opts.plant_model, scn, keep=keep), sim.plant_params,
                        model=opts.plant_model)
         # controller_params: only the parameters the controller's law uses (a value it would
         # ignore is refused); only those need a value
-        cbase = RP.model_values(opts.controller_model, scn, builtin_scenario=False)
+        cbase = RP.model_values(opts.controller_model, scn, keep=keep)
         lacking = [n for n in cinfo.parameters if n not in cbase and n not in PARAMETER_DEFAULTS]
         used = _nominal_parameters(opts) if sim.controller_params or lacking else cinfo.parameters
         cpar = _params(problems, "controller_params", cinfo.parameters,
