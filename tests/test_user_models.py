@@ -190,8 +190,11 @@ def test_tool_point_through_every_stage(tmp_path):
     import sys
 
     out = tmp_path / "derivation"
+    import os
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     res = subprocess.run([sys.executable, "-m", "derivation", "--model", TOOL, "--out", str(out), "--jobs", "1",
-                          "--quiet"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+                          "--quiet"], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
     assert res.returncode == 0, res.stderr
     errata_md = (out / "errata.md").read_text()  # the paper's errata are its robot's: not compared (issue 19)
     assert "## Model `tool-point`" not in errata_md and "Not compared" in errata_md and "`tool-point`" in errata_md

@@ -43,11 +43,17 @@ class ModelReferenceError(UsageError):
     """A model reference that cannot be resolved, or a model outside the supported class."""
 
 
+_BUILTIN_NAMES: tuple[str, ...] | None = None
+
+
 def builtin_names() -> tuple[str, ...]:
     """The registry's model names (without importing SymPy)."""
-    from toolbox.codegen.functions import _KNOWN_MODELS
+    global _BUILTIN_NAMES
+    if _BUILTIN_NAMES is None:
+        from toolbox.codegen.functions import _KNOWN_MODELS
 
-    return _KNOWN_MODELS
+        _BUILTIN_NAMES = tuple(_KNOWN_MODELS)
+    return _BUILTIN_NAMES
 
 
 def is_builtin(name: Any) -> bool:

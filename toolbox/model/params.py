@@ -96,8 +96,12 @@ def unknown_key_problems(scn: Scenario, models: Mapping[str, tuple[str, Sequence
     """A problem for each ``[params]`` key of ``scn`` that no model of the run declares
     (``models``: role -> (resolved name, its parameter names)); the paper's keys are
     accepted when a built-in model is run."""
+    keys = scn.param_values.keys()
+    builtin = any(loader.is_builtin(name) for name, _ in models.values())
+    if builtin and all(k in PAPER_KEYS for k in keys):  # the paper's scenarios: the hot path of a batch
+        return []
     known = {n for _, names in models.values() for n in names}
-    if any(loader.is_builtin(name) for name, _ in models.values()):
+    if builtin:
         known |= set(PAPER_KEYS)
     seen: dict[str, list[str]] = {}
     for role, (name, names) in models.items():
@@ -110,7 +114,7 @@ def unknown_key_problems(scn: Scenario, models: Mapping[str, tuple[str, Sequence
     hint = "" if any(loader.is_builtin(n) for n in seen) else \
         "; `python -m toolbox scenarios --template NAME --model FILE:robot` writes a scenario with the model's own"
     return [f"params.{n} is not a parameter of the models run ({which}{hint})"
-            for n in sorted(set(scn.param_values) - known)]
+            for n in sorted(set(keys) - known)]
 
 
 def missing_paper_problems(name: str, scn: Scenario, role: str = "model") -> list[str]:

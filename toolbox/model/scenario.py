@@ -603,8 +603,8 @@ class Scenario:
         name; ``d`` only when given).  :mod:`toolbox.model.params` turns them into a model's values."""
         vals = {} if self.params is None else _fields_of(self.params)
         vals.update(self.extra_params)
-        given = (self._input or {}).get("params") if isinstance(self._input, Mapping) else None
-        if not isinstance(given, Mapping):
+        given = self._input.get("params") if isinstance(self._input, dict) else None
+        if not isinstance(given, dict):
             return vals
         return {k: float(vals[k]) for k in given if k in vals}
 
