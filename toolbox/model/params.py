@@ -12,8 +12,10 @@ model's handle, :func:`toolbox.model.loader.resolve_model`):
 
 A ``[params]`` key that no model of the run declares is an error naming the models' keys;
 ``m, I, R, r, d`` are accepted (the format's documented keys) only when a built-in model is run.
-:func:`run_values` is what the simulator uses; :func:`model_values` what every other command
-(verification, linearisation, study, bench, reports) uses, with the same result.
+The simulator (:func:`toolbox.sim.simulate._bind`) and every other command (verification,
+linearisation, study, campaign, bench, FMU, reports) take the values from :func:`model_values`
+(:func:`values_at` after a payload change), so they agree.  A built-in model's scenario
+without ``m, I, R, r`` is named by :func:`missing_paper_problems`.
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from typing import Any, Mapping, Sequence
 from toolbox.model import loader
 from toolbox.model.scenario import SCENARIO_DIR, Scenario
 
-__all__ = ["PAPER_KEYS", "is_builtin_scenario", "for_models", "model_values", "unknown_key_problems",
+__all__ = ["PAPER_KEYS", "is_builtin_scenario", "for_models", "model_values", "values_at", "unknown_key_problems",
            "missing_paper_problems", "template_params"]
 
 #: the ``[params]`` keys of the paper's robot (the format's documented keys)
@@ -80,16 +82,6 @@ def model_values(name: str, scn: Scenario, *, builtin_scenario: bool | None = No
     if builtin_scenario:
         given = dict(for_models(scn, [name], keep=keep).param_values)
     return {**loader.nominal_values(name), **given}
-
-
-def _params_of(name: str) -> tuple[str, ...]:
-    """The parameter names of a resolved model."""
-    if loader.is_builtin(name):
-        from toolbox.codegen import functions as F
-
-        return tuple(F.model_info(name).parameters)
-    model = loader.load_model(name)
-    return tuple(str(p) for p in model.parameters)
 
 
 def unknown_key_problems(scn: Scenario, models: Mapping[str, tuple[str, Sequence[str]]]) -> list[str]:
