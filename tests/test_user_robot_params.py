@@ -87,12 +87,16 @@ def test_a_user_plant_beside_the_paper_controller_keeps_its_own_values(handle):
 
 
 @pytest.mark.parametrize("key", ["params.m", "params.d", "params.I"])
-def test_the_papers_parameters_are_an_error_naming_the_models_keys(handle, key):
+def test_the_papers_parameters_are_an_error_naming_the_models_keys(handle, robot_file, key, tmp_path):
     with pytest.raises(UsageError) as exc:
         _sim(handle, overrides={key: 0.3})
     msg = str(exc.value)
     assert f"{key} is not a parameter of the models run" in msg
     assert "m_b, I_b, a, m_w, I_s, I_d, m_c, l_c, R, r" in msg
+    r = run_cli(["simulate", "--scenario", "line", "--controller", "nn", "--model", robot_file,
+                 "--set", f"{key}=0.3", "--set", "T=0.5", "--set", "friction.step.time=0.2", "--out", tmp_path / "o"])
+    assert r.code == 2 and f"{key} is not a parameter of the models run" in r.stderr, r.stderr
+    assert not (tmp_path / "o" / "metrics.json").exists()
 
 
 def test_a_scenario_for_a_user_model_needs_no_paper_parameters(handle, robot_file, tmp_path):
@@ -192,6 +196,7 @@ def test_one_broadcasting_rule_for_gamma(handle):
     assert per_weight("x", [2.0, 2.0], 4, problems) == (2.0,) * 4 and not problems
 
 
+@pytest.mark.slow
 def test_linearize_cli_accepts_the_templates_gamma(robot_file, tmp_path):
     path = _template(robot_file, tmp_path)
     r = run_cli(["linearize", "--model", robot_file, "--scenario", path, "--loop", "closed", "--robust", "tanh",
