@@ -167,6 +167,12 @@ def render_linearization(report: dict) -> str:
              "* For a time-varying reference (ellipse) the poles are frozen-time eigenvalues of A(t) "
              "at sample times, plus their extremes over one lap: a description of the local behaviour, "
              "not by itself a proof of stability of the LTV system.", ""]
+    model = report.get("model")
+    if model is not None:  # the robot linearised, when it is not the default (paper) one
+        from toolbox.model.loader import describe
+
+        lines += [f"Robot model: {describe(model)}, with the parameter values of each scenario below "
+                  "(its nominal values < the scenario's [params]).", ""]
     for sc in report["scenarios"]:
         g = sc["gains"]
         params = sc["params"]
