@@ -116,6 +116,13 @@ def test_a_scenario_for_a_user_model_needs_no_paper_parameters(handle, robot_fil
     assert r.code == 0 and "m = 10.0" in r.stdout
 
 
+def test_a_payload_the_robot_cannot_take_is_an_error(handle, robot_file, tmp_path):
+    path = _template(robot_file, tmp_path)
+    path.write_text(path.read_text() + "\n[payload]\ntime = 0.2\nm = 7.5\nI = 4.0\n")
+    with pytest.raises(UsageError, match=r"payload sets m and I, which plant model 'pioneer' .* does not have"):
+        _sim(handle, scenario=path)
+
+
 def test_a_builtin_model_still_requires_the_papers_parameters(tmp_path):
     from toolbox.model.scenario import scenario_toml_text
     from toolbox.sim.simulate import simulate

@@ -27,7 +27,7 @@ from toolbox.model import loader
 from toolbox.model.scenario import SCENARIO_DIR, Scenario
 
 __all__ = ["PAPER_KEYS", "is_builtin_scenario", "for_models", "model_values", "values_at", "unknown_key_problems",
-           "missing_paper_problems", "template_params"]
+           "missing_paper_problems", "payload_problems", "template_params"]
 
 #: the ``[params]`` keys of the paper's robot (the format's documented keys)
 PAPER_KEYS = ("m", "I", "R", "r", "d")
@@ -116,6 +116,18 @@ def missing_paper_problems(name: str, scn: Scenario, role: str = "model") -> lis
     given = scn.param_values
     return [f"missing key params.{k} ({role} {name!r} takes m, I, R, r, d from the scenario's [params])"
             for k in ("m", "I", "R", "r") if k not in given]
+
+
+def payload_problems(scn: Scenario, plant_model: str, names: Sequence[str]) -> list[str]:
+    """A user's ``[payload]`` (new ``m``, ``I`` from its time on) for a user plant model that has
+    neither parameter would change nothing: a problem naming the model's parameters.  (A built-in
+    scenario's payload drop stays an event of the run: its time is where the metrics after the
+    event start.)"""
+    if scn.payload is None or loader.is_builtin(plant_model) or "m" in names or "I" in names \
+            or is_builtin_scenario(scn):
+        return []
+    return [f"payload sets m and I, which plant model {loader.describe(plant_model)} does not have "
+            f"(its parameters: {', '.join(names)}): the payload would change nothing; remove the [payload] table"]
 
 
 def template_params(name: str) -> list[tuple[str, Any, str]]:

@@ -348,6 +348,7 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
     # r, d; a user model its nominal values < the scenario's [params] < --set params.NAME=
     problems += RP.unknown_key_problems(scn, {"controller": (opts.controller_model, cinfo.parameters),
                                               "plant": (opts.plant_model, pinfo.parameters)})
+    problems += RP.payload_problems(scn, opts.plant_model, pinfo.parameters)
     missing = RP.missing_paper_problems(opts.controller_model, scn, "controller model")
     missing += [p for p in RP.missing_paper_problems(opts.plant_model, scn, "plant model") if p not in missing]
     problems += missing
