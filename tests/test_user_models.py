@@ -112,10 +112,10 @@ def test_parameter_values_nominal_then_scenario_then_set():
 
     h = resolve_model(TOOL)
     common = dict(controller="nn", plant_model=h, controller_model=h)
-    # a built-in scenario: m_t, J, p from the model file; R, r are the scenario's (shared names)
+    # a built-in scenario: every value from the model file (the paper's R, r never reach it: issue 19)
     res = simulate(scenario="line", overrides={"T": 0.05, "friction": None}, **common)
     pp = res.settings["plant_params"]
-    assert pp == {"m_t": 4.0, "J": 0.08, "p": 0.15, "R": 0.5, "r": 0.05}
+    assert pp == {"m_t": 4.0, "J": 0.08, "p": 0.15, "R": 0.12, "r": 0.04}
     # its own scenario: J = 0.1 from its [params]; then --set params.J=0.2
     res = simulate(scenario=ROUTE, overrides={"T": 0.05}, **common)
     assert res.settings["plant_params"]["J"] == 0.1
@@ -190,10 +190,14 @@ def test_tool_point_through_every_stage(tmp_path):
     import sys
 
     out = tmp_path / "derivation"
+    import os
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     res = subprocess.run([sys.executable, "-m", "derivation", "--model", TOOL, "--out", str(out), "--jobs", "1",
-                          "--quiet"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+                          "--quiet"], capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
     assert res.returncode == 0, res.stderr
-    assert "## Model `tool-point`" in (out / "errata.md").read_text()
+    errata_md = (out / "errata.md").read_text()  # the paper's errata are its robot's: not compared (issue 19)
+    assert "## Model `tool-point`" not in errata_md and "Not compared" in errata_md and "`tool-point`" in errata_md
     derived = json.loads((out / "derived.json").read_text())
     assert "tool-point" in json.dumps(derived)[:100000]
     # simulation, reduced and full plant

@@ -45,11 +45,17 @@ class ModelReferenceError(UsageError):
     """A model reference that cannot be resolved, or a model outside the supported class."""
 
 
+_BUILTIN_NAMES: tuple[str, ...] | None = None
+
+
 def builtin_names() -> tuple[str, ...]:
     """The registry's model names (without importing SymPy)."""
-    from toolbox.codegen.functions import _KNOWN_MODELS
+    global _BUILTIN_NAMES
+    if _BUILTIN_NAMES is None:
+        from toolbox.codegen.functions import _KNOWN_MODELS
 
-    return _KNOWN_MODELS
+        _BUILTIN_NAMES = tuple(_KNOWN_MODELS)
+    return _BUILTIN_NAMES
 
 
 def is_builtin(name: Any) -> bool:
@@ -147,11 +153,11 @@ def nominal_values(name: str) -> dict[str, float]:
 
 
 def scenario_parameter_values(name: str, scenario) -> dict[str, float]:
-    """The parameter values a scenario gives a resolved model: the model's nominal values,
-    overridden by the scenario's ``[params]`` (m, I, R, r, d and any other name)."""
-    p = scenario.params
-    return {**nominal_values(name), "m": p.m, "I": p.I, "R": p.R, "r": p.r, "d": p.d,
-            **dict(getattr(scenario, "extra_params", {}))}
+    """The parameter values a scenario gives a resolved model (one rule:
+    :func:`toolbox.model.params.model_values`)."""
+    from toolbox.model.params import model_values
+
+    return model_values(name, scenario)
 
 
 def parameter_kinds(name: str) -> dict[str, str]:
