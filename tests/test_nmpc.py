@@ -381,3 +381,81 @@ def test_fatrop_falls_back_to_ipopt(monkeypatch):
     refs, lev = _problem(0.0, x_meas, np.zeros(2), NMPCSettings())
     out = sv.solve(ocp.pack_parameters(x_meas, refs, P_VEC, lev), ocp.initial_guess(x_meas))
     assert out.success and out.status == "Solve_Succeeded"
+
+
+# --------------------------------------------------------------------------- issue 19: bounded solves
+
+
+def _light_robot(tmp_path) -> str:
+    """A user robot: examples/robots/pioneer.py with a light chassis and light wheels (nominal
+    values changed in the file); the wheel radius and half track are set on the command line."""
+    text = (REPO / "examples" / "robots" / "pioneer.py").read_text()
+    new = text.replace('"I_b": 0.15', '"I_b": 0.01').replace('"m_w": 0.5', '"m_w": 0.1')
+    assert new != text and new.count('"I_b": 0.01') == 1 and new.count('"m_w": 0.1') == 1
+    path = tmp_path / "light_robot.py"
+    path.write_text(new)
+    return f"{path}:robot"
+
+
+def test_prediction_substeps_follow_the_stiffness():
+    # the paper model at rest: d(nudot)/d(nu) = -diag(f_v / m, f_w / I) / FRICTION_EPS scaled by its Mbar, Bbar;
+    # the rate is the largest of f / (eps * inertia) for the levels given (here by hand for the paper's Mbar,
+    # Mbar = diag(m, I), taud entering nudot as -Mbar^-1 taud)
+    from toolbox.design.nmpc import MAX_SUBSTEPS, RK4_STEP_LIMIT, prediction_stiffness, stable_substeps
+    rate = prediction_stiffness("paper", [P_VEC], [[0.3, 0.5]])
+    assert rate == pytest.approx(max(0.3 / PARAMS["m"], 0.5 / PARAMS["I"]) / FRICTION_EPS, rel=1e-9)
+    assert prediction_stiffness("paper", [P_VEC], [[0.0, 0.0]]) == pytest.approx(0.0, abs=1e-12)
+    s = NMPCSettings()
+    assert stable_substeps(s, 10.0) == 1  # h |lambda| = 0.5
+    k = stable_substeps(s, 600.0)  # h |lambda| = 30: 15 sub-steps of 2.0
+    assert k == 15 and s.control_period / k * 600.0 <= RK4_STEP_LIMIT
+    assert stable_substeps(s.replace(substeps=20), 600.0) == 20  # never fewer than asked
+    assert stable_substeps(s, float("inf")) == stable_substeps(s, 1e9) == MAX_SUBSTEPS + 1
+
+
+@pytest.mark.slow  # a subprocess that builds a user robot's functions (~10-30 s)
+def test_oracle_on_a_light_user_robot_is_bounded(tmp_path):
+    # issue 19: a pioneer copy with a light chassis and light wheels on the line: the smoothed friction's slope
+    # over the inertia at rest is ~630 1/s, one RK4 step of 0.05 s amplifies that mode by ~3e4 per period, and
+    # fatrop's search direction never returned (> 400 s for 2 s).  Now the prediction takes the sub-steps its
+    # stiffness needs and every solve is bounded.
+    from toolbox.design.nmpc import RK4_STEP_LIMIT
+    out = tmp_path / "run"
+    args = ["simulate", "--scenario", "line", "--controller", "nmpc-oracle", "--model", _light_robot(tmp_path),
+            "--dt", "0.05", "--set", "T=1", "--set", "friction.step.time=0.5", "--set", "params.r=0.3",
+            "--set", "params.R=0.5", "--set", "nmpc.max_iter=30", "--out", str(out)]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.run([sys.executable, "-m", "toolbox", *args], capture_output=True, text=True, cwd=REPO, env=env,
+                       timeout=90)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads((out / "metrics.json").read_text())
+    summary = doc["settings"]["nmpc_solver"]
+    assert summary["solver"] == "fatrop" and summary["max_iter"] == 30
+    assert summary["n_solves"] == 21 and summary["time_limit_hits"] == 0
+    k = doc["settings"]["nmpc"]["substeps"]
+    assert summary["substeps"] == k > 1 and 0.05 / k * summary["stiffness_per_s"] <= RK4_STEP_LIMIT
+    assert "sub-steps raised from 1" in summary["note"]
+    from toolbox.sim.result import SimulationResult
+    res = SimulationResult.from_npz(out / "result.npz")
+    sv = res.solver
+    # fatrop counts its initial point as iteration 0: a capped solve reports max_iter + 1
+    assert sv["iterations"].size == 21 and sv["iterations"].max() <= 30 + 1
+    assert sv["time_limit_hit"].size == 21 and not sv["time_limit_hit"].any()
+    fb = np.array(sv["fallback"])
+    assert np.array_equal(fb == "none", sv["success"])  # every failed step names its fallback
+    assert set(fb) <= {"none", "previous-plan", "iterate", "zero"}
+    assert np.all(np.isfinite(res.q)) and res.position_error[-1] < res.position_error[0]
+
+
+def test_a_solve_past_the_wall_time_limit_is_recorded():
+    # the wall-time limit is a safety net: a 1 ns limit is passed by every solve; IPOPT stops itself
+    # (Maximum_WallTime_Exceeded: a failure, the fallback applies), and the hit is recorded
+    s = NMPCSettings(N=5, solver="ipopt")
+    ocp = build_ocp("paper", s)
+    solver = NMPCSolver(ocp, "nlp", time_limit=1e-9)
+    x = np.array([2.0, 1.0, 0.0, 0.0, 0.0])
+    refs = np.array(load_scenario("line").reference.sample(0.05 * np.arange(s.N + 1)), float)
+    out = solver.solve(ocp.pack_parameters(x, refs, P_VEC, [0.0, 0.0]), ocp.initial_guess(x))
+    assert out.time_limit_hit and not out.success and out.status == "Maximum_WallTime_Exceeded"
+    ok = NMPCSolver(ocp, "nlp").solve(ocp.pack_parameters(x, refs, P_VEC, [0.0, 0.0]), ocp.initial_guess(x))
+    assert ok.success and not ok.time_limit_hit

@@ -209,6 +209,8 @@ def run(args) -> int:
               + (f" (fallbacks: {rec['fallbacks']})" if rec["n_failed"] else "")
               + f"; solve time median {rec['solve_time_ms']['median']:.3g} ms, p99 {rec['solve_time_ms']['p99']:.3g}"
               f" ms, max {rec['solve_time_ms']['max']:.3g} ms; iterations median {rec['iterations_median']:g}"
+              f", max {rec['iterations_max']:g}"
+              + (f"; {rec['time_limit_hits']} solve(s) past the wall-time limit" if rec["time_limit_hits"] else "")
               + (f"; {rec['note']}" if rec["note"] else ""), file=sys.stderr)
     if not result.success:
         print(f"note: {result.message}", file=sys.stderr)
@@ -231,4 +233,6 @@ def _solver_record(result) -> dict:
                               "p99": float(np.percentile(times, 99)) if times.size else float("nan"),
                               "max": float(times.max()) if times.size else float("nan")},
             "iterations_median": float(np.median(sv["iterations"])) if ok.size else float("nan"),
+            "iterations_max": float(np.max(sv["iterations"])) if ok.size else float("nan"),
+            "time_limit_hits": int(np.sum(sv.get("time_limit_hit", ()))),
             "failed_steps": failed}

@@ -42,6 +42,14 @@ Solvers (:class:`NMPCSolver`)
     ``'rti'``  the real-time iteration: one SQP step per period (``sqpmethod``, ``max_iter = 1``,
                QP solver ``qrqp``, Gauss-Newton Hessian through ``hess_lag``, full step: no line
                search), warm-started from the shifted previous primal *and* dual solution.
+
+Limits of one solve: ``max_iter`` iterations (CPU-independent: it decides the result) and a
+wall time of :data:`SOLVE_TIME_LIMIT` (a safety net, recorded when hit: IPOPT stops itself,
+fatrop has no such option, so the closed loop continues with IPOPT after a fatrop solve that
+passed it).  The prediction's RK4 takes as many sub-steps as its stiffest rate needs
+(:func:`prediction_stiffness`, :func:`stable_substeps`): the smoothed friction's slope over a
+light robot's inertia can put one 0.05 s RK4 step far outside its stability region, and fatrop
+then never returns (issue 19: a user robot with ``h |lambda| = 30``).
 """
 from __future__ import annotations
 
@@ -58,7 +66,8 @@ from toolbox.errors import UsageError
 from toolbox.model.nmpc_settings import NMPC_SOLVERS, NMPCSettings
 
 __all__ = ["NMPCSettings", "NMPC_SOLVERS", "FRICTION_EPS", "N_REF_NODE", "OCP", "build_ocp", "NMPCSolver",
-           "SolveOutput", "METHODS", "NOT_EXPORTABLE", "export_functions"]
+           "SolveOutput", "METHODS", "NOT_EXPORTABLE", "export_functions", "RK4_STEP_LIMIT", "MAX_SUBSTEPS",
+           "SOLVE_TIME_LIMIT", "prediction_stiffness", "stable_substeps"]
 
 #: smoothing speed of the friction sign in the prediction model (oracle), m/s and rad/s.
 # choice: 1e-2: the sign is reached within 3 % at 2 cm/s, far below the reference speeds
@@ -67,6 +76,21 @@ FRICTION_EPS = 1e-2
 N_REF_NODE = 5
 #: solution methods of :class:`NMPCSolver`
 METHODS = ("nlp", "rti")
+#: the largest ``h |lambda|`` one RK4 sub-step of the prediction may take (``lambda``: the
+#: prediction model's stiffest eigenvalue at rest, :func:`prediction_stiffness`)
+# choice: 2.0: RK4 is stable on the negative real axis up to h |lambda| = 2.785; 2.0 keeps the
+# stiff mode damped (|R(-2)| = 1/3).  Past 2.785 the one-period map amplifies that mode (by
+# 3e4 per period for a light user robot on the line: h |lambda| = 30), the NLP's Jacobians grow
+# like that to the power of the stage, and fatrop's search direction never returns (issue 19).
+RK4_STEP_LIMIT = 2.0
+#: the most RK4 sub-steps :func:`stable_substeps` asks for (the ``[nmpc]`` table's own limit)
+MAX_SUBSTEPS = 100
+#: the wall-time limit of one solve (s): a safety net, recorded when hit; the iteration limit
+#: (``max_iter``) decides the result.  IPOPT stops itself (``max_wall_time``); fatrop has no such
+#: option: a fatrop solve past the limit is recorded, and the closed loop continues with IPOPT.
+# choice: 5 s, 50x the slowest warm-started solve of the paper's study (~0.1 s) and 5x a cold
+# 15-sub-step solve on a light user robot (~1 s): it binds only on a solver that is lost
+SOLVE_TIME_LIMIT = 5.0
 
 
 @dataclass(frozen=True)
@@ -178,6 +202,41 @@ def _discrete_dynamics(model, settings: NMPCSettings, cache) -> ca.Function:
                        ["x", "u", "params", "levels"], ["x_next"])
 
 
+def prediction_stiffness(model, params_sets, levels_sets, cache=None) -> float:
+    """The prediction model's stiffest rate (1/s): the largest ``|lambda|`` of the Jacobian of
+    ``xdot = (S(q) nu, nudot)`` with respect to ``x`` at rest (``nu = 0``: where the smoothed
+    friction ``f tanh(nu / FRICTION_EPS)`` is steepest, slope ``f / FRICTION_EPS``), over every
+    ``params`` of ``params_sets`` and friction ``levels`` of ``levels_sets`` and the headings
+    0, pi/2, pi, 3 pi/2 (the other coordinates at 0)."""
+    info = F.model_info(model, cache)
+    plant = F.symbolic(model, "plant", cache)
+    x = ca.SX.sym("x", info.nq + 2)
+    prm, lev = ca.SX.sym("params", info.n_params), ca.SX.sym("levels", 2)
+    nu = x[info.nq:]
+    out = plant(q=x[:info.nq], nu=nu, tau=ca.DM.zeros(2), params=prm, taud=lev * ca.tanh(nu / FRICTION_EPS))
+    jac = ca.Function("nmpc_stiffness", [x, prm, lev], [ca.jacobian(ca.vertcat(out["qdot"], out["nudot"]), x)])
+    worst = 0.0
+    for params in params_sets:
+        for levels in levels_sets:
+            for theta in (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi):
+                x0 = np.zeros(info.nq + 2)
+                x0[2] = theta
+                A = np.asarray(jac(x0, np.asarray(params, float), np.asarray(levels, float)))
+                lam = np.abs(np.linalg.eigvals(A)) if np.all(np.isfinite(A)) else np.array([math.inf])
+                worst = max(worst, float(np.max(lam)))
+    return worst
+
+
+def stable_substeps(settings: NMPCSettings, stiffness: float) -> int:
+    """The RK4 sub-steps per control period that keep ``h |lambda| <= RK4_STEP_LIMIT`` for the
+    rate ``stiffness`` (never fewer than ``settings.substeps``; ``MAX_SUBSTEPS + 1``: not
+    reachable, or not finite)."""
+    if not math.isfinite(stiffness):
+        return MAX_SUBSTEPS + 1
+    need = math.ceil(settings.control_period * stiffness / RK4_STEP_LIMIT - 1e-9)
+    return max(settings.substeps, min(need, MAX_SUBSTEPS + 1))
+
+
 def _state_residual(s: NMPCSettings, x: ca.SX, r: ca.SX, nq: int, scale: float = 1.0) -> ca.SX:
     """The residuals whose squares are the state terms of the cost (``scale`` multiplies the
     weights: the terminal cost)."""
@@ -241,6 +300,8 @@ class SolveOutput:
     iterations: int
     solve_time: float
     success: bool
+    #: the solve took longer than the solver's wall-time limit (IPOPT stopped itself; fatrop cannot)
+    time_limit_hit: bool = False
 
 
 class NMPCSolver:
@@ -248,7 +309,8 @@ class NMPCSolver:
     solver of ``'nlp'``: ``'fatrop'`` with IPOPT as the fallback, or ``'ipopt'``).
     ``self.solver`` names the solver actually used, ``self.note`` why a fallback happened."""
 
-    def __init__(self, ocp: OCP, method: str = "nlp", solver: str | None = None, *, max_iter: int | None = None):
+    def __init__(self, ocp: OCP, method: str = "nlp", solver: str | None = None, *, max_iter: int | None = None,
+                 time_limit: float = SOLVE_TIME_LIMIT):
         problems = []
         if method not in METHODS:
             problems.append(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -261,6 +323,7 @@ class NMPCSolver:
         # the RTI does one SQP step per period (max_iter given: more, e.g. to iterate it to convergence)
         default = 1 if method == "rti" else ocp.settings.max_iter
         self.max_iter = int(default if max_iter is None else max_iter)
+        self.time_limit = float(time_limit)
         self.note = ""
         if method == "rti":
             self.solver = "sqpmethod+qrqp"
@@ -283,7 +346,8 @@ class NMPCSolver:
                 except RuntimeError as exc:  # the structure is not one fatrop handles
                     self.note = f"fatrop did not build ({str(exc).splitlines()[-1][:200]}): IPOPT is used"
         opts = {**base, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": self.max_iter, "tol": s.tol,
-                                  "warm_start_init_point": "yes", "mu_init": 1e-3}}
+                                  "warm_start_init_point": "yes", "mu_init": 1e-3,
+                                  "max_wall_time": self.time_limit}}
         return "ipopt", ca.nlpsol("nmpc_ipopt", "ipopt", self.ocp.nlp, opts)
 
     def _rti(self) -> ca.Function:
@@ -321,7 +385,7 @@ class NMPCSolver:
         if sol is None:
             nan = np.full(ocp.n_w, np.nan)
             return SolveOutput(nan, np.full(ocp.lbg.size, np.nan), nan.copy(), math.nan, f"error: {error}", 0, dt,
-                               False)
+                               False, dt > self.time_limit)
         st = self.function.stats()
         w = np.asarray(sol["x"]).ravel()
         status = st.get("return_status", "unknown")
@@ -338,8 +402,9 @@ class NMPCSolver:
             ok = finite and status in good
         else:
             ok = finite and bool(st.get("success", False))
+        hit = dt > self.time_limit or status == "Maximum_WallTime_Exceeded"
         return SolveOutput(w, np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel(),
-                           float(sol["f"]), status, iters, dt, ok)
+                           float(sol["f"]), status, iters, dt, ok, hit)
 
 
 # --------------------------------------------------------------------------- C export

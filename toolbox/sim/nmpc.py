@@ -34,6 +34,14 @@ status), ``fallback`` (``'none'``; on a failure ``'previous-plan'``: the previou
 plan's torque for this period; ``'iterate'``: the failed solver's own first torque, when no
 plan exists yet and it is finite; ``'zero'``: no usable torque at all), and ``t`` (the control
 instants).  A run in which every solve failed has ``success = False`` and says so.
+
+Limits (:mod:`toolbox.design.nmpc`): every solve stops at ``max_iter`` iterations; a solve past
+the wall-time limit is recorded (``time_limit_hit`` per step, ``time_limit_hits`` in the
+summary) and, for fatrop (which cannot stop itself), the rest of the run is solved by IPOPT
+(``max_wall_time``).  Before the first solve the prediction's RK4 sub-steps are raised to what
+its stiffest rate at rest needs (:func:`~toolbox.design.nmpc.stable_substeps`, over the
+parameters and friction levels the run will predict with; recorded as ``substeps`` and
+``stiffness_per_s`` in the summary); a rate no ``MAX_SUBSTEPS`` make stable runs on IPOPT.
 """
 from __future__ import annotations
 
@@ -47,7 +55,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from toolbox.design.nmpc import NMPCSettings, NMPCSolver, build_ocp
+from toolbox.design.nmpc import MAX_SUBSTEPS, NMPCSettings, NMPCSolver, build_ocp, prediction_stiffness, stable_substeps
 from toolbox.model.controllers import get_controller
 from toolbox.sim.integrator import StepPlan, call_buffered, layout
 from toolbox.sim.memory import check_memory
@@ -79,6 +87,7 @@ def plant_plan(plan: StepPlan) -> StepPlan:
 
 @functools.lru_cache(maxsize=16)
 def _solver(model: str, settings: NMPCSettings, bound: float, method: str, max_iter: int | None) -> NMPCSolver:
+    # memo key: the model reference and the settings (substeps included: see _stable_settings)
     return NMPCSolver(build_ocp(model, settings, bound=bound), method, max_iter=max_iter)
 
 
@@ -86,6 +95,24 @@ def solver_for(model: str, settings: NMPCSettings, bound: float, method: str, ma
                ) -> NMPCSolver:
     """The built solver (memoised per process: a fatrop build with ``expand`` takes ~0.1 s)."""
     return _solver(model, settings, float(bound), method, max_iter)
+
+
+def _stable_settings(settings: NMPCSettings, model, params_sets, levels_sets) -> tuple[NMPCSettings, dict]:
+    """``settings`` with the RK4 sub-steps the prediction needs (and IPOPT when no sub-step count
+    up to ``MAX_SUBSTEPS`` is stable), and the record of that decision."""
+    rate = prediction_stiffness(model, params_sets, levels_sets)
+    need = stable_substeps(settings, rate)
+    info: dict[str, Any] = {"stiffness_per_s": rate, "substeps": min(need, MAX_SUBSTEPS),
+                            "substeps_asked": settings.substeps}
+    if need > MAX_SUBSTEPS:
+        info["note"] = (f"the prediction's stiffest rate {rate:.3g} 1/s needs more than {MAX_SUBSTEPS} RK4 sub-steps "
+                        f"per {settings.control_period:g} s: IPOPT (it stops at its wall-time limit) with "
+                        f"{MAX_SUBSTEPS}")
+        return settings.replace(substeps=MAX_SUBSTEPS, solver="ipopt"), info
+    if need > settings.substeps:
+        info["note"] = (f"RK4 sub-steps raised from {settings.substeps} to {need}: the prediction's stiffest rate "
+                        f"{rate:.3g} 1/s (the smoothed friction over the inertia at rest)")
+    return settings.replace(substeps=need), info
 
 
 def _segment(step: ca.Function, n: int) -> ca.Function:
@@ -148,6 +175,7 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
     if abs(Tc - settings.control_period) > 1e-12 * max(1.0, Tc):
         settings = settings.replace(control_period=Tc)  # the control_period option overrides the table's
     method = method_of(ctrl)
+    p_nom = np.array([st.controller_params[n] for n in cinfo.parameters])
     limit = math.inf if st.torque_limit is None else float(st.torque_limit)
     bound = settings.torque_bound if st.torque_limit is None else float(st.torque_limit)
     pplan = plant_plan(prep.plan)
@@ -161,6 +189,20 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
     stats: dict = {}
     seg_full = segment_function(pplan, H, cache, stats)
     probe = segment_function(pplan, 1, cache, stats)
+    x, c = S._constants(dataclasses.replace(prep, plan=pplan), lay)
+    p_before = c[lay.sl("c", "params_before")]
+    p_after = c[lay.sl("c", "params_after")]
+    fr = c[lay.sl("c", "friction")]
+
+    def predicted(p_true):  # the controller model's parameters the oracle predicts with
+        return np.array([p_true[pinfo.parameters.index(name)] if name in pinfo.parameters else p_nom[k]
+                         for k, name in enumerate(cinfo.parameters)])
+
+    if ctrl.true_model:
+        p_sets, l_sets = [predicted(p_before), predicted(p_after)], [fr[:2], fr[:2] + fr[2]]
+    else:
+        p_sets, l_sets = [p_nom], [np.zeros(2)]
+    settings, stiff = _stable_settings(settings, opts.controller_model, p_sets, l_sets)
     solver = solver_for(opts.controller_model, settings, bound, method)
     first = solver if method == "nlp" else solver_for(opts.controller_model, settings, bound, method,
                                                       settings.max_iter)
@@ -170,12 +212,7 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
     t0 = time.perf_counter()
     U = S._stream(scn, 1)
     U[:, S._u("sample")] = 0.0  # the step's own law is never sampled: the torque is the held input
-    x, c = S._constants(dataclasses.replace(prep, plan=pplan), lay)
     noisy = scn.noise is not None and (scn.noise.std_pose > 0 or scn.noise.std_velocity > 0)
-    p_nom = np.array([st.controller_params[n] for n in cinfo.parameters])
-    p_before = c[lay.sl("c", "params_before")]
-    p_after = c[lay.sl("c", "params_after")]
-    fr = c[lay.sl("c", "friction")]
     t_grid = scn.time_grid()
     n_ctrl = -(-n_total // H)
     t_inputs = time.perf_counter() - t0
@@ -184,6 +221,8 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
     solve_time = np.full(n_ctrl, np.nan)
     iterations = np.zeros(n_ctrl, dtype=np.int64)
     success = np.zeros(n_ctrl, dtype=bool)
+    time_hit = np.zeros(n_ctrl, dtype=bool)
+    switched = ""  # why the run continues with IPOPT (a fatrop solve past the wall-time limit)
     status: list[str] = []
     fallback: list[str] = []
     w_prev: np.ndarray | None = None
@@ -211,9 +250,7 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
             nu_m += noise[3:5]
         s_pay = u_i[S._u("s_payload")][0]
         if ctrl.true_model:
-            p_true = p_before + s_pay * (p_after - p_before)
-            params = np.array([p_true[pinfo.parameters.index(name)] if name in pinfo.parameters else p_nom[k]
-                               for k, name in enumerate(cinfo.parameters)])
+            params = predicted(p_before + s_pay * (p_after - p_before))
             levels = fr[:2] + u_i[S._u("s_friction")][0] * fr[2]
         else:
             params, levels = p_nom, np.zeros(2)
@@ -229,8 +266,13 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
                 out = solver.solve(p, w0, ocp.shift_constraints(lam_g), ocp.shift(lam_x))
             else:
                 out = solver.solve(p, w0)
-        solve_time[j], iterations[j], success[j] = out.solve_time, out.iterations, out.success
+        solve_time[j], iterations[j], success[j], time_hit[j] = (out.solve_time, out.iterations, out.success,
+                                                                  out.time_limit_hit)
         status.append(out.status)
+        if out.time_limit_hit and solver.solver == "fatrop":  # fatrop cannot stop itself: IPOPT from here on
+            switched = (f"fatrop took {out.solve_time:.3g} s at t = {t_grid[i]:g} s (wall-time limit "
+                        f"{solver.time_limit:g} s): IPOPT for the remaining steps")
+            solver = first = solver_for(opts.controller_model, settings.replace(solver="ipopt"), bound, method)
         if out.success:
             w_prev, lam_g, lam_x = out.w, out.lam_g, out.lam_x
             plan_u, age = ocp.inputs(out.w), 0
@@ -278,19 +320,24 @@ def run_nmpc(prep, cache=None) -> SimulationResult:
                     np.ascontiguousarray(ref), meta, timing, diverged, t_k, t_grid)
     ok = success[:n_done]
     n_failed = int(n_done - ok.sum())
+    note = "; ".join(n for n in (solver.note, stiff.get("note", ""), switched) if n)
     solver_info: dict[str, Any] = {
         "t": t_grid[np.arange(n_done) * H].copy(), "solve_time": solve_time[:n_done].copy(),
         "iterations": iterations[:n_done].copy(), "success": ok.copy(), "status": status, "fallback": fallback,
-        "solver": solver.solver, "method": method, "note": solver.note, "n_solves": n_done, "n_failed": n_failed,
+        "solver": solver.solver, "method": method, "note": note, "n_solves": n_done, "n_failed": n_failed,
+        "time_limit_hit": time_hit[:n_done].copy(),
     }
     times = solve_time[:n_done]
-    summary = {"solver": solver.solver, "method": method, "note": solver.note, "n_solves": n_done,
+    summary = {"solver": solver.solver, "method": method, "note": note, "n_solves": n_done,
                "n_failed": n_failed, "fallbacks": {f: fallback.count(f) for f in FALLBACKS[1:] if f in fallback},
                "solve_time_median_s": float(np.median(times)) if n_done else None,
                "solve_time_p99_s": float(np.percentile(times, 99)) if n_done else None,
                "solve_time_max_s": float(np.max(times)) if n_done else None,
                "iterations_median": float(np.median(iterations[:n_done])) if n_done else None,
-               "torque_bound": bound, "control_period": Tc}
+               "torque_bound": bound, "control_period": Tc, "max_iter": solver.max_iter,
+               "iterations_max": int(np.max(iterations[:n_done])) if n_done else None,
+               "time_limit_s": solver.time_limit, "time_limit_hits": int(time_hit[:n_done].sum()),
+               "substeps": settings.substeps, "stiffness_per_s": stiff["stiffness_per_s"]}
     new_settings = dict(res.settings)
     new_settings["nmpc"] = settings.to_table()
     new_settings["nmpc_solver"] = summary
