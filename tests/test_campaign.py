@@ -544,22 +544,24 @@ def test_a_solver_controller_runs_sample_by_sample_with_the_same_metrics(tmp_pat
     _frames_equal(resumed.to_pandas(), df)
 
 
-def test_paired_headline_names_the_significant_sides_and_the_largest_difference_by_size():
-    """The campaign's paired-IAE headline: the bootstrap remark goes with the significant sides only,
-    the CI-contains-0 remark with the others, and 'the largest' is the largest |mean| whatever its sign
-    (here +0.9 against b, not the most negative -0.2 against a)."""
+def test_paired_headline_names_the_agreed_sides_and_the_largest_difference_by_size():
+    """The campaign's paired-IAE headline: a side where the CI, the median and the share agree, 'not
+    different' where none points anywhere, and 'the largest' is the largest agreed |median| whatever its
+    sign (here +0.9 against b, not -0.2 against a).  (Synthetic numbers; the disagreeing case is in
+    tests/test_campaign_headlines.py.)"""
     from toolbox.report.campaign import _headlines
 
     summ = [{"scenario": "line", "controller": c, "divergence_rate": 0.0} for c in ("nn", "a", "b", "c")]
     pairs = [
         {"scenario": "line", "metric": "iae_position", "pairs": 64, "baseline": "a", "mean": -0.2,
-         "ci_low": -0.3, "ci_high": -0.1},
+         "ci_low": -0.3, "ci_high": -0.1, "median": -0.2, "nn_lower": 0.9},
         {"scenario": "line", "metric": "iae_position", "pairs": 64, "baseline": "b", "mean": 0.9,
-         "ci_low": 0.5, "ci_high": 1.3},
-        {"scenario": "line", "metric": "iae_position", "pairs": 64, "baseline": "c", "mean": 0.05,
-         "ci_low": -0.1, "ci_high": 0.2},
+         "ci_low": 0.5, "ci_high": 1.3, "median": 0.9, "nn_lower": 0.1},
+        {"scenario": "line", "metric": "iae_position", "pairs": 64, "baseline": "c", "mean": 0.0,
+         "ci_low": -0.1, "ci_high": 0.2, "median": 0.0, "nn_lower": 0.5},
     ]
-    texts = [h.text for h in _headlines(summ, pairs, {"divergence": "#d", "paired": "#p"})]
-    [paired] = [t for t in texts if t.startswith("line: the mean paired")]
-    assert ("puts `nn` lower than `a`; higher than `b` (95 % bootstrap CI excludes 0); "
-            "not different from `c` (the CI contains 0); the largest is against `b`: 0.9 m s higher.") in paired
+    texts = [h.text for h in _headlines(summ, pairs, {"divergence": "#d", "paired": "#p", "summary": "#s"})]
+    [paired] = [t for t in texts if t.startswith("line: by the paired IAE")]
+    assert "`nn` is lower than `a`; higher than `b`; not different from `c`" in paired
+    assert "disagree" not in paired and paired.endswith("the largest agreed difference is against `b`: median "
+                                                          "0.9 m s higher.")

@@ -419,7 +419,6 @@ def test_oracle_on_a_light_user_robot_is_bounded(tmp_path):
     # over the inertia at rest is ~630 1/s, one RK4 step of 0.05 s amplifies that mode by ~3e4 per period, and
     # fatrop's search direction never returned (> 400 s for 2 s).  Now the prediction takes the sub-steps its
     # stiffness needs and every solve is bounded.
-    from toolbox.design.nmpc import RK4_STEP_LIMIT
     out = tmp_path / "run"
     args = ["simulate", "--scenario", "line", "--controller", "nmpc-oracle", "--model", _light_robot(tmp_path),
             "--dt", "0.05", "--set", "T=1", "--set", "friction.step.time=0.5", "--set", "params.r=0.3",
@@ -428,6 +427,7 @@ def test_oracle_on_a_light_user_robot_is_bounded(tmp_path):
     p = subprocess.run([sys.executable, "-m", "toolbox", *args], capture_output=True, text=True, cwd=REPO, env=env,
                        timeout=90)
     assert p.returncode == 0, p.stderr
+    from toolbox.design.nmpc import RK4_STEP_LIMIT
     doc = json.loads((out / "metrics.json").read_text())
     summary = doc["settings"]["nmpc_solver"]
     assert summary["solver"] == "fatrop" and summary["max_iter"] == 30

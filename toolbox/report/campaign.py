@@ -19,6 +19,20 @@ Statistics (all computed here from the table, the numbers in the text are format
   resamples, seeded with the campaign's seed), and the share of samples where ``nn`` is lower;
 * drivers: Spearman's rank correlation (``scipy.stats.spearmanr``) of each sampled input with
   the IAE, per controller, over the complete runs.
+
+Complete, diverged, implausible: a run is *diverged* when the simulator says so or its IAE is
+not finite; *implausible* when it did not diverge but its RMS wheel torque exceeds the
+scenario's ``torque_limit`` or, without one, :data:`PLAUSIBLE_TORQUE` (the RMS is at most the
+peak, so no motor of the robot delivered it; the campaign table has no wheel speeds).  Only the
+*complete* runs (neither) enter the statistics, the ECDFs and the box plots; the implausible
+ones are counted in their own column and named in the headlines.
+
+Headlines (:func:`_headlines`): per scenario first the answer -- the controller with the lowest
+median IAE, by how much against ``nn``, at what RMS torque --, then ``nn`` against each baseline
+by the paired statistics: a side ("lower" / "higher") is stated only when the mean difference's
+bootstrap CI excludes 0, the median of the paired differences has the same sign and the share
+of pairs where ``nn`` is lower is on the same side of 1/2 (:func:`paired_verdict`); otherwise
+the headline says that they disagree and gives all three.
 """
 from __future__ import annotations
 
@@ -36,7 +50,7 @@ from toolbox.report.study import (Bullets, Code, Heading, Image, Para, Table, fo
 
 __all__ = ["CAMPAIGN_FILES", "CAMPAIGN_DIRS", "campaign_outputs", "write_campaign", "scenario_toml", "summary",
            "paired_differences", "drivers", "findings", "BOOTSTRAP", "ECDF_POINTS", "TABLE_CHUNK", "ecdf_steps",
-           "write_table"]
+           "write_table", "PLAUSIBLE_TORQUE", "torque_bound", "paired_verdict"]
 
 CAMPAIGN_FILES = ("campaign.parquet", "campaign.csv", "report.md", "report.html", "campaign.json",
                   "provenance.json")
@@ -60,27 +74,63 @@ def campaign_outputs(out, *, flag: str = "--out"):
 
 # =========================================================================== statistics
 
+#: the RMS wheel torque (N m) above which a run counts as implausible when its scenario has no
+#: ``torque_limit``
+# choice: 100 N m: 50x the largest torque the paper's robot uses on its scenarios (~2 N m,
+# computed-torque's initial transient) and far beyond any wheel motor of a 10-30 kg robot; the
+# issue's runs at 1,200 N m are 600x
+PLAUSIBLE_TORQUE = 100.0
 
 #: the columns :func:`_complete` reads
-_STAT_COLUMNS = ("diverged", "iae_position")
+_STAT_COLUMNS = ("diverged", "iae_position", "rms_wheel_torque")
 
 
-def _complete(rows: Mapping[str, np.ndarray]) -> np.ndarray:
-    return ~rows["diverged"].astype(bool) & np.isfinite(rows["iae_position"])
+def torque_bound(plan) -> float:
+    """The RMS torque bound of a scenario plan: its ``torque_limit``, else :data:`PLAUSIBLE_TORQUE`."""
+    limit = (plan.data or {}).get("torque_limit") if plan is not None else None
+    try:
+        v = float(limit)
+    except (TypeError, ValueError):
+        return PLAUSIBLE_TORQUE
+    return v if math.isfinite(v) and v > 0 else PLAUSIBLE_TORQUE
+
+
+def _diverged(rows: Mapping[str, np.ndarray]) -> np.ndarray:
+    return rows["diverged"].astype(bool) | ~np.isfinite(rows["iae_position"])
+
+
+def _implausible(rows: Mapping[str, np.ndarray], bound: float) -> np.ndarray:
+    tq = np.asarray(rows["rms_wheel_torque"], dtype=float)
+    return ~_diverged(rows) & np.isfinite(tq) & (tq > bound)
+
+
+def _complete(rows: Mapping[str, np.ndarray], bound: float = math.inf) -> np.ndarray:
+    return ~_diverged(rows) & ~_implausible(rows, bound)
+
+
+def _plan(result, label: str):
+    return next((p for p in result.spec.scenarios if p.label == label), None)
 
 
 def summary(result) -> list[dict]:
-    """Per (scenario, controller): runs, divergence rate, and per float metric the median,
-    95th percentile and mean over the complete runs (None when no run is complete)."""
+    """Per (scenario, controller): runs, divergence rate, implausible runs (and the bound), and per
+    float metric the median, 95th percentile and mean over the complete runs (None when no run is
+    complete)."""
     from toolbox.studies.campaign import FLOAT_METRICS  # noqa: PLC0415
 
     out = []
     for plan in result.spec.scenarios:
         for c in result.spec.controllers:
-            rows = result.select(plan.label, c, _STAT_COLUMNS + tuple(FLOAT_METRICS))
-            ok = _complete(rows)
+            rows = result.select(plan.label, c, tuple(dict.fromkeys(_STAT_COLUMNS + tuple(FLOAT_METRICS))))
+            bound = torque_bound(plan)
+            ok, div, bad = _complete(rows, bound), _diverged(rows), _implausible(rows, bound)
             row: dict[str, Any] = {"scenario": plan.label, "controller": c, "runs": int(ok.size),
-                                   "diverged": int((~ok).sum()), "divergence_rate": float((~ok).mean())}
+                                   "diverged": int(div.sum()), "divergence_rate": float(div.mean()) if div.size else 0.0,
+                                   "implausible": int(bad.sum()),
+                                   "implausible_rate": float(bad.mean()) if bad.size else 0.0,
+                                   "torque_bound": bound,
+                                   "max_rms_wheel_torque": float(np.nanmax(rows["rms_wheel_torque"][~div]))
+                                   if (~div).any() and np.isfinite(rows["rms_wheel_torque"][~div]).any() else None}
             for m in FLOAT_METRICS:
                 v = rows[m][ok & np.isfinite(rows[m])]
                 row[m] = None if v.size == 0 else {"median": float(np.median(v)),
@@ -106,7 +156,8 @@ def _bootstrap_ci(d: np.ndarray, rng: np.random.Generator, n_boot: int = BOOTSTR
 
 def paired_differences(result, *, metrics: Sequence[str] | None = None) -> list[dict]:
     """``nn - baseline`` per scenario, baseline and metric over the samples where both runs are
-    complete: pairs, mean difference, bootstrap 95 % CI, share of samples with ``nn`` lower."""
+    complete: pairs, mean difference, bootstrap 95 % CI, median difference, share of samples with
+    ``nn`` lower."""
     from toolbox.studies.campaign import FLOAT_METRICS  # noqa: PLC0415
 
     spec = result.spec
@@ -116,20 +167,21 @@ def paired_differences(result, *, metrics: Sequence[str] | None = None) -> list[
     rng = np.random.default_rng(spec.seed)
     out = []
     for plan in spec.scenarios:
-        cols = _STAT_COLUMNS + tuple(metrics)
+        cols = tuple(dict.fromkeys(_STAT_COLUMNS + tuple(metrics)))
+        bound = torque_bound(plan)
         a = result.select(plan.label, "nn", cols)
         for base in spec.controllers:
             if base == "nn":
                 continue
             b = result.select(plan.label, base, cols)
             for m in metrics:
-                both = _complete(a) & _complete(b) & np.isfinite(a[m]) & np.isfinite(b[m])
+                both = _complete(a, bound) & _complete(b, bound) & np.isfinite(a[m]) & np.isfinite(b[m])
                 d = a[m][both] - b[m][both]
                 row = {"scenario": plan.label, "baseline": base, "metric": m, "pairs": int(d.size)}
                 if d.size:
                     lo, hi = _bootstrap_ci(d, rng)
                     row.update(mean=float(d.mean()), ci_low=lo, ci_high=hi, nn_lower=float((d < 0).mean()),
-                               baseline_mean=float(b[m][both].mean()))
+                               median=float(np.median(d)), baseline_mean=float(b[m][both].mean()))
                 out.append(row)
     return out
 
@@ -142,8 +194,9 @@ def drivers(result, *, metric: str = "iae_position") -> list[dict]:
     out = []
     for plan in result.spec.scenarios:
         for c in result.spec.controllers:
-            rows = result.select(plan.label, c, _STAT_COLUMNS + (metric, *(f"draw.{v.name}" for v in plan.vary)))
-            ok = _complete(rows) & np.isfinite(rows[metric])
+            rows = result.select(plan.label, c, tuple(dict.fromkeys(
+                _STAT_COLUMNS + (metric, *(f"draw.{v.name}" for v in plan.vary)))))
+            ok = _complete(rows, torque_bound(plan)) & np.isfinite(rows[metric])
             found = []
             for v in plan.vary:
                 x = rows[f"draw.{v.name}"][ok]
@@ -176,6 +229,11 @@ def findings(summ: Sequence[Mapping], pairs: Sequence[Mapping], drv: Sequence[Ma
             out.append(f"{sc}: the lowest median IAE is `{best['controller']}`'s "
                        f"({_fmt(best['iae_position']['median'])} m s), the highest `{worst['controller']}`'s "
                        f"({_fmt(worst['iae_position']['median'])} m s).")
+        bad = [r for r in summ if r["scenario"] == sc and r.get("implausible")]
+        if bad:
+            out.append(f"{sc}: implausible runs (RMS wheel torque above {_fmt(bad[0]['torque_bound'])} N m; not "
+                       "diverged, but no motor delivers that): " + ", ".join(
+                           f"`{r['controller']}` ({r['implausible']} of {r['runs']})" for r in bad) + ".")
         div = [r for r in summ if r["scenario"] == sc and r["diverged"]]
         if div:
             out.append(f"{sc}: runs diverged under " + ", ".join(
@@ -186,11 +244,13 @@ def findings(summ: Sequence[Mapping], pairs: Sequence[Mapping], drv: Sequence[Ma
         for p in pairs:
             if p["scenario"] != sc or p["metric"] != "iae_position" or not p["pairs"]:
                 continue
-            sig = p["ci_high"] < 0 or p["ci_low"] > 0
-            verdict = ("lower" if p["mean"] < 0 else "higher") if sig else "not different (the CI contains 0)"
+            verdict = paired_verdict(p)
+            verdict = {"disagree": "neither lower nor higher: the mean, the median and the share disagree",
+                       "not different": "not different (the CI contains 0)"}.get(verdict, verdict)
             out.append(f"{sc}: paired IAE `nn` - `{p['baseline']}`: mean {_fmt(p['mean'])} m s, 95 % CI "
-                       f"[{_fmt(p['ci_low'])}, {_fmt(p['ci_high'])}] over {p['pairs']} samples: `nn` is {verdict}; "
-                       f"`nn` is lower on {100 * p['nn_lower']:.3g} % of the samples.")
+                       f"[{_fmt(p['ci_low'])}, {_fmt(p['ci_high'])}], median {_fmt(p.get('median'))} m s over "
+                       f"{p['pairs']} samples; `nn` is lower on {100 * p['nn_lower']:.3g} % of the samples: "
+                       f"`nn` is {verdict}.")
         for c in dict.fromkeys(d["controller"] for d in drv if d["scenario"] == sc):
             top = [d for d in drv if d["scenario"] == sc and d["controller"] == c]
             if top:
@@ -200,12 +260,58 @@ def findings(summ: Sequence[Mapping], pairs: Sequence[Mapping], drv: Sequence[Ma
     return out
 
 
-def _headlines(summ, pairs, anchors: Mapping[str, str]) -> list:
-    """Headline statements (toolbox.report.headlines): at most eight, from the numbers."""
-    from toolbox.report.headlines import Headline, number, percent, select  # noqa: PLC0415
+#: the paired statistics a headline must find agreeing before it states a side
+PAIRED_STATISTICS = ("mean difference's 95 % bootstrap CI", "median of the paired differences",
+                     "share of pairs where `nn` is lower")
 
-    cands = []
+
+def paired_verdict(p: Mapping) -> str:
+    """``"lower"`` / ``"higher"`` (``nn`` against the baseline) when the three paired statistics
+    agree: the mean difference's CI excludes 0 on that side, the median difference has that sign
+    and the share of pairs where ``nn`` is lower is above (below) 1/2; ``"not different"`` when
+    none of them points anywhere (CI contains 0, median 0, share 1/2); else ``"disagree"``."""
+    mean = "lower" if p["ci_high"] < 0 else "higher" if p["ci_low"] > 0 else ""
+    med = p.get("median")
+    median = "" if med is None or med == 0 else "lower" if med < 0 else "higher"
+    share = p.get("nn_lower")
+    share_side = "" if share is None or share == 0.5 else "lower" if share > 0.5 else "higher"
+    sides = {mean, median, share_side}
+    if len(sides) == 1:
+        return sides.pop() or "not different"
+    return "disagree"
+
+
+def _paired_numbers(p: Mapping) -> str:
+    from toolbox.report.headlines import number, percent  # noqa: PLC0415
+
+    return (f"mean {number(p['mean'])} m s, 95 % CI [{number(p['ci_low'])}, {number(p['ci_high'])}], median "
+            f"{number(p['median'])} m s, `nn` lower on {percent(p['nn_lower'])} of {p['pairs']} pairs")
+
+
+def _headlines(summ, pairs, anchors: Mapping[str, str]) -> list:
+    """Headline statements (toolbox.report.headlines): at most eight, from the numbers.  Per
+    scenario the answer first (:func:`_answer`), then the implausible runs, the divergence of
+    ``nn``, and ``nn`` against each baseline by :func:`paired_verdict`."""
+    from toolbox.report.headlines import Headline, percent, select  # noqa: PLC0415
+
+    cands: list = []
     scen = list(dict.fromkeys(r["scenario"] for r in summ))
+    cands += [_answer(summ, sc, anchors) for sc in scen]
+    bad = [r for r in summ if r.get("implausible")]
+    if bad:
+        by_sc = {sc: [r for r in bad if r["scenario"] == sc] for sc in scen}
+        parts = []
+        for sc, rs in by_sc.items():
+            if rs:
+                top = max((r["max_rms_wheel_torque"] for r in rs if r.get("max_rms_wheel_torque") is not None),
+                          default=None)
+                parts.append(f"{sc}: " + ", ".join(f"`{r['controller']}` {r['implausible']} of {r['runs']}" for r in rs)
+                             + f" (RMS wheel torque above {_fmt(rs[0]['torque_bound'])} N m"
+                             + (f", up to {_fmt(top)} N m" if top is not None else "") + ")")
+        cands.append(Headline("Implausible runs, counted apart from the divergences and left out of the statistics "
+                              "and the plots: " + "; ".join(parts) + ".",
+                              {sc: sum(r["implausible"] for r in rs) for sc, rs in by_sc.items()},
+                              anchors["divergence"], source="divergence", rule="implausible"))
     rate = {sc: max((r["divergence_rate"] for r in summ if r["scenario"] == sc and r["controller"] == "nn"),
                     default=None) for sc in scen}
     if all(v is not None for v in rate.values()) and rate:
@@ -216,26 +322,65 @@ def _headlines(summ, pairs, anchors: Mapping[str, str]) -> list:
         ps = [p for p in pairs if p["scenario"] == sc and p["metric"] == "iae_position" and p["pairs"]]
         if not ps:
             continue
-        better = [p["baseline"] for p in ps if p["ci_high"] < 0]
-        worse = [p["baseline"] for p in ps if p["ci_low"] > 0]
+        verdict = {p["baseline"]: paired_verdict(p) for p in ps}
         parts = []
-        if better:
-            parts.append("lower than " + ", ".join(f"`{b}`" for b in better))
-        if worse:
-            parts.append("higher than " + ", ".join(f"`{b}`" for b in worse))
-        if parts:
-            parts[-1] += " (95 % bootstrap CI excludes 0)"
-        neutral = [p["baseline"] for p in ps if p["baseline"] not in better + worse]
-        if neutral:
-            parts.append("not different from " + ", ".join(f"`{b}`" for b in neutral) + " (the CI contains 0)")
-        # the largest difference in size, whichever its sign
-        best = max(ps, key=lambda p: abs(p["mean"]))
-        cands.append(Headline(f"{sc}: the mean paired IAE difference puts `nn` " + "; ".join(parts)
-                              + f"; the largest is against `{best['baseline']}`: "
-                              f"{number(abs(best['mean']))} m s {'lower' if best['mean'] < 0 else 'higher'}.",
-                              {sc: best["mean"]}, anchors["paired"],
-                              source="paired differences", rule="paired_iae"))
+        for side, words in (("lower", "lower than"), ("higher", "higher than"), ("not different", "not different from")):
+            names = [b for b, v in verdict.items() if v == side]
+            if names:
+                parts.append(f"{words} " + ", ".join(f"`{b}`" for b in names))
+        text = (f"{sc}: by the paired IAE differences (a side only where the {', '.join(PAIRED_STATISTICS[:2])} and "
+                f"the {PAIRED_STATISTICS[2]} agree), `nn` is " + ("; ".join(parts) if parts else "not ranked"))
+        split = [p for p in ps if verdict[p["baseline"]] == "disagree"]
+        if split:
+            text += "; the statistics disagree against " + "; ".join(
+                f"`{p['baseline']}` ({_paired_numbers(p)})" for p in split)
+        agreed = [p for p in ps if verdict[p["baseline"]] in ("lower", "higher")]
+        if agreed:
+            best = max(agreed, key=lambda p: abs(p["median"]))
+            text += (f"; the largest agreed difference is against `{best['baseline']}`: median "
+                     f"{_fmt(abs(best['median']))} m s {verdict[best['baseline']]}")
+        cands.append(Headline(text + ".", {sc: verdict}, anchors["paired"], source="paired differences",
+                              rule="paired_iae"))
     return select(cands)
+
+
+def _answer(summ, sc: str, anchors: Mapping[str, str]):
+    """Who has the lowest median IAE on ``sc``, by how much against ``nn``, at what median RMS
+    wheel torque (complete runs only; the runs left out named)."""
+    from toolbox.report.headlines import Headline, number  # noqa: PLC0415
+
+    rows = [r for r in summ if r["scenario"] == sc and r.get("iae_position") is not None]
+    if not rows:
+        return None
+    win = min(rows, key=lambda r: r["iae_position"]["median"])
+    nn = next((r for r in rows if r["controller"] == "nn"), None)
+
+    def tq(r):
+        return (r.get("rms_wheel_torque") or {}).get("median")
+
+    def left_out(r):
+        k = r.get("diverged", 0) + r.get("implausible", 0)
+        return f" ({k} of its {r['runs']} runs diverged or implausible, left out)" if k else ""
+
+    w_iae = win["iae_position"]["median"]
+    if nn is None or win is nn:
+        others = sorted((r for r in rows if r is not win), key=lambda r: r["iae_position"]["median"])
+        text = f"{sc}: `{win['controller']}` has the lowest median IAE, {number(w_iae)} m s{left_out(win)}"
+        value = None
+        if others and w_iae > 0:
+            value = others[0]["iae_position"]["median"] / w_iae
+            text += (f"; next `{others[0]['controller']}` at {number(value, 3)} times that "
+                     f"({number(others[0]['iae_position']['median'])} m s)")
+        return Headline(text + ".", {sc: value}, anchors["summary"], source="metrics per controller", rule="answer")
+    n_iae = nn["iae_position"]["median"]
+    ratio = n_iae / w_iae if w_iae > 0 else math.inf
+    text = (f"{sc}: `{win['controller']}` has the lowest median IAE, {number(ratio, 3)} times lower than `nn` "
+            f"({number(w_iae)} against {number(n_iae)} m s){left_out(win)}")
+    if tq(win) is not None and tq(nn):
+        text += (f", at {number(tq(win) / tq(nn), 3)} times the median RMS wheel torque of `nn` "
+                 f"({number(tq(win))} against {number(tq(nn))} N m)")
+    return Headline(text + ".", {sc: ratio}, anchors["summary"], source="metrics per controller", rule="answer",
+                    extra={"winner": win["controller"]})
 
 
 # =========================================================================== scenario TOML
@@ -320,8 +465,8 @@ def _ecdf_figure(result, label: str) -> bytes:
     for ax, m in zip(axes, FLOAT_METRICS):
         lo, hi = math.inf, -math.inf
         for c in result.spec.controllers:
-            rows = result.select(label, c, _STAT_COLUMNS + (m,))
-            v = np.sort(rows[m][_complete(rows) & np.isfinite(rows[m])])
+            rows = result.select(label, c, tuple(dict.fromkeys(_STAT_COLUMNS + (m,))))
+            v = np.sort(rows[m][_complete(rows, torque_bound(_plan(result, label))) & np.isfinite(rows[m])])
             if v.size:
                 ax.step(*ecdf_steps(v, rows[m].size), where="post", label=c)
                 lo, hi = min(lo, v[0]), max(hi, v[-1])
@@ -332,7 +477,8 @@ def _ecdf_figure(result, label: str) -> bytes:
             ax.set_xscale("log")
     axes[0].legend(fontsize=8)
     axes[-1].axis("off")
-    fig.suptitle(f"{label}: ECDF of each metric over the complete runs (divergences keep the curve below 1)")
+    fig.suptitle(f"{label}: ECDF of each metric over the complete runs (divergences and implausible runs keep the "
+                 "curve below 1)")
     fig.subplots_adjust(left=0.06, right=0.98, top=0.92, bottom=0.09, hspace=0.35, wspace=0.25)
     return _png(fig)
 
@@ -343,18 +489,23 @@ def _box_figure(result, label: str) -> bytes:
     fig = _figure(13, 6.5)
     axes = fig.subplots(2, 3).ravel()
     ctrls = list(result.spec.controllers)
+    bound = torque_bound(_plan(result, label))
+    n_bad = 0
     for ax, m in zip(axes, FLOAT_METRICS):
         data = []
         for c in ctrls:
-            rows = result.select(label, c, _STAT_COLUMNS + (m,))
-            v = rows[m][_complete(rows) & np.isfinite(rows[m])]
+            rows = result.select(label, c, tuple(dict.fromkeys(_STAT_COLUMNS + (m,))))
+            if m == FLOAT_METRICS[0]:
+                n_bad += int(_implausible(rows, bound).sum())
+            v = rows[m][_complete(rows, bound) & np.isfinite(rows[m])]  # implausible runs: not in the scale
             data.append(v if v.size else np.array([np.nan]))
         ax.boxplot(data, showfliers=True, flierprops={"markersize": 2})
         ax.set_xticks(range(1, len(ctrls) + 1), ctrls, rotation=20, fontsize=8)
         ax.set_ylabel(LABELS[m])
         ax.grid(alpha=0.3, axis="y")
     axes[-1].axis("off")
-    fig.suptitle(f"{label}: distribution of each metric per controller (box: quartiles; whiskers: 1.5 IQR)")
+    fig.suptitle(f"{label}: distribution of each metric per controller (box: quartiles; whiskers: 1.5 IQR)"
+                 + (f"; {n_bad} implausible run(s) (RMS torque > {format_value(bound)} N m) left out" if n_bad else ""))
     fig.subplots_adjust(left=0.06, right=0.98, top=0.92, bottom=0.12, hspace=0.4, wspace=0.25)
     return _png(fig)
 
@@ -402,6 +553,9 @@ def build_document(result, summ, pairs, drv, worst: Mapping[str, Sequence[Mappin
     b.append(Heading(2, "Headlines"))
     hs = _headlines(summ, pairs, _anchors())
     b.append(Bullets(headline_items(hs)) if hs else Para("No headline: the data the rules need are missing."))
+    first = next((f for f in figures if "/box_" in f), figures[0] if figures else None)
+    if first is not None:  # the first figure on the first screen
+        b.append(Image(first, first.rsplit("/", 1)[-1].replace(".png", "").replace("_", " ")))
     b.append(Para(
         f"{spec.runs} samples per scenario ({spec.method}, seed {spec.seed}) of {len(spec.scenarios)} scenario(s) "
         f"({', '.join(p.label for p in spec.scenarios)}) under {len(spec.controllers)} controllers "
@@ -422,9 +576,13 @@ def build_document(result, summ, pairs, drv, worst: Mapping[str, Sequence[Mappin
     b.append(Heading(2, "Findings"))
     b.append(Bullets(findings(summ, pairs, drv)))
     b.append(Heading(2, HEADINGS["divergence"]))
-    b.append(Table(["scenario", "controller", "runs", "diverged", "rate"],
+    b.append(Para("Diverged: the simulator stopped the run or its IAE is not finite. Implausible: not diverged, but "
+                  f"the RMS wheel torque is above the scenario's `torque_limit` (else {_fmt(PLAUSIBLE_TORQUE)} N m): "
+                  "no motor of the robot delivers it. Neither enters the statistics or the plots."))
+    b.append(Table(["scenario", "controller", "runs", "diverged", "rate", "implausible", "torque bound [N m]"],
                    [[r["scenario"], f"`{r['controller']}`", str(r["runs"]), str(r["diverged"]),
-                     f"{100 * r['divergence_rate']:.3g} %"] for r in summ], source="summary"))
+                     f"{100 * r['divergence_rate']:.3g} %", str(r.get("implausible", 0)),
+                     _fmt(r.get("torque_bound"))] for r in summ], source="summary"))
     b.append(Heading(2, HEADINGS["summary"]))
     b.append(Para("Median (95th percentile) over the complete runs."))
     b.append(Table(["scenario", "controller", *[LABELS[m] for m in FLOAT_METRICS]],
@@ -432,15 +590,19 @@ def build_document(result, summ, pairs, drv, worst: Mapping[str, Sequence[Mappin
                      *[("n/a" if r[m] is None else f"{format_value(r[m]['median'])} ({format_value(r[m]['p95'])})")
                        for m in FLOAT_METRICS]] for r in summ], source="summary"))
     for fig in figures:
-        b.append(Image(fig, fig.rsplit("/", 1)[-1].replace(".png", "").replace("_", " ")))
+        if fig != first:
+            b.append(Image(fig, fig.rsplit("/", 1)[-1].replace(".png", "").replace("_", " ")))
     b.append(Heading(2, HEADINGS["paired"]))
     b.append(Para(f"On each sample where both runs are complete, d = metric(`nn`) - metric(baseline). Mean of d "
                   f"with a percentile bootstrap 95 % confidence interval ({BOOTSTRAP} resamples of the pairs, "
-                  f"seeded with the campaign seed {spec.seed}); 'nn lower': the share of samples with d < 0."))
-    b.append(Table(["scenario", "baseline", "metric", "pairs", "mean d", "95 % CI", "nn lower"],
+                  f"seeded with the campaign seed {spec.seed}); the median of d; 'nn lower': the share of samples "
+                  "with d < 0; verdict: a side only when the three agree (else 'disagree')."))
+    b.append(Table(["scenario", "baseline", "metric", "pairs", "mean d", "95 % CI", "median d", "nn lower", "verdict"],
                    [[p["scenario"], f"`{p['baseline']}`", p["metric"], str(p["pairs"]),
                      _fmt(p.get("mean")), f"[{_fmt(p.get('ci_low'))}, {_fmt(p.get('ci_high'))}]",
-                     "n/a" if "nn_lower" not in p else f"{100 * p['nn_lower']:.3g} %"] for p in pairs],
+                     _fmt(p.get("median")),
+                     "n/a" if "nn_lower" not in p else f"{100 * p['nn_lower']:.3g} %",
+                     paired_verdict(p) if "nn_lower" in p else "n/a"] for p in pairs],
                    source="paired"))
     b.append(Heading(2, HEADINGS["drivers"]))
     b.append(Para("Spearman's rank correlation rho (`scipy.stats.spearmanr`) between each sampled input and the "
@@ -463,7 +625,13 @@ def build_document(result, summ, pairs, drv, worst: Mapping[str, Sequence[Mappin
             for c in spec.controllers:
                 r = sel[c]
                 i = int(np.flatnonzero(r["sample"] == it["sample"])[0])
-                cells.append("diverged" if r["diverged"][i] else format_value(float(r["iae_position"][i])))
+                if _diverged(r)[i]:
+                    cells.append("diverged")
+                elif _implausible(r, torque_bound(_plan(result, label)))[i]:
+                    cells.append(f"{format_value(float(r['iae_position'][i]))} (implausible: RMS torque "
+                                 f"{format_value(float(r['rms_wheel_torque'][i]))} N m)")
+                else:
+                    cells.append(format_value(float(r["iae_position"][i])))
             rows.append([str(it["sample"]), f"`worst/{it['file']}`",
                          ", ".join(f"{k}={format_value(v)}" for k, v in it["overrides"].items()), *cells])
         b.append(Table(["sample", "file", "overrides", *[f"IAE `{c}`" for c in spec.controllers]], rows,
