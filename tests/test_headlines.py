@@ -67,6 +67,23 @@ def expected_rank(metrics):
     return out
 
 
+def expected_winner(metrics):
+    """Per scenario: (winner, IAE(nn) / IAE(winner), RMS torque(winner) / RMS torque(nn)) among the
+    implementable controllers' main runs (the issue's bounds excluded)."""
+    runs = _runs(metrics)
+    out = {}
+    for sc in _scenarios(metrics):
+        main = [r for r in metrics["runs"] if r["scenario"] == sc and ["main", r["controller"]] in r["tables"]
+                and _iae(r) is not None and r["controller"] not in BOUNDS]
+        nn = runs.get((sc, "nn", "baseline"))
+        if not main or _iae(nn) is None:
+            continue
+        best = min(main, key=_iae)
+        tq_b, tq_n = _iae(best, "rms_wheel_torque"), _iae(nn, "rms_wheel_torque")
+        out[sc] = (best["controller"], _iae(nn) / _iae(best), None if tq_b is None or not tq_n else tq_b / tq_n)
+    return out
+
+
 def expected_bounds(metrics):
     runs = _runs(metrics)
     out = {}
@@ -151,6 +168,24 @@ def check_study_headlines(md: str, metrics: dict, *, expect_all: bool) -> int:
         assert m.group(1) in anchors, (m.group(1), it)
         for a in re.findall(r"\]\(#([\w-]+)\)", it):
             assert a in anchors, (a, it)
+    exp = expected_winner(metrics)
+    it = _one(items, "Lowest IAE among the implementable controllers")
+    if it is not None:
+        assert it == items[0], "the answer is not the first headline"
+        got = re.findall(rf"`(\w+)` `([\w-]+)`, ({NUM}) times lower than `nn` \(({NUM}) against ({NUM}) m s\)"
+                         rf"(?: at ({NUM}) times its RMS wheel torque)?", it)
+        itself = set(re.findall(r"`(\w+)` `nn` itself", it))
+        assert {g[0] for g in got} | itself == set(exp), (got, exp)
+        for sc in itself:
+            assert exp[sc][0] == "nn"
+        for sc, name, ratio, _, _, tq in got:
+            assert name == exp[sc][0]
+            _approx(ratio, exp[sc][1], rel=5e-3)
+            if exp[sc][2] is not None:
+                _approx(tq, exp[sc][2], rel=5e-3)
+            n += 2
+    else:
+        assert not (expect_all and exp), "missing headline: the answer"
     for start, variant in (("The learning's contribution", "Gamma=0"), ("The robust term's contribution", "no-robust")):
         exp = expected_learning(metrics, variant)
         it = _one(items, start)
@@ -246,7 +281,7 @@ def test_headlines_of_the_committed_study_numbers_agree_with_metrics_json():
     md = render_markdown(_document(metrics))
     assert check_study_headlines(md, metrics, expect_all=True) >= 30
     items = headline_section(md)
-    assert len(items) == 7
+    assert len(items) == 8
     # the results a reader came for (issue 13), stated as the numbers are today
     rank = expected_rank(metrics)
     main = {r["controller"] for r in metrics["runs"] if r["variant"] == "baseline"
@@ -412,3 +447,47 @@ def test_written_report_md_headlines_agree_with_its_metrics_json(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert check_study_headlines(md, metrics, expect_all=True) >= 10
     assert {r["kind"] for r in metrics["runs"] if r["controller"] == "ideal-kinematic"} == {"bound"}
+
+
+# --------------------------------------------------------------------------- issue 19: the answer first
+
+
+def _synthetic_rows(values):
+    """Main runs of one scenario: ``values`` = {controller: (IAE, RMS torque)}; ``nmpc-oracle`` is a bound."""
+    return [{"id": f"line/{c}/baseline", "scenario": "line", "controller": c, "variant": "baseline",
+             "kind": "bound" if c in BOUNDS else "controller", "tables": [["main", c]], "status": "ok",
+             "message": "ok", "settings": {},
+             "metrics": {"iae_position": iae, "rms_wheel_torque": tq, "final_position_error": 0.01,
+                         "max_position_error_after_event": None, "torque_variation_rate": 1.0, "diverged": False,
+                         "diverged_at": None, "weights_final": []}} for c, (iae, tq) in values.items()]
+
+
+def test_the_answer_is_the_first_headline_with_its_torque_cost():
+    # nmpc 2.5x lower IAE than nn at 3x its torque; the bound nmpc-oracle is lower still but never the answer
+    rows = _synthetic_rows({"nn": (2.5, 0.2), "nmpc": (1.0, 0.6), "kinematic": (4.0, 0.1),
+                            "nmpc-oracle": (0.5, 0.6)})
+    metrics = {"runs": rows}
+    md = render_markdown(build_document(ReportData(rows=rows, scenarios={"line": {}},
+                                                   figures={"line/overlay": "figures/line/overlay.png"})))
+    items = headline_section(md)
+    assert items[0].startswith("Lowest IAE among the implementable controllers")
+    assert "`line` `nmpc`, 2.5 times lower than `nn` (1 against 2.5 m s) at 3 times its RMS wheel torque" in items[0]
+    assert "nmpc-oracle" not in items[0]
+    assert check_study_headlines(md, metrics, expect_all=False) >= 2
+    # nn the best: said so, with the runner-up's ratio
+    rows2 = _synthetic_rows({"nn": (1.0, 0.2), "nmpc": (1.5, 0.6)})
+    items2 = headline_section(render_markdown(build_document(ReportData(rows=rows2, scenarios={"line": {}}))))
+    assert items2[0].startswith("Lowest IAE") and "`line` `nn` itself (next `nmpc`, 1.5 times its IAE)" in items2[0]
+
+
+def test_the_first_figure_follows_the_headline_bullets():
+    rows = _synthetic_rows({"nn": (2.5, 0.2), "nmpc": (1.0, 0.6)})
+    md = render_markdown(build_document(ReportData(rows=rows, scenarios={"line": {}},
+                                                   figures={"line/overlay": "figures/line/overlay.png"})))
+    after = md.split("## Headlines\n", 1)[1]
+    lines = [ln for ln in after.splitlines() if ln.strip()]
+    first = next(ln for ln in lines if not ln.startswith("- "))
+    assert first.startswith("![") and "figures/line/overlay.png" in first
+    assert md.count("figures/line/overlay.png") == 1  # moved, not repeated
+    # on the first screen: only the title and the headlines before it
+    assert len(md.split("![", 1)[0]) < 3000

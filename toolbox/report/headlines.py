@@ -26,7 +26,9 @@ Reusable API (the study, the verification and the campaign reports use it)::
   are never ranked with the controllers; a row's kind is its ``"kind"`` field, else the
   controller registry's.
 
-Study rules (:func:`study_headlines`, input: ``metrics.json``'s ``runs``): the learning's
+Study rules (:func:`study_headlines`, input: ``metrics.json``'s ``runs``): first the answer --
+the implementable controller with the lowest IAE per scenario, how many times lower than
+``nn`` and at how many times its RMS wheel torque (:func:`winner`) --, then the learning's
 contribution IAE(Gamma = 0) - IAE(baseline); the robust term's contribution
 IAE(no robust term) - IAE(baseline); the rank of ``nn`` among the implementable
 controllers; ``nn`` against the best bound; the chattering ratio (torque variation of the
@@ -195,6 +197,40 @@ def _contribution(rows, variant: str, what: str, rule: str, link: str, source: s
     return Headline(text + ".", vals, link, source, rule, {"relative": rel})
 
 
+def winner(rows: Sequence[Mapping]) -> Headline | None:
+    """The answer: per scenario the implementable controller with the lowest IAE, IAE(``nn``) over
+    its IAE, and its RMS wheel torque over that of ``nn`` (the cost of the win)."""
+    idx = _index(rows)
+    vals, parts, torque = {}, [], {}
+    for sc in _scenarios(rows):
+        ctrl, _ = ranking(rows, sc)
+        nn = _iae(idx.get((sc, "nn", "baseline")))
+        if not ctrl or nn is None:
+            continue
+        best = ctrl[0]
+        if best["controller"] == "nn":
+            nxt = ctrl[1] if len(ctrl) > 1 else None
+            vals[sc] = 1.0
+            parts.append(f"`{sc}` `nn` itself" + (f" (next `{nxt['controller']}`, {number(_val(nxt) / nn, 3)} times "
+                                                    "its IAE)" if nxt is not None and nn > 0 else ""))
+            continue
+        b_iae = _val(best)
+        if b_iae <= 0:
+            continue
+        vals[sc] = nn / b_iae
+        part = (f"`{sc}` `{best['controller']}`, {number(vals[sc], 3)} times lower than `nn` ({number(b_iae)} "
+                f"against {number(nn)} m s)")
+        tb, tn = _iae(best, "rms_wheel_torque"), _iae(idx.get((sc, "nn", "baseline")), "rms_wheel_torque")
+        if tb is not None and tn:
+            torque[sc] = tb / tn
+            part += f" at {number(torque[sc], 3)} times its RMS wheel torque ({number(tb)} against {number(tn)} N m)"
+        parts.append(part)
+    if not vals:
+        return None
+    return Headline("Lowest IAE among the implementable controllers (bounds excluded): " + "; ".join(parts) + ".",
+                    vals, ANCHORS["ranking"], "ranking", "winner", {"torque_ratio": torque})
+
+
 def learning_contribution(rows: Sequence[Mapping]) -> Headline | None:
     """IAE(Gamma = 0) - IAE(baseline Gamma) of ``nn`` per scenario (positive: learning helps)."""
     return _contribution(rows, "Gamma=0", "The learning's contribution to the IAE of `nn`, "
@@ -323,7 +359,7 @@ def printed_law(rows: Sequence[Mapping]) -> Headline | None:
 
 #: the study's rules, in the order of the headline section
 STUDY_RULES: tuple[Callable[[Sequence[Mapping]], Headline | None], ...] = (
-    learning_contribution, robust_contribution, nn_rank, nn_against_bounds, chattering_ratio,
+    winner, nn_rank, nn_against_bounds, learning_contribution, robust_contribution, chattering_ratio,
     weight_convergence, printed_law,
 )
 
