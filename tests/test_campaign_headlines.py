@@ -163,3 +163,12 @@ def test_the_answer_comes_first_with_its_torque_cost():
     first_non_bullet = next(ln for ln in body if not ln.startswith("- "))
     assert first_non_bullet.startswith("![") and "figures/box_line.png" in first_non_bullet
     assert md.count("figures/box_line.png") == 1 and md.count("figures/ecdf_line.png") == 1
+
+
+def test_a_bound_is_never_the_answer():
+    base = np.linspace(1.0, 2.0, N)
+    table = {("line", "nn"): _runs(base), ("line", "computed-torque-oracle"): _runs(base / 10),
+             ("line", "kinematic"): _runs(base * 2)}
+    res = _Result(table, [_Plan("line")], ["nn", "computed-torque-oracle", "kinematic"])
+    heads = _headlines(_report(res))
+    assert heads[0].startswith("line: `nn` has the lowest median IAE") and "next `kinematic` at 2 times" in heads[0]

@@ -345,11 +345,13 @@ def _headlines(summ, pairs, anchors: Mapping[str, str]) -> list:
 
 
 def _answer(summ, sc: str, anchors: Mapping[str, str]):
-    """Who has the lowest median IAE on ``sc``, by how much against ``nn``, at what median RMS
-    wheel torque (complete runs only; the runs left out named)."""
-    from toolbox.report.headlines import Headline, number  # noqa: PLC0415
+    """Who has the lowest median IAE on ``sc`` among the implementable controllers (bounds
+    excluded), by how much against ``nn``, at what median RMS wheel torque (complete runs only;
+    the runs left out named)."""
+    from toolbox.report.headlines import Headline, controller_kind, number  # noqa: PLC0415
 
-    rows = [r for r in summ if r["scenario"] == sc and r.get("iae_position") is not None]
+    rows = [r for r in summ if r["scenario"] == sc and r.get("iae_position") is not None
+            and controller_kind({"controller": r["controller"]}) != "bound"]  # a bound never wins
     if not rows:
         return None
     win = min(rows, key=lambda r: r["iae_position"]["median"])
