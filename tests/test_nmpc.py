@@ -459,3 +459,17 @@ def test_a_solve_past_the_wall_time_limit_is_recorded():
     assert out.time_limit_hit and not out.success and out.status == "Maximum_WallTime_Exceeded"
     ok = NMPCSolver(ocp, "nlp").solve(ocp.pack_parameters(x, refs, P_VEC, [0.0, 0.0]), ocp.initial_guess(x))
     assert ok.success and not ok.time_limit_hit
+
+
+def test_fatrop_past_the_wall_time_limit_continues_with_ipopt_and_records_it(monkeypatch):
+    # a 1 ns limit: the first fatrop solve passes it (fatrop cannot stop itself): recorded, and the run
+    # continues with IPOPT, which stops itself at the limit (a failure: the fallback is applied and named)
+    import toolbox.sim.nmpc as SN
+    monkeypatch.setattr(SN, "SOLVE_TIME_LIMIT", 1e-9)
+    res = simulate(scenario="line", controller="nmpc", overrides={"T": 0.3, "dt": 0.01, "friction.step.time": 0.1})
+    sv = res.solver
+    assert sv["time_limit_hit"].all() and sv["status"][0].startswith("fatrop")
+    assert sv["solver"] == "ipopt" and "IPOPT for the remaining steps" in sv["note"]
+    assert set(sv["status"][1:]) == {"Maximum_WallTime_Exceeded"} and not sv["success"][1:].any()
+    assert all(f != "none" for f in sv["fallback"][1:])
+    assert res.settings["nmpc_solver"]["time_limit_hits"] == sv["success"].size

@@ -55,7 +55,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from toolbox.design.nmpc import MAX_SUBSTEPS, NMPCSettings, NMPCSolver, build_ocp, prediction_stiffness, stable_substeps
+from toolbox.design.nmpc import (MAX_SUBSTEPS, SOLVE_TIME_LIMIT, NMPCSettings, NMPCSolver, build_ocp,
+                                 prediction_stiffness, stable_substeps)
 from toolbox.model.controllers import get_controller
 from toolbox.sim.integrator import StepPlan, call_buffered, layout
 from toolbox.sim.memory import check_memory
@@ -86,15 +87,18 @@ def plant_plan(plan: StepPlan) -> StepPlan:
 
 
 @functools.lru_cache(maxsize=16)
-def _solver(model: str, settings: NMPCSettings, bound: float, method: str, max_iter: int | None) -> NMPCSolver:
+def _solver(model: str, settings: NMPCSettings, bound: float, method: str, max_iter: int | None,
+            time_limit: float) -> NMPCSolver:
     # memo key: the model reference and the settings (substeps included: see _stable_settings)
-    return NMPCSolver(build_ocp(model, settings, bound=bound), method, max_iter=max_iter)
+    return NMPCSolver(build_ocp(model, settings, bound=bound), method, max_iter=max_iter, time_limit=time_limit)
 
 
 def solver_for(model: str, settings: NMPCSettings, bound: float, method: str, max_iter: int | None = None
                ) -> NMPCSolver:
-    """The built solver (memoised per process: a fatrop build with ``expand`` takes ~0.1 s)."""
-    return _solver(model, settings, float(bound), method, max_iter)
+    """The built solver (memoised per process: a fatrop build with ``expand`` takes ~0.1 s), with
+    the wall-time limit :data:`~toolbox.design.nmpc.SOLVE_TIME_LIMIT` (this module's name: read
+    per call)."""
+    return _solver(model, settings, float(bound), method, max_iter, float(SOLVE_TIME_LIMIT))
 
 
 def _stable_settings(settings: NMPCSettings, model, params_sets, levels_sets) -> tuple[NMPCSettings, dict]:
