@@ -328,8 +328,9 @@ def _headlines(summ, pairs, anchors: Mapping[str, str]) -> list:
             names = [b for b, v in verdict.items() if v == side]
             if names:
                 parts.append(f"{words} " + ", ".join(f"`{b}`" for b in names))
-        text = (f"{sc}: by the paired IAE differences (a side only where the {', '.join(PAIRED_STATISTICS[:2])} and "
-                f"the {PAIRED_STATISTICS[2]} agree), `nn` is " + ("; ".join(parts) if parts else "not ranked"))
+        text = (f"{sc}: by the paired IAE differences (a side only where the {PAIRED_STATISTICS[0]}, the "
+                f"{PAIRED_STATISTICS[1]} and the {PAIRED_STATISTICS[2]} agree), `nn` is "
+                + ("; ".join(parts) if parts else "not ranked"))
         split = [p for p in ps if verdict[p["baseline"]] == "disagree"]
         if split:
             text += "; the statistics disagree against " + "; ".join(
