@@ -58,6 +58,7 @@ def exported(tmp_path_factory):
         (d / "notes.txt").write_text("mine\n")
         run = run_cli(["fmu", "--scenario", scenario, "--controller", "nn", *_sets(overrides), "--out", d])
         assert run.code == 0, run.stderr
+        (d / "run.log").write_text(f"STDOUT\n{run.stdout}STDERR\n{run.stderr}")  # for the NOTE test below
         out[scenario] = d
     return out
 
@@ -72,7 +73,8 @@ def reference_runs():
 @pytest.mark.slow
 def test_the_command_writes_its_three_files_and_keeps_the_users(exported):
     for scenario, d in exported.items():
-        assert sorted(p.name for p in d.iterdir()) == ["closed_loop.fmu", "fmu.json", "notes.txt", "plant.fmu"]
+        assert sorted(p.name for p in d.iterdir()) == ["closed_loop.fmu", "fmu.json", "notes.txt", "plant.fmu",
+                                                       "run.log"]
         assert (d / "notes.txt").read_text() == "mine\n"
         doc = json.loads((d / "fmu.json").read_text())
         assert doc["scenario"] == scenario and doc["controller"] == "nn"
@@ -81,6 +83,31 @@ def test_the_command_writes_its_three_files_and_keeps_the_users(exported):
             entry = doc["fmus"][kind]
             assert entry["file"] == name
             assert entry["sha256"] == hashlib.sha256((d / name).read_bytes()).hexdigest()
+
+
+@pytest.mark.slow
+def test_the_tanh_default_is_said_loudly_and_recorded(exported, tmp_path):
+    """Without --set robust the export is robust = 'tanh', not simulate()'s default 'sign': the command
+    says so on stdout and stderr and fmu.json records it; with --set robust=tanh nothing was changed."""
+    from toolbox.sim.options import DEFAULTS
+
+    assert DEFAULTS["robust"] == "sign"  # what simulate() does without the option
+    for d in exported.values():
+        log = (d / "run.log").read_text()
+        out, err = log.split("STDERR\n")
+        for stream in (out, err):
+            assert "NOTE:" in stream and "'tanh'" in stream and "'sign'" in stream
+        doc = json.loads((d / "fmu.json").read_text())
+        assert [(c["setting"], c["simulate_default"], c["exported"]) for c in doc["changed_settings"]] == [
+            ("robust", "sign", "tanh")]
+        assert doc["settings"]["robust"] == "tanh"
+    from tests.conftest import run_cli
+
+    run = run_cli(["fmu", "--scenario", "circle", "--controller", "nn", "--set", "robust=tanh", "--set", "T=0.1",
+                   "--out", tmp_path])
+    assert run.code == 0, run.stderr
+    assert "NOTE:" not in run.stdout + run.stderr
+    assert json.loads((tmp_path / "fmu.json").read_text())["changed_settings"] == []
 
 
 @pytest.mark.slow

@@ -25,7 +25,9 @@ keys: ``robust``, ``epsilon``, ``plant``, ``plant_params.d``, scenario overrides
 ``simulate``: a built-in model or a user model reference), and need a variable-step solver in the importing tool
 (FMPy's CVode at rtol 1e-10 reproduces ``simulate``'s RK4 run to ~1e-8 in the pose on
 line and circle).  The ``nn`` laws are exported with the ``tanh`` robust term unless
-``--set robust=none``; ``robust=sign``, Coulomb friction, a zero-order hold, noise and a
+``--set robust=none``: without ``--set robust=...`` this differs from ``simulate``'s default
+(``sign``), and the command says so (a ``NOTE:`` on stdout and stderr, and
+``fmu.json["changed_settings"]``; empty when nothing was changed); ``robust=sign``, Coulomb friction, a zero-order hold, noise and a
 payload drop are refused with the reason (exit code 2).  Needs the FMI 3 headers:
 ``pip install 'nhbot[fmu]'`` (FMPy ships them) or ``$NHBOT_FMI3_INCLUDE``.
 """
@@ -41,6 +43,13 @@ HELP = "export the plant and the closed loop as FMI 3.0 Model Exchange FMUs (pla
 OUTPUT_FILES = ("plant.fmu", "closed_loop.fmu", "fmu.json")
 #: the FMUs by model kind (toolbox.sim.fmu.fmu_models)
 FMU_FILES = {"plant": "plant.fmu", "closed_loop": "closed_loop.fmu"}
+
+
+#: the one setting the command changes from simulate()'s default unless told (recorded in fmu.json)
+ROBUST_CHANGE = {"setting": "robust", "simulate_default": "sign", "exported": "tanh",
+                 "note": "robust = 'tanh' exported, NOT simulate()'s default 'sign' (sign(e_c) chatters in a "
+                         "variable-step solver): the FMUs reproduce simulate(..., robust='tanh'); give "
+                         "--set robust=tanh (or none) to choose it explicitly"}
 
 
 def configure(parser) -> None:
@@ -68,6 +77,8 @@ def _variables(model) -> dict:
 
 
 def run(args) -> int:
+    import sys
+
     from toolbox.cli.args import Checks
     from toolbox.cli.simulate import parse_sets
     from toolbox.codegen.fmu import build_fmu, fmi3_include_dir
@@ -95,10 +106,12 @@ def run(args) -> int:
             checks.add(f"--set {key}= and a model flag both name the {key.split('_')[0]}'s model: give one")
         kwargs[key] = name
     models = source = None
+    changed: list[dict] = []
     try:
         ctrl = get_controller(args.controller)
         if ctrl.robust and "robust" not in kwargs:
             kwargs["robust"] = "tanh"  # the smooth variant (sign is refused, see toolbox.sim.fmu)
+            changed.append(ROBUST_CHANGE)
     except UsageError:
         pass  # named by fmu_models below, with every other problem
     try:  # symbolic only (no compiler): also with bad --set items, so that every problem is named at once
@@ -107,7 +120,10 @@ def run(args) -> int:
     except UsageError as exc:
         checks.extend(exc)
     checks.done()
-    doc = {**source.to_dict(), "fmi": "3.0 Model Exchange", "fmus": {},
+    for entry in changed:  # loudly, before the build: the export is not the run simulate() makes by default
+        print(f"NOTE: {entry['note']}", file=sys.stderr)
+        print(f"NOTE: {entry['note']}")
+    doc = {**source.to_dict(), "fmi": "3.0 Model Exchange", "changed_settings": changed, "fmus": {},
            "solver": "a variable-step solver (e.g. FMPy CVode); FMPy's CVode at rtol 1e-10 reproduces simulate() "
                      "(RK4 at dt) to ~1e-8 in the pose on line and circle"}
     with outputs.staging() as stage:
