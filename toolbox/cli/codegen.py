@@ -32,8 +32,15 @@ def configure(parser) -> None:
     out_argument(parser, required=True, help="output directory (only the three files are created or replaced)")
     parser.add_argument("--basename", default=None, metavar="NAME",
                         help="file stem (default: <model>_<controller>_law)")
-    parser.add_argument("--robust", default="sign", choices=("sign", "tanh", "none"),
-                        help="robust term whose switches the README lists (nn, nn-printed)")
+    parser.add_argument("--robust", default=None, choices=("sign", "tanh", "none"),
+                        help="robust term: the switches the README lists (nn, nn-printed; default sign); with "
+                             "--scenario the robust term compiled into the controller (default: simulate's, sign)")
+    parser.add_argument("--scenario", default=None, metavar="NAME_OR_FILE",
+                        help="write the complete sampled controller for this scenario (state struct, init, step, "
+                             "weights, reference table) and an example main.c around the simulation's plant")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="sets",
+                        help="with --scenario: a controller option (control_period, epsilon, W0, ...) or a scenario "
+                             "override, as for simulate (repeatable)")
     parser.add_argument("--n-h", type=int, default=None, metavar="N", dest="n_h",
                         help="hidden units of fierro-lewis (default: its default, 10)")
 
@@ -126,6 +133,71 @@ def _readme_fierro_lewis(fn, ctrl, info, n_h: int | None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _controller_readme(ex, files) -> str:
+    n = ex.name
+    sw = ", ".join(f"{k} = {ex.settings[k]!r}" for k in ("robust", "epsilon", "torque_limit") if k in ex.settings)
+    return "\n".join([
+        f"{n}: controller {ex.controller!r} on model {ex.model!r} for scenario {ex.scenario!r}, sampled every "
+        f"{ex.control_period!r} s (dt = {ex.dt!r} s, {ex.n_steps} steps, {ex.n_weights} weights; {sw}).",
+        "",
+        f"  {n}_controller.h/.c  the controller: {n}_state, {n}_init(&s), {n}_step(&s, t, q, nu, tau_out)",
+        "                        (see the header), the law, its constants, W0 and the reference table",
+        f"  {n}_plant.h/.c       the simulation's plant (RK4 step of dt, command held), for main.c only",
+        "  main.c               the closed loop from the scenario's initial state; prints iae_position",
+        "                        and final_position_error as `python -m toolbox simulate` computes them",
+        "",
+        f"Build: gcc -std=c99 -Wall -Werror -O2 main.c {n}_controller.c {n}_plant.c -lm -o {n}",
+        "(-std=c99: no FMA contraction; with a GNU mode or another compiler add -ffp-contract=off).",
+        f"The run reproduces simulate(scenario, controller, control_period={ex.control_period!r}) bit for bit "
+        "in the pose (the same expressions, constants and reference samples).",
+        "Files: " + ", ".join(sorted(files)),
+    ]) + "\n"
+
+
+def _run_controller(args, checks, model) -> int:
+    """``--scenario``: the complete sampled controller (toolbox.sim.deploy, toolbox.codegen.controller_c)."""
+    from toolbox.cli.simulate import parse_sets
+    from toolbox.codegen.controller_c import ControllerSpec, controller_sources
+    from toolbox.core.outputs import OutputSet
+    from toolbox.errors import UsageError
+    from toolbox.model.controllers import CONTROLLERS
+    from toolbox.sim.deploy import controller_export
+    from toolbox.sim.stepwise import OPTIONS
+
+    kwargs, overrides, bad = parse_sets(args.sets, OPTIONS)
+    checks.extend(bad)
+    if args.robust is not None:
+        if "robust" in kwargs:
+            checks.add("--robust and --set robust= both name the robust term: give one")
+        kwargs["robust"] = args.robust
+    if getattr(args, "n_h", None) is not None:
+        checks.add("--n-h applies to the law alone (without --scenario); with --scenario the hidden units are the "
+                   "scenario's: --set fierro_lewis.n_h=N")
+    stem = args.basename or args.controller.replace("-", "_")
+    names = (f"{stem}_controller.c", f"{stem}_controller.h", f"{stem}_plant.c", f"{stem}_plant.h", "main.c",
+             "README.txt")
+    outputs = OutputSet(args.out, files=names)
+    checks.output(outputs)
+    ex = None
+    if args.controller in CONTROLLERS:  # else already named
+        try:
+            ex = controller_export(args.controller, scenario=args.scenario, model=model or "paper", name=stem,
+                                   overrides=overrides or None, **kwargs)
+        except UsageError as exc:
+            checks.extend(exc)
+    checks.done()
+    assert ex is not None  # checks.done() raised otherwise
+    spec = ControllerSpec(**{k: getattr(ex, k) for k in ControllerSpec.__dataclass_fields__ if hasattr(ex, k)},
+                          description=f"controller {ex.controller!r}, scenario {ex.scenario!r}, model {ex.model!r}, "
+                                      f"control period {ex.control_period!r} s")
+    files = controller_sources(spec)
+    files["README.txt"] = _controller_readme(ex, files)
+    paths = outputs.write(files)
+    print(f"wrote {', '.join(str(p) for p in paths)} ({ex.controller} on {ex.scenario}: {ex.n_steps} steps, "
+          f"control period {ex.control_period!r} s, {ex.n_weights} weights)")
+    return 0
+
+
 def run(args) -> int:
     import re
     import sys
@@ -153,6 +225,10 @@ def run(args) -> int:
             checks.add(f"--n-h must be an integer in 1..{FLS.MAX_HIDDEN}, got {n_h}")
     if args.basename is not None and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", args.basename):
         checks.add(f"--basename must be a C identifier, got {args.basename!r}")
+    if getattr(args, "scenario", None) is not None:
+        return _run_controller(args, checks, model)
+    if getattr(args, "sets", None):
+        checks.add("--set applies with --scenario only (the law alone takes every constant as an input)")
     shown = (model or "model").split("@")[0]  # a user model's file stem: its name, not its handle
     stem = args.basename or f"{F._ident(shown)}_{args.controller.replace('-', '_')}_law"
     outputs = OutputSet(args.out, files=(f"{stem}.c", f"{stem}.h", "README.txt"))
@@ -171,7 +247,7 @@ def run(args) -> int:
         return 0
     fn = law_function(args.controller, model, n_h=n_h)
     files = standalone_sources([fn], stem)
-    files["README.txt"] = _readme(fn, ctrl, F.model_info(model), args.robust, n_h)
+    files["README.txt"] = _readme(fn, ctrl, F.model_info(model), args.robust or "sign", n_h)
     c_path, h_path, readme = outputs.write(files)
     print(f"wrote {c_path}, {h_path}, {readme} ({fn.name()}: {fn.n_instructions()} instructions)")
     return 0
