@@ -1,7 +1,17 @@
-"""``python -m toolbox fmu``: the plant and the closed loop of a simulation as FMI 3.0 Model Exchange FMUs.
+"""``python -m toolbox fmu``: the plant and the closed loop of a simulation as FMI 3.0 Model Exchange FMUs,
+or the controller alone as an FMI 3.0 Co-Simulation FMU.
 
     python -m toolbox fmu --scenario circle --controller nn --out DIR [--set robust=tanh] [--set KEY=VALUE]
         [--model MODEL | --plant-model MODEL --controller-model MODEL]
+    python -m toolbox fmu --controller-only --scenario line --controller nn --out DIR [--set control_period=0.01]
+
+``--controller-only`` writes ``DIR/controller.fmu`` (the sampled controller of
+``codegen --controller NAME --scenario S`` behind FMI 3 glue, :mod:`toolbox.codegen.fmu_cs`:
+inputs the measured coordinates and ``v``, ``omega``, outputs the wheel torques, the weights as
+internal state readable as locals, the control period as the communication step) and
+``DIR/fmu.json``; the settings are ``simulate``'s (``robust = 'sign'`` by default, Coulomb
+friction and payload drops are the plant's business): nothing is changed or refused but the NMPC
+controllers (a solver) and measurement noise.
 
 Writes, as one set (:class:`toolbox.core.outputs.OutputSet`: ``--out`` checked before
 anything is built, other files in DIR left alone):
@@ -61,6 +71,10 @@ def configure(parser) -> None:
                         help="a simulator option or a scenario override, as for simulate (repeatable)")
     out_argument(parser, required=True,
                  help="write plant.fmu, closed_loop.fmu and fmu.json here (other files in DIR are left alone)")
+    parser.add_argument("--controller-only", action="store_true", dest="controller_only",
+                        help="write the sampled controller alone as an FMI 3.0 Co-Simulation FMU (controller.fmu, "
+                             "fmu.json): inputs the pose and speeds, outputs the torques, the control period as "
+                             "its communication step; robust=sign and Coulomb friction are fine")
     from toolbox.cli.models import add_model_arguments
 
     add_model_arguments(parser)
@@ -76,6 +90,77 @@ def _variables(model) -> dict:
             "outputs": table(model.outputs, with_start=False)}
 
 
+#: ``--controller-only``: the controller as a Co-Simulation FMU, and its index
+CONTROLLER_FILES = ("controller.fmu", "fmu.json")
+
+
+def _run_controller_only(args) -> int:
+    """``fmu --controller-only``: the sampled controller as an FMI 3.0 Co-Simulation FMU
+    (:mod:`toolbox.codegen.fmu_cs`); the settings are make_controller's / simulate's, unchanged."""
+    from toolbox.cli.args import Checks
+    from toolbox.cli.models import model_options
+    from toolbox.cli.simulate import parse_sets
+    from toolbox.codegen.controller_c import ControllerSpec
+    from toolbox.codegen.fmu import fmi3_include_dir
+    from toolbox.codegen.fmu_cs import build_controller_fmu
+    from toolbox.core import jsonio
+    from toolbox.core.outputs import OutputSet
+    from toolbox.errors import UsageError
+    from toolbox.sim.deploy import controller_export
+    from toolbox.sim.stepwise import OPTIONS
+
+    checks = Checks()
+    outputs = OutputSet(args.out, files=CONTROLLER_FILES)
+    checks.output(outputs)
+    include = None
+    try:
+        include = fmi3_include_dir()
+    except UsageError as exc:
+        checks.extend(exc)
+    kwargs, overrides, bad = parse_sets(args.sets, OPTIONS)
+    checks.extend(bad)
+    models = model_options(args, checks.problems)
+    model = models.pop("controller_model", "paper")
+    for key, name in models.items():
+        if key in kwargs:
+            checks.add(f"--set {key}= and a model flag both name the {key.split('_')[0]}'s model: give one")
+        kwargs[key] = name
+    ex = None
+    try:
+        ex = controller_export(args.controller, scenario=args.scenario, model=model, overrides=overrides or None,
+                               **kwargs)
+    except UsageError as exc:
+        checks.extend(exc)
+    checks.done()
+    assert ex is not None  # checks.done() raised otherwise
+    spec = ControllerSpec(**{k: getattr(ex, k) for k in ControllerSpec.__dataclass_fields__ if hasattr(ex, k)})
+    outs = ("tau_r", "tau_l") if ex.output == "torque" else ("v_cmd", "omega_cmd")
+    desc = (f"controller {ex.controller!r} (scenario {ex.scenario!r}, model {ex.model!r}) sampled every "
+            f"{ex.control_period!r} s")
+    fmu = build_controller_fmu(spec, coordinates=ex.coordinates, output_names=outs, include_dir=include,
+                               description=desc)
+    doc = {"scenario": ex.scenario, "controller": ex.controller, "settings": ex.settings,
+           "fmi": "3.0 Co-Simulation", "changed_settings": [],
+           "control_period": ex.control_period, "dt": ex.dt, "n_steps": ex.n_steps,
+           "semantics": "set the inputs at a communication point t = k dt, get the outputs (the command for them), "
+                        "doStep(t, control_period) commits the step; reproduces simulate(control_period=...) around "
+                        "the same plant",
+           "fmus": {"controller": {"file": "controller.fmu", "sha256": hashlib.sha256(fmu.data).hexdigest(),
+                                   "model_identifier": fmu.model_identifier,
+                                   "instantiation_token": fmu.instantiation_token,
+                                   "variables": [{"name": n, "value_reference": vr, "causality": c,
+                                                  **({"start": s} if s is not None else {}), "description": d}
+                                                 for n, vr, c, s, d in fmu.variables]}}}
+    with outputs.staging() as stage:
+        stage.write_bytes("controller.fmu", fmu.data)
+        stage.write_json("fmu.json", doc, indent=2)
+    n_in = sum(1 for v in fmu.variables if v[2] == "input")
+    print(f"{outputs.out / 'controller.fmu'}: controller ({fmu.model_identifier}), FMI 3.0 Co-Simulation, "
+          f"{n_in} inputs, {len(outs)} outputs, {ex.n_weights} weights, communication step {ex.control_period!r} s")
+    print(f"{outputs.out / 'fmu.json'}: " + jsonio.dumps({"scenario": ex.scenario, "controller": ex.controller}))
+    return 0
+
+
 def run(args) -> int:
     import sys
 
@@ -89,6 +174,8 @@ def run(args) -> int:
     from toolbox.sim.fmu import fmu_models
     from toolbox.sim.simulate import SIMULATE_OPTIONS
 
+    if getattr(args, "controller_only", False):
+        return _run_controller_only(args)
     checks = Checks()
     outputs = OutputSet(args.out, files=OUTPUT_FILES)
     checks.output(outputs)  # before anything is built

@@ -82,6 +82,8 @@ class ControllerSpec:
     plant_output: ca.Function | None = None
     x0: np.ndarray | None = None
     s_friction: np.ndarray | None = None
+    q0: np.ndarray | None = None  # the measured coordinates and speeds at t = 0 (the FMU's input starts)
+    nu0: np.ndarray | None = None
     description: str = ""
 
 

@@ -58,6 +58,9 @@ class ControllerExport:
     x0: np.ndarray  # the plant's initial state
     s_friction: np.ndarray
     settings: dict
+    q0: np.ndarray  # what the controller measures at t = 0
+    nu0: np.ndarray
+    coordinates: tuple[str, ...]  # the names of the measured coordinates
 
     @property
     def n_weights(self) -> int:
@@ -149,10 +152,13 @@ def controller_export(controller: str, *, scenario, model: Any = "paper", name: 
     lay = layout(prep.plan, ctl.cinfo, ctl.pinfo)
     x0, _ = S._constants(prep, lay)
     plant_step, plant_output = _plant_functions(prep, stem, cache)
+    xp0 = np.array(x0[lay.sl("x", "plant")], dtype=float)
+    q0, nu0 = (np.array(v, dtype=float).ravel() for v in plant_output(xp0, ctl.constants,
+                                                                      [table[0, 7], ctl._s_friction[0]]))
     return ControllerExport(
         name=stem, controller=ctl.name, scenario=scn.name, model=str(ctl.model), output=ctl.output, law=law,
         constants=np.array(ctl.constants, dtype=float), W0=np.array(ctl.settings.W0, dtype=float),
         table=np.ascontiguousarray(table, dtype=float), dt=ctl.dt, control_period=ctl.control_period,
         hold_every=int(prep.hold_every), nq=ctl.nq, plant_step=plant_step, plant_output=plant_output,
-        x0=np.array(x0[lay.sl("x", "plant")], dtype=float), s_friction=np.array(ctl._s_friction, dtype=float),
-        settings=ctl.settings.to_dict())
+        x0=xp0, s_friction=np.array(ctl._s_friction, dtype=float), settings=ctl.settings.to_dict(), q0=q0,
+        nu0=nu0, coordinates=tuple(ctl.cinfo.coordinates))
