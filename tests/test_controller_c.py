@@ -69,6 +69,7 @@ def built(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(CASES))
 def test_the_c_controller_around_the_plant_reproduces_simulate(built, name):
     scenario, over, period = CASES[name]
@@ -116,6 +117,7 @@ int main(void) {
 """
 
 
+@pytest.mark.slow
 def test_step_follows_the_stepwise_controller_and_rejects_bad_times(built, tmp_path):
     """The C step against toolbox.make_controller's step (the Python object) on the same inputs,
     with an irregular gap (37 steps of dt: the weights over every step); bad calls leave the state."""

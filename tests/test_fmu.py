@@ -226,6 +226,7 @@ def test_discontinuous_and_sampled_features_are_refused_with_reasons(run_cli, tm
     assert run.code == 2, run.stderr
     assert "robust = 'sign'" in run.stderr and "chatters" in run.stderr
     assert "Coulomb friction" in run.stderr and "friction=null" in run.stderr
+    assert "fmu --controller-only" in run.stderr  # where these settings do export
     assert "Traceback" not in run.stderr
     run = run_cli(["fmu", "--scenario", "ellipse", "--controller", "kinematic", "--set", "control_period=0.01",
                    "--set", 'noise={"std_pose": 0.01}', "--out", out])

@@ -47,6 +47,7 @@ def exported(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_the_fmu_is_a_valid_fmi3_co_simulation_fmu_with_its_index(exported):
     assert sorted(p.name for p in exported.iterdir()) == ["controller.fmu", "fmu.json", "notes.txt"]
     path = exported / "controller.fmu"
@@ -74,6 +75,7 @@ def _rhs(x, tau, p, friction):
                      (R * (tau[0] - tau[1]) / r - friction[1] * np.sign(w)) / inertia])
 
 
+@pytest.mark.slow
 def test_the_fmu_in_a_loop_around_a_numpy_plant_reproduces_simulate(exported, tmp_path):
     res = simulate(scenario=SCENARIO, controller="nn", overrides=OVER, control_period=PERIOD)
     scn = make_controller("nn", scenario=SCENARIO, overrides=OVER, control_period=PERIOD).scenario
@@ -120,6 +122,7 @@ def test_the_fmu_in_a_loop_around_a_numpy_plant_reproduces_simulate(exported, tm
     assert np.hypot(*(X[-1, :2] - X[0, :2])) > 0.05  # the robot moved (0.066 m)
 
 
+@pytest.mark.slow
 def test_fmpys_own_master_gives_the_stepwise_controllers_commands(exported):
     """FMPy's co-simulation loop with the inputs at their start values (the initial state)."""
     rows = fmpy.simulate_fmu(str(exported / "controller.fmu"), stop_time=0.05, output_interval=PERIOD,
@@ -135,6 +138,7 @@ def test_fmpys_own_master_gives_the_stepwise_controllers_commands(exported):
     assert abs(rows[-1]["W_1"]) > 1e-3
 
 
+@pytest.mark.slow
 def test_bad_calls_are_errors_and_nmpc_is_refused(exported, tmp_path):
     path = exported / "controller.fmu"
     md = fmpy.read_model_description(str(path))

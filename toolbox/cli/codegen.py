@@ -1,4 +1,21 @@
-"""``python -m toolbox codegen --controller nn --out DIR``: the control law as standalone C.
+"""``python -m toolbox codegen --controller nn --out DIR``: the control law as standalone C;
+``--scenario S``: the complete sampled controller.
+
+    python -m toolbox codegen --controller nn --scenario line --out DIR [--set control_period=0.01]
+        [--set KEY=VALUE] [--robust sign|tanh|none] [--basename NAME]
+
+With ``--scenario``, writes ``DIR/<name>_controller.c/.h`` (``<name>``: the controller with ``_``
+for ``-``, or ``--basename``): a state struct, ``<name>_init``, ``<name>_step(&s, t, q, nu,
+tau_out)``, the law with its constants (gains, parameters, torque limit), the initial weights,
+the weight integrator with the step-wise controller's hold rule and the scenario's reference as a
+table of its grid samples (:mod:`toolbox.codegen.controller_c`; no allocation, no CasADi at run
+time), plus ``<name>_plant.c/.h`` and ``main.c``: the closed loop around the simulation's plant,
+printing the IAE that ``simulate(..., control_period=...)`` + ``compute_metrics`` give (bit for
+bit in the pose).  ``--set`` takes the options of :func:`toolbox.make_controller`
+(``control_period``, ``epsilon``, ``W0``, ``torque_limit`` ...) and scenario overrides.  The
+NMPC controllers are refused (a solver: see below), and so is measurement noise.
+
+Without ``--scenario``: the stateless law.
 
 Writes ``DIR/<basename>.c`` and ``DIR/<basename>.h`` (plain C from CasADi; compiles
 with ``gcc -c``, links with ``-lm``; no CasADi needed) and ``DIR/README.txt`` with the
@@ -157,7 +174,7 @@ def _controller_readme(ex, files) -> str:
 def _run_controller(args, checks, model) -> int:
     """``--scenario``: the complete sampled controller (toolbox.sim.deploy, toolbox.codegen.controller_c)."""
     from toolbox.cli.simulate import parse_sets
-    from toolbox.codegen.controller_c import ControllerSpec, controller_sources
+    from toolbox.codegen.controller_c import controller_sources
     from toolbox.core.outputs import OutputSet
     from toolbox.errors import UsageError
     from toolbox.model.controllers import CONTROLLERS
@@ -187,10 +204,7 @@ def _run_controller(args, checks, model) -> int:
             checks.extend(exc)
     checks.done()
     assert ex is not None  # checks.done() raised otherwise
-    spec = ControllerSpec(**{k: getattr(ex, k) for k in ControllerSpec.__dataclass_fields__ if hasattr(ex, k)},
-                          description=f"controller {ex.controller!r}, scenario {ex.scenario!r}, model {ex.model!r}, "
-                                      f"control period {ex.control_period!r} s")
-    files = controller_sources(spec)
+    files = controller_sources(ex.spec())
     files["README.txt"] = _controller_readme(ex, files)
     paths = outputs.write(files)
     print(f"wrote {', '.join(str(p) for p in paths)} ({ex.controller} on {ex.scenario}: {ex.n_steps} steps, "

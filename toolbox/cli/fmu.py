@@ -100,7 +100,6 @@ def _run_controller_only(args) -> int:
     from toolbox.cli.args import Checks
     from toolbox.cli.models import model_options
     from toolbox.cli.simulate import parse_sets
-    from toolbox.codegen.controller_c import ControllerSpec
     from toolbox.codegen.fmu import fmi3_include_dir
     from toolbox.codegen.fmu_cs import build_controller_fmu
     from toolbox.core import jsonio
@@ -133,7 +132,7 @@ def _run_controller_only(args) -> int:
         checks.extend(exc)
     checks.done()
     assert ex is not None  # checks.done() raised otherwise
-    spec = ControllerSpec(**{k: getattr(ex, k) for k in ControllerSpec.__dataclass_fields__ if hasattr(ex, k)})
+    spec = ex.spec()
     outs = ("tau_r", "tau_l") if ex.output == "torque" else ("v_cmd", "omega_cmd")
     desc = (f"controller {ex.controller!r} (scenario {ex.scenario!r}, model {ex.model!r}) sampled every "
             f"{ex.control_period!r} s")
@@ -206,6 +205,9 @@ def run(args) -> int:
                                     **kwargs)
     except UsageError as exc:
         checks.extend(exc)
+        if any("chatters" in p or "Coulomb friction" in p or "zero-order hold" in p for p in exc.problems):
+            checks.add("the controller alone exports with these settings, as a sampled controller: "
+                       "fmu --controller-only (an FMI 3.0 Co-Simulation FMU)")
     checks.done()
     for entry in changed:  # loudly, before the build: the export is not the run simulate() makes by default
         print(f"NOTE: {entry['note']}", file=sys.stderr)

@@ -70,6 +70,16 @@ class ControllerExport:
     def n_steps(self) -> int:
         return int(self.table.shape[0] - 1)
 
+    def spec(self, description: str | None = None):
+        """The :class:`toolbox.codegen.controller_c.ControllerSpec` of this export."""
+        from toolbox.codegen.controller_c import ControllerSpec
+
+        fields = {k: getattr(self, k) for k in ControllerSpec.__dataclass_fields__ if hasattr(self, k)}
+        fields["description"] = description if description is not None else (
+            f"controller {self.controller!r}, scenario {self.scenario!r}, model {self.model!r}, control period "
+            f"{self.control_period!r} s")
+        return ControllerSpec(**fields)
+
 
 def _plant_functions(prep, name: str, cache=None) -> tuple[ca.Function, ca.Function]:
     """``plant_step`` and ``plant_output`` of the run ``prep`` (the simulator's expressions)."""
