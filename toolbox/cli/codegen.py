@@ -204,7 +204,7 @@ def _run_controller(args, checks, model) -> int:
             checks.extend(exc)
     checks.done()
     assert ex is not None  # checks.done() raised otherwise
-    files = controller_sources(ex.spec())
+    files: dict[str, str | bytes] = {**controller_sources(ex.spec())}
     files["README.txt"] = _controller_readme(ex, files)
     paths = outputs.write(files)
     print(f"wrote {', '.join(str(p) for p in paths)} ({ex.controller} on {ex.scenario}: {ex.n_steps} steps, "

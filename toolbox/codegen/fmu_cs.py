@@ -313,7 +313,7 @@ def build_controller_fmu(spec: ControllerSpec, *, coordinates, output_names=("ta
         plat = platform_tuple()
     except UsageError as exc:
         problems.extend(exc.problems)
-    if problems:
+    if problems or plat is None or gcc is None:
         raise UsageError(problems)
     if len(coordinates) != spec.nq:
         raise ValueError(f"build_controller_fmu: {len(coordinates)} coordinate names for nq = {spec.nq}")
@@ -324,7 +324,7 @@ def build_controller_fmu(spec: ControllerSpec, *, coordinates, output_names=("ta
     weight_names = list(weight_names) if weight_names is not None else [f"W_{i + 1}" for i in range(p)]
     q0 = list(spec.q0) if spec.q0 is not None else [0.0] * spec.nq
     nu0 = list(spec.nu0) if spec.nu0 is not None else [0.0, 0.0]
-    variables = [("time", 0, "independent", None, "time [s]")]
+    variables: list[tuple[str, int, str, float | None, str]] = [("time", 0, "independent", None, "time [s]")]
     for i, name in enumerate(coordinates):
         variables.append((name, 1 + i, "input", q0[i], f"measured coordinate {name}"))
     variables.append(("v", 1 + spec.nq, "input", nu0[0], "measured speed v [m/s]"))
