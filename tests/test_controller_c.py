@@ -156,4 +156,9 @@ def test_solver_controllers_and_noisy_scenarios_are_refused_with_reasons(tmp_pat
     assert run.code == 2 and "measurement noise" in run.stderr
     run = run_cli(["codegen", "--controller", "nn", "--set", "T=0.1", "--out", tmp_path / "c"])
     assert run.code == 2 and "--set applies with --scenario only" in run.stderr
+    run = run_cli(["codegen", "--controller", "nn", "--scenario", "circle", "--robust", "tanh", "--set", "robust=sign",
+                   "--n-h", "3", "--out", tmp_path / "d"])
+    assert run.code == 2
+    assert "--robust and --set robust= both" in run.stderr and "--n-h applies to the law alone" in run.stderr
+    assert not (tmp_path / "a").exists() and not (tmp_path / "d").exists()
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c").exists()

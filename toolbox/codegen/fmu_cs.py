@@ -19,8 +19,8 @@ The FMU
 * at a communication point ``t`` the outputs are the command for the inputs set at ``t``
   (computed on the first ``fmi3GetFloat64`` after the inputs change, from the state committed
   at the previous point: getting twice, or setting new inputs and getting again, never advances
-  anything); ``fmi3DoStep(t, h)`` commits that step (computing it first if nobody asked) and
-  moves to ``t + h``.  A master therefore sets the inputs at ``t``, gets the torques, hands them
+  anything); ``fmi3DoStep(t, h)`` commits that step at the master's ``t`` (computing it first if
+  nobody asked, or again if ``t`` is not the time the FMU had) and moves to ``t + h``.  A master therefore sets the inputs at ``t``, gets the torques, hands them
   to the plant, and steps both: the loop of ``simulate(control_period=h)``;
 * no allocation apart from the instance, no CasADi, no ``get/setFMUState``; the functions an FMU
   of this kind does not provide return ``fmi3Error`` (they exist, every symbol of
@@ -232,7 +232,10 @@ fmi3Status fmi3DoStep(fmi3Instance instance, fmi3Float64 currentCommunicationPoi
   *terminateSimulation = fmi3False;
   *earlyReturn = fmi3False;
   *lastSuccessfulTime = m->t;
-  m->t = currentCommunicationPoint;
+  if (currentCommunicationPoint != m->t) {{  /* the master's time: a command computed for another is stale */
+    m->t = currentCommunicationPoint;
+    m->have_trial = 0;
+  }}
   if (!(communicationStepSize > 0.0)) {{
     say(m, fmi3Error, "fmi3DoStep: the communication step must be positive");
     return fmi3Error;
