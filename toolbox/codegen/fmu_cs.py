@@ -1,0 +1,363 @@
+"""A sampled controller as an FMI 3.0 Co-Simulation FMU (``python -m toolbox fmu --controller-only``).
+
+:func:`build_controller_fmu` wraps the C controller of :mod:`toolbox.codegen.controller_c` in
+hand-written FMI 3 glue and returns the ``.fmu`` archive's bytes: ``modelDescription.xml``,
+``binaries/<platform>/<id>.so`` (compiled with ``gcc -std=c99 -Wall -Werror -O2 -fPIC -shared``:
+ISO C, hence no FMA contraction) and the C sources under ``sources/``.
+
+The FMU
+-------
+* inputs: the controller model's coordinates (``x``, ``y``, ``theta``, ...) and ``v``, ``omega``
+  (start values: the scenario's initial state); outputs: ``tau_r``, ``tau_l`` (or ``v_cmd``,
+  ``omega_cmd`` for ``ideal-kinematic``), which depend on every input (direct feedthrough,
+  declared in ``ModelStructure``); locals: the weights ``W_1`` ... (the controller's internal
+  state, readable);
+* the communication step is the control period (``DefaultExperiment stepSize``); any multiple
+  of the scenario's ``dt`` works (the weights are integrated over the elapsed ``dt`` steps with
+  the held rate), a communication point off the grid ``k dt`` is an error (the reference is the
+  table of the scenario's samples);
+* at a communication point ``t`` the outputs are the command for the inputs set at ``t``
+  (computed on the first ``fmi3GetFloat64`` after the inputs change, from the state committed
+  at the previous point: getting twice, or setting new inputs and getting again, never advances
+  anything); ``fmi3DoStep(t, h)`` commits that step at the master's ``t`` (computing it first if
+  nobody asked, or again if ``t`` is not the time the FMU had) and moves to ``t + h``.  A master therefore sets the inputs at ``t``, gets the torques, hands them
+  to the plant, and steps both: the loop of ``simulate(control_period=h)``;
+* no allocation apart from the instance, no CasADi, no ``get/setFMUState``; the functions an FMU
+  of this kind does not provide return ``fmi3Error`` (they exist, every symbol of
+  ``fmi3Functions.h`` is exported).
+"""
+from __future__ import annotations
+
+import hashlib
+import html
+import io
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from toolbox.codegen.controller_c import ControllerSpec, c_double, controller_sources
+from toolbox.errors import UsageError
+
+__all__ = ["ControllerFmu", "build_controller_fmu", "platform_tuple", "CFLAGS"]
+
+CFLAGS = ("-std=c99", "-Wall", "-Werror", "-O2", "-fPIC", "-shared")
+#: the functions the glue implements; every other fmi3 function is a stub returning an error
+IMPLEMENTED = ("fmi3GetVersion", "fmi3SetDebugLogging", "fmi3InstantiateCoSimulation", "fmi3FreeInstance",
+               "fmi3EnterInitializationMode", "fmi3ExitInitializationMode", "fmi3EnterStepMode", "fmi3Terminate",
+               "fmi3Reset", "fmi3GetFloat64", "fmi3SetFloat64", "fmi3DoStep")
+
+
+@dataclass(frozen=True)
+class ControllerFmu:
+    """What :func:`build_controller_fmu` made: the archive, its model identifier, and its variables
+    ``(name, value reference, causality, start or None, description)``."""
+
+    data: bytes
+    model_identifier: str
+    instantiation_token: str
+    variables: tuple[tuple[str, int, str, float | None, str], ...]
+
+
+def platform_tuple() -> str:
+    """FMI 3's platform folder for this machine (``x86_64-linux``, ``aarch64-darwin`` ...)."""
+    machine = {"amd64": "x86_64", "arm64": "aarch64"}.get(platform.machine().lower(), platform.machine().lower())
+    if sys.platform.startswith("linux"):
+        return f"{machine}-linux"
+    if sys.platform == "darwin":
+        return f"{machine}-darwin"
+    raise UsageError(f"fmu --controller-only builds with gcc on Linux or macOS; this is {sys.platform!r}")
+
+
+def _stubs(include: Path) -> str:
+    """A definition returning an error for every fmi3 function the glue does not implement."""
+    text = re.sub(r"/\*.*?\*/", "", (include / "fmi3FunctionTypes.h").read_text(), flags=re.S)
+    out = []
+    for ret, name, args in re.findall(r"typedef\s+([A-Za-z_][\w\s\*]*?)\s*\b(fmi3\w+)TYPE\s*\((.*?)\);", text,
+                                      flags=re.S):
+        if name in IMPLEMENTED:
+            continue
+        ret = " ".join(ret.split())
+        value = {"fmi3Status": "fmi3Error", "fmi3Instance": "NULL", "const char*": "NULL"}.get(ret, "")
+        body = f"return {value};" if value else "return;"
+        out.append(f"{ret} {name}({' '.join(args.split())}) {{ {body} }}")
+    if len(out) + len(IMPLEMENTED) < 60:  # pragma: no cover - a header this parser does not understand
+        raise RuntimeError(f"fmu_cs: found only {len(out)} fmi3 function types in {include}")
+    return "\n".join(out) + "\n"
+
+
+def _glue(spec: ControllerSpec, ident: str, token: str, n_out_names: int) -> str:
+    n, U = spec.name, spec.name.upper()
+    return f"""/* {ident}: FMI 3.0 Co-Simulation glue around {n}_controller.c (generated by nhbot) */
+#include <stddef.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include "fmi3Functions.h"
+#include "{n}_controller.h"
+
+#define N_IN ({U}_NQ + 2)
+#define VR_IN0 1
+#define VR_OUT0 (VR_IN0 + N_IN)
+#define VR_W0 (VR_OUT0 + {n_out_names})
+#define N_VR (VR_W0 + {U}_N_WEIGHTS)
+#define TOKEN "{token}"
+
+typedef struct {{
+  {n}_state s, trial;     /* committed at the last communication point; the step at t */
+  double t, in[N_IN], out[2];
+  int have_trial;
+  fmi3InstanceEnvironment env;
+  fmi3LogMessageCallback log;
+}} Inst;
+
+{c_array_inputs(spec)}
+static void say(Inst *m, fmi3Status st, const char *msg) {{
+  if (m->log) m->log(m->env, st, st == fmi3OK ? "logAll" : "logStatusError", msg);
+}}
+
+static fmi3Status compute(Inst *m) {{
+  int rc;
+  char msg[160];
+  if (m->have_trial) return fmi3OK;
+  m->trial = m->s;
+  rc = {n}_step(&m->trial, m->t, m->in, m->in + {U}_NQ, m->out);
+  if (rc != {U}_OK) {{
+    snprintf(msg, sizeof msg, "{n}_step at t = %.17g failed with code %d (1: time not after the previous step, "
+             "2: not a grid time k dt, 3: non-finite input, 4: diverged)", m->t, rc);
+    say(m, fmi3Error, msg);
+    return fmi3Error;
+  }}
+  m->have_trial = 1;
+  return fmi3OK;
+}}
+
+static void start(Inst *m) {{
+  {n}_init(&m->s);
+  m->trial = m->s;
+  m->t = 0.0;
+  memcpy(m->in, in_start, sizeof m->in);
+  m->out[0] = m->out[1] = 0.0;
+  m->have_trial = 0;
+}}
+
+const char* fmi3GetVersion(void) {{ return fmi3Version; }}
+
+fmi3Status fmi3SetDebugLogging(fmi3Instance instance, fmi3Boolean loggingOn, size_t nCategories,
+                               const fmi3String categories[]) {{ return fmi3OK; }}
+
+fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String instantiationToken,
+    fmi3String resourcePath, fmi3Boolean visible, fmi3Boolean loggingOn, fmi3Boolean eventModeUsed,
+    fmi3Boolean earlyReturnAllowed, const fmi3ValueReference requiredIntermediateVariables[],
+    size_t nRequiredIntermediateVariables, fmi3InstanceEnvironment instanceEnvironment,
+    fmi3LogMessageCallback logMessage, fmi3IntermediateUpdateCallback intermediateUpdate) {{
+  Inst *m;
+  if (instantiationToken == NULL || strcmp(instantiationToken, TOKEN) != 0) {{
+    if (logMessage) logMessage(instanceEnvironment, fmi3Error, "logStatusError",
+                               "instantiation token does not match this FMU's ({ident})");
+    return NULL;
+  }}
+  if (eventModeUsed) {{
+    if (logMessage) logMessage(instanceEnvironment, fmi3Error, "logStatusError", "{ident} has no event mode");
+    return NULL;
+  }}
+  m = (Inst *)calloc(1, sizeof *m);
+  if (m == NULL) return NULL;
+  m->env = instanceEnvironment;
+  m->log = logMessage;
+  start(m);
+  return m;
+}}
+
+void fmi3FreeInstance(fmi3Instance instance) {{ free(instance); }}
+
+fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Boolean toleranceDefined, fmi3Float64 tolerance,
+    fmi3Float64 startTime, fmi3Boolean stopTimeDefined, fmi3Float64 stopTime) {{
+  ((Inst *)instance)->t = startTime;
+  return fmi3OK;
+}}
+
+fmi3Status fmi3ExitInitializationMode(fmi3Instance instance) {{ return fmi3OK; }}
+fmi3Status fmi3EnterStepMode(fmi3Instance instance) {{ return fmi3OK; }}
+fmi3Status fmi3Terminate(fmi3Instance instance) {{ return fmi3OK; }}
+fmi3Status fmi3Reset(fmi3Instance instance) {{ start((Inst *)instance); return fmi3OK; }}
+
+fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+    size_t nValueReferences, const fmi3Float64 values[], size_t nValues) {{
+  Inst *m = (Inst *)instance;
+  size_t i;
+  if (nValues != nValueReferences) return fmi3Error;
+  for (i = 0; i < nValueReferences; ++i) {{
+    fmi3ValueReference vr = valueReferences[i];
+    if (vr < VR_IN0 || vr >= VR_IN0 + N_IN) {{
+      say(m, fmi3Error, "fmi3SetFloat64: only the inputs can be set");
+      return fmi3Error;
+    }}
+    if (m->in[vr - VR_IN0] != values[i]) m->have_trial = 0;
+    m->in[vr - VR_IN0] = values[i];
+  }}
+  return fmi3OK;
+}}
+
+fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+    size_t nValueReferences, fmi3Float64 values[], size_t nValues) {{
+  Inst *m = (Inst *)instance;
+  size_t i;
+  if (nValues != nValueReferences) return fmi3Error;
+  for (i = 0; i < nValueReferences; ++i) {{
+    fmi3ValueReference vr = valueReferences[i];
+    if (vr == 0) values[i] = m->t;
+    else if (vr < VR_OUT0) values[i] = m->in[vr - VR_IN0];
+    else if (vr < N_VR) {{
+      if (compute(m) != fmi3OK) return fmi3Error;
+      values[i] = vr < VR_W0 ? m->out[vr - VR_OUT0] : m->trial.W[vr - VR_W0];
+    }} else {{
+      say(m, fmi3Error, "fmi3GetFloat64: unknown value reference");
+      return fmi3Error;
+    }}
+  }}
+  return fmi3OK;
+}}
+
+fmi3Status fmi3DoStep(fmi3Instance instance, fmi3Float64 currentCommunicationPoint,
+    fmi3Float64 communicationStepSize, fmi3Boolean noSetFMUStatePriorToCurrentPoint,
+    fmi3Boolean* eventHandlingNeeded, fmi3Boolean* terminateSimulation, fmi3Boolean* earlyReturn,
+    fmi3Float64* lastSuccessfulTime) {{
+  Inst *m = (Inst *)instance;
+  *eventHandlingNeeded = fmi3False;
+  *terminateSimulation = fmi3False;
+  *earlyReturn = fmi3False;
+  *lastSuccessfulTime = m->t;
+  if (currentCommunicationPoint != m->t) {{  /* the master's time: a command computed for another is stale */
+    m->t = currentCommunicationPoint;
+    m->have_trial = 0;
+  }}
+  if (!(communicationStepSize > 0.0)) {{
+    say(m, fmi3Error, "fmi3DoStep: the communication step must be positive");
+    return fmi3Error;
+  }}
+  if (compute(m) != fmi3OK) return fmi3Error;
+  m->s = m->trial;
+  m->have_trial = 0;
+  m->t = currentCommunicationPoint + communicationStepSize;
+  *lastSuccessfulTime = m->t;
+  return fmi3OK;
+}}
+
+/* ---------------------------------------------------------------- not provided by this FMU */
+"""
+
+
+def c_array_inputs(spec: ControllerSpec) -> str:
+    starts = [*spec.q0, *spec.nu0] if spec.q0 is not None and spec.nu0 is not None else [0.0] * (spec.nq + 2)
+    return "static const double in_start[N_IN] = {" + ", ".join(c_double(v) for v in starts) + "};\n"
+
+
+def _attr(value: str) -> str:
+    return html.escape(value, quote=True)
+
+
+def _model_description(spec: ControllerSpec, ident: str, token: str, variables, stop_time: float,
+                       description: str) -> str:
+    rows = []
+    for name, vr, causality, start, desc in variables:
+        extra = ""
+        if causality == "independent":
+            extra = ' variability="continuous"'
+        elif causality == "input":
+            extra = f' variability="continuous" start="{repr(float(start))}"'
+        else:
+            extra = ' variability="discrete"'
+        rows.append(f'    <Float64 name="{_attr(name)}" valueReference="{vr}" causality="{causality}"{extra} '
+                    f'description="{_attr(desc)}"/>')
+    inputs = " ".join(str(vr) for _, vr, c, _, _ in variables if c == "input")
+    outs = [vr for _, vr, c, _, _ in variables if c == "output"]
+    structure = "\n".join(f'    <Output valueReference="{vr}" dependencies="{inputs}"/>' for vr in outs)
+    initial = "\n".join(f'    <InitialUnknown valueReference="{vr}" dependencies="{inputs}"/>' for vr in outs)
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="3.0" modelName="{_attr(ident)}" instantiationToken="{token}"
+  description="{_attr(description)}" generationTool="nhbot" variableNamingConvention="flat">
+  <CoSimulation modelIdentifier="{ident}" canHandleVariableCommunicationStepSize="true"
+    fixedInternalStepSize="{repr(float(spec.dt))}" hasEventMode="false" canGetAndSetFMUState="false"
+    canSerializeFMUState="false" providesIntermediateUpdate="false" canReturnEarlyAfterIntermediateUpdate="false"/>
+  <DefaultExperiment startTime="0.0" stopTime="{repr(float(stop_time))}" stepSize="{repr(float(spec.control_period))}"/>
+  <ModelVariables>
+{chr(10).join(rows)}
+  </ModelVariables>
+  <ModelStructure>
+{structure}
+{initial}
+  </ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def build_controller_fmu(spec: ControllerSpec, *, coordinates, output_names=("tau_r", "tau_l"),
+                         weight_names=None, include_dir: Path | None = None, description: str = "") -> ControllerFmu:
+    """The FMU of ``spec`` (module docstring).  ``coordinates``: the names of the ``nq`` measured
+    coordinates; ``output_names``: the two outputs'; ``weight_names``: the weights' (default
+    ``W_1`` ...).  A compiler failure is a bug of the generated code (RuntimeError with its
+    messages); no compiler is a :class:`~toolbox.errors.UsageError`."""
+    import shutil
+
+    from toolbox.codegen.fmu import FMI3_HEADERS, fmi3_include_dir
+
+    include = Path(include_dir) if include_dir is not None else fmi3_include_dir()
+    problems = []
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        problems.append("fmu --controller-only compiles the controller with gcc: no gcc on PATH")
+    plat = None
+    try:
+        plat = platform_tuple()
+    except UsageError as exc:
+        problems.extend(exc.problems)
+    if problems or plat is None or gcc is None:
+        raise UsageError(problems)
+    if len(coordinates) != spec.nq:
+        raise ValueError(f"build_controller_fmu: {len(coordinates)} coordinate names for nq = {spec.nq}")
+    ident = f"{spec.name}_controller"
+    sources = controller_sources(spec, with_main=False)
+    token = "{" + hashlib.sha256("".join(sources.values()).encode()).hexdigest()[:32] + "}"
+    p = spec.W0.size
+    weight_names = list(weight_names) if weight_names is not None else [f"W_{i + 1}" for i in range(p)]
+    q0 = list(spec.q0) if spec.q0 is not None else [0.0] * spec.nq
+    nu0 = list(spec.nu0) if spec.nu0 is not None else [0.0, 0.0]
+    variables: list[tuple[str, int, str, float | None, str]] = [("time", 0, "independent", None, "time [s]")]
+    for i, name in enumerate(coordinates):
+        variables.append((name, 1 + i, "input", q0[i], f"measured coordinate {name}"))
+    variables.append(("v", 1 + spec.nq, "input", nu0[0], "measured speed v [m/s]"))
+    variables.append(("omega", 2 + spec.nq, "input", nu0[1], "measured yaw rate omega [rad/s]"))
+    vr = 3 + spec.nq
+    for name in output_names:
+        variables.append((name, vr, "output", None, f"command {name}, held over the communication step"))
+        vr += 1
+    for name in weight_names:
+        variables.append((name, vr, "local", None, f"weight {name} at the current communication point"))
+        vr += 1
+    glue = _glue(spec, ident, token, len(output_names)) + _stubs(include)
+    stop = spec.table.shape[0] - 1
+    md = _model_description(spec, ident, token, variables, stop * spec.dt, description)
+    files = {**sources, f"{ident}_fmi3.c": glue}
+    with tempfile.TemporaryDirectory(prefix="nhbot-fmu-cs-") as tmp:
+        d = Path(tmp)
+        for name, text in files.items():
+            (d / name).write_text(text)
+        ext = ".dylib" if plat.endswith("darwin") else ".so"
+        lib = d / f"{ident}{ext}"
+        run = subprocess.run([gcc, *CFLAGS, f"-I{include}", "-I.", f"{ident}_fmi3.c", f"{spec.name}_controller.c",
+                              "-lm", "-o", str(lib)], cwd=d, capture_output=True, text=True)
+        if run.returncode != 0:
+            raise RuntimeError(f"fmu_cs: the generated C does not compile:\n{run.stderr}")
+        buf = io.BytesIO()
+        entries = {"modelDescription.xml": md.encode(), f"binaries/{plat}/{ident}{ext}": lib.read_bytes(),
+                   **{f"sources/{name}": text.encode() for name, text in files.items()},
+                   **{f"sources/{h}": (include / h).read_bytes() for h in FMI3_HEADERS}}
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+            for name, data in entries.items():  # a fixed time stamp: the same inputs give the same archive
+                z.writestr(zipfile.ZipInfo(name, date_time=(2020, 1, 1, 0, 0, 0)), data, zipfile.ZIP_DEFLATED)
+    return ControllerFmu(buf.getvalue(), ident, token, tuple(variables))
