@@ -201,6 +201,19 @@ def integer(name: str, value: Any, problems: list[str], *, minimum: int | None =
     return out
 
 
+def boolean(name: str, value: Any, problems: list[str]) -> bool | None:
+    """``True`` or ``False`` (Python or numpy bool; not 0/1, not a string)."""
+    try:
+        import numpy as np
+        kinds: tuple = (bool, np.bool_)
+    except ImportError:  # pragma: no cover
+        kinds = (bool,)
+    if not isinstance(value, kinds):
+        problems.append(f"{name} must be true or false, got {show(value)}")
+        return None
+    return bool(value)
+
+
 def one_of(name: str, value: Any, valid, problems: list[str]) -> Any:
     """``value`` if it is one of ``valid`` (compared as strings only: a list or dict never matches)."""
     valid = tuple(valid)

@@ -80,6 +80,7 @@ import numpy as np
 from toolbox.codegen import functions as F
 from toolbox.model.controllers import ROBUST_CHOICES, Controller, Signals
 from toolbox.model.plant import Plant
+from toolbox.sim import antiwindup as AW
 
 __all__ = ["DIVERGENCE_LIMIT", "CHUNK", "CHUNK_INNER", "StepPlan", "Layout", "layout", "build_step", "build_chunk",
            "run_function", "batch_function", "run_batch", "call_buffered", "N_STREAM", "STREAM_PARTS"]
@@ -111,6 +112,9 @@ class StepPlan:
     noise: bool = False  # the controller sees the stream's noise samples (else they are ignored)
     robust: str | None = None  # nn family: 'sign' | 'tanh' | 'none' (fixes rho_sign, rho_tanh)
     n_hidden: int = 0  # fierro_lewis family: hidden units n_h (structural: the generated law's size), else 0
+    #: the learning-law remedies of :mod:`toolbox.sim.antiwindup` are compiled in (their switches and
+    #: bound are the run-time part ``c["antiwindup"]``); False: the step of before, same name and key
+    antiwindup: bool = False
 
     @property
     def name(self) -> str:
@@ -120,25 +124,32 @@ class StepPlan:
         robust = f"_{self.robust}" if self.robust else ""
         noise = "_noise" if self.noise else ""
         hidden = f"_h{self.n_hidden}" if self.n_hidden else ""
+        aw = "_aw" if self.antiwindup else ""
         return (f"step_{self.family}{hidden}{oracle}{robust}_{F._ident(self.controller_model)}_{self.plant}_"
-                f"{F._ident(self.plant_model)}_{mode}{noise}{lyap}")
+                f"{F._ident(self.plant_model)}_{mode}{noise}{lyap}{aw}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["lyapunov"] = list(self.lyapunov)
+        if not self.antiwindup:  # a plan without the remedies keeps the dictionary (and cache key) of before
+            d.pop("antiwindup")
         return d
 
     @classmethod
     def for_controller(cls, controller: Controller, *, controller_model: str, plant: str, plant_model: str,
                        hold: bool, lyapunov: tuple[str, ...], noise: bool, robust: str | None,
-                       n_hidden: int = 0) -> "StepPlan":
-        """``n_hidden``: the hidden units of a ``fierro_lewis`` law (required there, ignored otherwise)."""
+                       n_hidden: int = 0, antiwindup: bool = False) -> "StepPlan":
+        """``n_hidden``: the hidden units of a ``fierro_lewis`` law (required there, ignored otherwise);
+        ``antiwindup``: compile the learning-law remedies in (a learning law of the ``nn`` laws only)."""
         fl = controller.family == "fierro_lewis"
         if fl and not (isinstance(n_hidden, int) and n_hidden >= 1):
             raise ValueError(f"a fierro_lewis plan needs n_hidden >= 1, got {n_hidden!r}")
+        if antiwindup and not (controller.learns and controller.family in AW.FAMILIES):
+            raise ValueError(f"the learning-law remedies apply to the {', '.join(AW.FAMILIES)} laws, "
+                             f"not to {controller.name!r}")
         return cls(controller.family, controller.output, controller.true_model, controller.learns,
                    controller_model, plant, plant_model, hold, tuple(lyapunov), bool(noise),
-                   robust if controller.robust else None, int(n_hidden) if fl else 0)
+                   robust if controller.robust else None, int(n_hidden) if fl else 0, bool(antiwindup))
 
     @property
     def n_settings(self) -> int:
@@ -204,6 +215,8 @@ def layout(plan: StepPlan, cinfo: F.ModelInfo, pinfo: F.ModelInfo) -> Layout:
          ("torque_limit", 1), ("dt", 1)]
     if plan.n_settings:  # last, so that the other parts keep their places
         c += [("settings", plan.n_settings)]
+    if plan.antiwindup:  # after everything else: [freeze, project, W_max, W_c (p)]
+        c += [("antiwindup", AW.n_constants(p))]
     u = list(STREAM_PARTS)
     y = [("q", nq), ("nu", 2), ("W", p), ("tau", 2), ("vc", 2)]
     y += [(name, 1) for name in plan.lyapunov]
@@ -272,9 +285,11 @@ def build_step(plan: StepPlan, controller: Controller, cache=None) -> ca.Functio
         cmd = controller.law(plan.controller_model, Signals(q_m, nu_m, W, ref, gains, switches, p_ctrl, settings),
                              cache)
         uc = cmd.u
+        Wdot = cmd.Wdot if plan.learns else ca.SX(0, 1)
+        if plan.antiwindup:  # before the clip: the law's own torque decides whether it saturates
+            Wdot = AW.modified_rate(Wdot, W, uc, lim, Cc("antiwindup"), gains[7:7 + lay.p])
         if plan.output == "torque":
             uc = ca.fmin(ca.fmax(uc, -lim), lim)
-        Wdot = cmd.Wdot if plan.learns else ca.SX(0, 1)
         return uc, Wdot, cmd.vc
 
     def deriv(xp, uc):
@@ -317,6 +332,8 @@ def build_step(plan: StepPlan, controller: Controller, cache=None) -> ca.Functio
         u_avg, u_first = (u1 + 2 * u2 + 2 * u3 + u4) / 6, u1
         hold_next = []
 
+    if plan.antiwindup:  # the projection's discrete guard: W1 back onto the ball (RK4's O(h^2) drift)
+        W1 = AW.onto_ball(W1, Cc("antiwindup"))
     new = ca.vertcat(xp1, W1)
     bad = ca.logic_not(ca.mmax(ca.fabs(new)) <= DIVERGENCE_LIMIT)  # also true for NaN
     new = ca.if_else(bad, ca.DM.nan(new.shape[0], 1), new)

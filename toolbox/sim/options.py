@@ -111,6 +111,10 @@ class SimOptions:
                                               every step; ``1`` keeps all)
     ``memory_limit``                          most bytes a run may allocate (None: :data:`MEMORY_FRACTION` of
                                               the physical memory)
+    ``freeze_when_saturated``                 learning frozen (Wdot = 0) while a wheel torque is saturated
+                                              (the ``nn`` laws; needs a torque limit; :mod:`toolbox.sim.antiwindup`)
+    ``projection_bound``                      W_max: Wdot = Proj(W, Gamma Y^T e_c) keeps |W - W(0)| <= W_max
+                                              (the ``nn`` laws; None: no projection)
     """
 
     plant_model: Any = "paper"
@@ -129,6 +133,8 @@ class SimOptions:
     engine: str | None = None
     record_every: int = 1
     memory_limit: int | None = None
+    freeze_when_saturated: bool = False
+    projection_bound: float | None = None
 
     def __post_init__(self) -> None:
         problems: list[str] = []
@@ -176,6 +182,12 @@ class SimOptions:
             lim = checks.finite_positive("memory_limit (bytes)", self.memory_limit, problems)
             if lim is not None:
                 put("memory_limit", int(lim))
+        freeze = checks.boolean("freeze_when_saturated", self.freeze_when_saturated, problems)
+        if freeze is not None:
+            put("freeze_when_saturated", freeze)
+        if self.projection_bound is not None:
+            put("projection_bound", checks.finite_positive("projection_bound (W_max)", self.projection_bound,
+                                                           problems))
 
     # -- construction from keywords
     @classmethod

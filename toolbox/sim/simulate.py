@@ -68,10 +68,11 @@ from toolbox.errors import UsageError
 from toolbox.model import fierro_lewis as FLS
 from toolbox.model import loader as model_loader
 from toolbox.model import params as RP
-from toolbox.model.controllers import Controller, Signals, get_controller
+from toolbox.model.controllers import CONTROLLERS, Controller, Signals, get_controller
 from toolbox.model.plant import Plant
 from toolbox.model.scenario_fast import FAST_KEYS, fast_overrides
 from toolbox.model.scenario import Scenario, ScenarioError, load_scenario
+from toolbox.sim import antiwindup as AW
 from toolbox.sim.integrator import (CHUNK, DIVERGENCE_LIMIT, N_STREAM, STREAM_PARTS, Layout, StepPlan, call_buffered,
                                     layout, run_batch, run_function)
 from toolbox.sim.memory import check_memory
@@ -117,6 +118,8 @@ class SimulationSettings:
     casadi: str = ca.__version__
     #: settings of a controller beyond gains/W0 (fierro-lewis: its [fierro_lewis] table), else empty
     controller_settings: Mapping[str, Any] = field(default_factory=dict)
+    #: the learning-law remedies asked for (``freeze_when_saturated``, ``projection_bound``), else empty
+    learning: Mapping[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         # shallow (every field is immutable or converted below): dataclasses.asdict's recursive
@@ -126,6 +129,10 @@ class SimulationSettings:
             d["controller_settings"] = jsonio.to_jsonable(dict(self.controller_settings))
         else:
             d.pop("controller_settings")
+        if self.learning:  # only with a remedy: the settings of every other run are unchanged
+            d["learning"] = dict(self.learning)
+        else:
+            d.pop("learning")
         for k in ("gamma", "W0", "lyapunov"):
             d[k] = list(d[k])
         d["controller_params"] = dict(self.controller_params)
@@ -351,6 +358,7 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
             if hold_every < 1 or abs(ratio - hold_every) > 1e-9 * max(1.0, ratio):
                 problems.append(f"{what} = {period!r} must be a multiple of dt = {scn.dt!r}")
     limit = scn.torque_limit if sim.torque_limit is None else sim.torque_limit
+    learning = _learning_remedies(problems, ctrl, sim, limit)
     # one rule for every model (toolbox.model.params): a built-in model takes the scenario's m, I, R,
     # r, d; a user model its nominal values < the scenario's [params] < --set params.NAME=
     problems += RP.unknown_key_problems(scn, {"controller": (opts.controller_model, cinfo.parameters),
@@ -383,7 +391,8 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
     noisy = scn.noise is not None and (scn.noise.std_pose > 0 or scn.noise.std_velocity > 0)
     plan = StepPlan.for_controller(ctrl, controller_model=opts.controller_model, plant=opts.plant_kind,
                                    plant_model=opts.plant_model, hold=period is not None, lyapunov=opts.lyapunov,
-                                   noise=noisy, robust=opts.robust, n_hidden=fls.n_h if fls is not None else 0)
+                                   noise=noisy, robust=opts.robust, n_hidden=fls.n_h if fls is not None else 0,
+                                   antiwindup=bool(learning))
     settings = SimulationSettings(
         scenario=scn.name, controller=ctrl.name, controller_model=opts.controller_model, plant=opts.plant_kind,
         plant_model=opts.plant_model, robust=opts.robust if ctrl.robust else None,
@@ -391,8 +400,29 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
         W0=w0 if ctrl.learns else (), control_period=period, dt=scn.dt, n_steps=scn.n_steps,
         t_final=scn.t_final, controller_params=cpar, plant_params=ppar, torque_limit=limit,
         lyapunov=opts.lyapunov, overrides=dict(overrides or {}), record_every=sim.record_every,
-        step_function=plan.name, controller_settings=fls.to_table() if fls is not None else {})
+        step_function=plan.name, controller_settings=fls.to_table() if fls is not None else {},
+        learning=learning)
     return _Prepared(scn, ctrl, settings, plan, hold_every, opts.cache, opts, fls)
+
+
+def _learning_remedies(problems: list[str], ctrl: Controller, sim: SimOptions, limit) -> dict:
+    """The remedies asked for (:mod:`toolbox.sim.antiwindup`) as ``{option: value}`` (empty: none);
+    one that does not apply is a problem."""
+    out: dict[str, Any] = {}
+    if sim.freeze_when_saturated:
+        out["freeze_when_saturated"] = True
+    if sim.projection_bound is not None:
+        out["projection_bound"] = sim.projection_bound
+    if not out:
+        return out
+    if not (ctrl.learns and ctrl.family in AW.FAMILIES):
+        valid = [n for n, c in CONTROLLERS.items() if c.learns and c.family in AW.FAMILIES]
+        problems.extend(f"{name} applies to the learning laws {', '.join(valid)}, not to controller {ctrl.name!r}"
+                        for name in out)
+    if "freeze_when_saturated" in out and limit is None:
+        problems.append("freeze_when_saturated needs a torque limit (the torque_limit option or the scenario's "
+                        "torque_limit): without one no torque saturates and learning is never frozen")
+    return out
 
 
 def _fierro_lewis_weights(problems: list[str], scn: Scenario, sim: SimOptions):
@@ -554,6 +584,10 @@ def _constants(prep: _Prepared, lay) -> tuple[np.ndarray, np.ndarray]:
     }
     if prep.fierro_lewis is not None:
         parts_c["settings"] = prep.fierro_lewis.settings_vector()
+    if prep.plan.antiwindup:  # the projection's centre: the run's initial weights
+        lrn = st.learning
+        parts_c["antiwindup"] = AW.constants(bool(lrn.get("freeze_when_saturated")), lrn.get("projection_bound"),
+                                             st.W0)
     c = _pack(lay, "c", parts_c)
     plant = Plant(st.plant, st.plant_model)
     init = scn.initial
@@ -698,7 +732,8 @@ def simulate(*, scenario, controller: str, plant_model: str = DEFAULTS["plant_mo
              lyapunov: bool | Sequence[str] | None = DEFAULTS["lyapunov"],
              torque_limit: float | None = DEFAULTS["torque_limit"], engine: str | None = DEFAULTS["engine"],
              record_every: int = DEFAULTS["record_every"], memory_limit: int | None = DEFAULTS["memory_limit"],
-             options: SimOptions | None = None, cache: FunctionCache | None = None,
+             freeze_when_saturated: bool = DEFAULTS["freeze_when_saturated"],
+             projection_bound: float | None = DEFAULTS["projection_bound"], options: SimOptions | None = None, cache: FunctionCache | None = None,
              **unknown: Any) -> SimulationResult:
     """Simulate ``scenario`` (a :class:`Scenario`, a name or a TOML path) under ``controller``.
 
@@ -722,7 +757,9 @@ def simulate(*, scenario, controller: str, plant_model: str = DEFAULTS["plant_mo
     ``engine`` (``'c'``: the generated step in a C loop, ``'casadi'``: compiled blocks
     chained by CasADi; default :func:`default_engine`; both give the same trajectory),
     ``record_every`` (keep every k-th sample, and the last one), ``memory_limit``
-    (bytes; default half the physical memory).
+    (bytes; default half the physical memory), ``freeze_when_saturated`` / ``projection_bound`` (the
+    learning-law remedies of :mod:`toolbox.sim.antiwindup`: no learning while a wheel torque is
+    saturated; ``|W - W(0)| <= projection_bound`` by the projection operator; ``nn`` laws only).
 
     Bad arguments raise :class:`~toolbox.errors.UsageError` listing every problem (also a
     run that would need more memory than the limit: the message says how to proceed);
@@ -731,7 +768,8 @@ def simulate(*, scenario, controller: str, plant_model: str = DEFAULTS["plant_mo
     given = dict(plant_model=plant_model, controller_model=controller_model, robust=robust, epsilon=epsilon,
                  gamma=gamma, W0=W0, control_period=control_period, plant=plant, overrides=overrides,
                  plant_params=plant_params, controller_params=controller_params, lyapunov=lyapunov,
-                 torque_limit=torque_limit, engine=engine, record_every=record_every, memory_limit=memory_limit)
+                 torque_limit=torque_limit, engine=engine, record_every=record_every, memory_limit=memory_limit,
+                 freeze_when_saturated=freeze_when_saturated, projection_bound=projection_bound)
     if options is not None:  # keywords left at their default keep the options' values
         given = {k: v for k, v in given.items() if not _is_default(k, v)}
     kwargs = {**given, **unknown}
