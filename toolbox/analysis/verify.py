@@ -188,6 +188,7 @@ class VerifySettings:
     threads: int = 2
     region_checks: bool = True
     trajectories: bool = True
+    remedies: bool = True  # the learning-law remedies' Lyapunov arguments (toolbox.analysis.antiwindup)
 
     def __post_init__(self) -> None:
         problems = []
@@ -208,6 +209,8 @@ class VerifySettings:
             problems.append(f"epsilon must be a finite number > 0, got {self.epsilon!r}")
         if not isinstance(self.threads, int) or self.threads < 1:
             problems.append(f"threads must be an integer >= 1, got {self.threads!r}")
+        if not isinstance(self.remedies, bool):
+            problems.append(f"remedies must be true or false, got {self.remedies!r}")
         if problems:
             raise UsageError(problems)
 
@@ -215,7 +218,7 @@ class VerifySettings:
         return {"controllers": list(self.controllers), "scenarios": list(self.scenarios),
                 "samples": self.samples, "seed": self.seed, "starts_per_pattern": self.starts,
                 "tol_rel": self.tol_rel, "tol_abs": self.tol_abs, "gains_scenario": self.gains_scenario,
-                "model": self.model, "epsilon": self.epsilon, "threads": self.threads}
+                "model": self.model, "epsilon": self.epsilon, "threads": self.threads, "remedies": self.remedies}
 
 
 def tolerance(scale, tol_rel: float, tol_abs: float):
@@ -648,10 +651,13 @@ class VerifyRun:
     timings: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
     leftover: dict = field(default_factory=dict)  # leftover_summary() for a model without the paper's d
+    remedies: dict = field(default_factory=dict)  # toolbox.analysis.antiwindup.remedies_summary(), if run
 
     def to_json(self) -> dict:
         s = self.settings
         extra = {"leftover": self.leftover} if self.leftover else {}
+        if self.remedies:
+            extra["learning_remedies"] = self.remedies
         return {**extra,
             "format": "nhbot-lyapunov-verify/1",
             "region": {**self.region.to_dict(self.meta.get("n_weights")),
@@ -731,5 +737,12 @@ def run_verify(settings: VerifySettings, *, simulate: Callable | None = None,
                 summary["timings_s"] = {"simulate": t_sim, "evaluate": time.perf_counter() - t0}
                 run.trajectories.append(summary)
                 run.arrays[(name, ctrl)] = arrays
+    if settings.remedies:
+        from toolbox.analysis.antiwindup import remedies_summary  # noqa: PLC0415 - imports SymPy
+
+        say("learning-law remedies: projection and freeze")
+        t0 = time.perf_counter()
+        run.remedies = remedies_summary(settings.model, seed=settings.seed)
+        run.timings["remedies"] = time.perf_counter() - t0
     run.timings["total"] = time.perf_counter() - t_all
     return run

@@ -57,6 +57,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=_int, default=2, help="threads of the batched evaluation (default 2)")
     parser.add_argument("--no-region", action="store_true", help="skip the region checks")
     parser.add_argument("--no-trajectories", action="store_true", help="skip the trajectory checks")
+    parser.add_argument("--no-remedies", action="store_true",
+                        help="skip the Lyapunov checks of the learning-law remedies (projection, freeze)")
     parser.add_argument("--no-figures", action="store_true", help="write no figures")
     parser.add_argument("--quiet", action="store_true", help="no progress messages")
 
@@ -121,7 +123,7 @@ def _settings(args):
                           starts=args.starts, tol_rel=args.tol_rel, tol_abs=args.tol_abs, region=region,
                           gains_scenario=gains_name, model=model, epsilon=args.epsilon,
                           threads=args.threads, region_checks=not args.no_region,
-                          trajectories=not args.no_trajectories)
+                          trajectories=not args.no_trajectories, remedies=not args.no_remedies)
 
 
 def run(args) -> int:

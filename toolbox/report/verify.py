@@ -182,6 +182,8 @@ def render_markdown(run: VerifyRun, figures: Sequence[str] = (), command: str = 
         lines += ["## Figures", ""]
         for f in figures:
             lines += [f"![{f}]({f})", ""]
+    if run.remedies:
+        lines += remedies_section(run.remedies)
     if run.notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in run.notes] + [""]
     lines += ["## What this does not show", "",
@@ -198,6 +200,29 @@ def _paper_runs(run: VerifyRun) -> bool:
     from toolbox.analysis.verify import PAPER_SCENARIOS  # noqa: PLC0415
 
     return not run.leftover and set(run.settings.scenarios) == set(PAPER_SCENARIOS)
+
+
+def remedies_section(rem: dict) -> list[str]:
+    """The learning-law remedies' Lyapunov checks (:mod:`toolbox.analysis.antiwindup`)."""
+    lines = ["## Learning-law remedies (anti-windup)", "",
+             "Options `projection_bound` and `freeze_when_saturated` of `simulate` (toolbox.sim.antiwindup); "
+             "their Lyapunov arguments, checked:", ""]
+    for c in rem["checks"]:
+        verdict = "holds" if c["ok"] else "FAILS"
+        if c["name"] == "projection":
+            po = c["phi_outside_ball"]
+            detail = (f"symbolic cross-term identity {c['symbolic']['cross_term_identity']}, boundary invariant "
+                      f"{c['symbolic']['boundary_invariant']}; {c['samples']} random points on/outside the ball "
+                      f"({c['active_samples']} active): {c['violations']} with a positive cross term "
+                      f"(tol_rel {c['tol_rel']:g}); the step's operator = numpy's to "
+                      f"{_fmt(c['step_vs_numpy_max_rel_dev'])}; with phi outside the ball (assumption broken) "
+                      f"{po['positive_cross_terms']} positive cross terms found")
+        else:
+            detail = (f"model `{c['model']}`: L_dot affine in sigma_W {c['L_dot_affine_in_sigma_W']}, left-over "
+                      f"= phi~^T Y_c^T e_c {c['leftover_is_phi_tilde_Y_c_T_e_c']}, zero at e_c = 0 "
+                      f"{c['leftover_zero_at_e_c_0']}, free of W {c['leftover_free_of_W']}")
+        lines += [f"- **{c['name']}** ({verdict}): {c['statement']}", f"  Checked: {detail}."]
+    return lines + [""]
 
 
 def leftover_section(leftover: dict) -> list[str]:
