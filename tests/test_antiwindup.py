@@ -164,3 +164,31 @@ def test_verify_settings_remedies_flag():
     with pytest.raises(UsageError, match="remedies"):
         VerifySettings(remedies="yes")
     assert VerifySettings(remedies=False).to_dict()["remedies"] is False
+
+
+def test_fmu_export_refuses_the_remedies():
+    from toolbox.sim.fmu import unsupported
+
+    prep = S._prepare("circle", "nn", **{**S._defaults(), "robust": "tanh", "torque_limit": 1.0,
+                                         "freeze_when_saturated": True}, overrides={"T": 0.5})
+    assert any("freeze_when_saturated" in p for p in unsupported(prep))
+    plain = S._prepare("circle", "nn", **{**S._defaults(), "robust": "tanh"}, overrides={"T": 0.5})
+    assert unsupported(plain) == []
+
+
+def test_batch_runs_the_remedies():
+    res = S.simulate_batch(**{k: v for k, v in WINDUP.items()}, projection_bound=3.0,
+                           variations=[{}, {"gains.K4": [10.0, 10.0]}])
+    for r in res:
+        assert r.settings["learning"] == {"projection_bound": 3.0}
+        assert np.all(_excursion(r) <= 3.0 * (1 + 1e-12)) and _excursion(r)[-1] >= 3.0 * (1 - 1e-9)
+
+
+@pytest.mark.slow
+def test_engines_agree_bit_for_bit_with_the_remedies():
+    kw = dict(HELD, freeze_when_saturated=True, projection_bound=0.05)
+    c = S.simulate(**kw, engine="c")
+    v = S.simulate(**kw, engine="casadi")
+    for name in ("q", "nu", "W", "tau"):
+        assert np.array_equal(getattr(c, name), getattr(v, name)), name
+    assert np.all(_excursion(c) <= 0.05 * (1 + 1e-12))

@@ -131,6 +131,10 @@ def unsupported(prep) -> list[str]:
     if scn.noise is not None and (scn.noise.std_pose > 0 or scn.noise.std_velocity > 0):
         out.append(f"scenario {scn.name!r} has measurement noise: a random sequence drawn per simulator step, "
                    "not part of a continuous-time model; export without it: --set noise=null")
+    if prep.plan.antiwindup:  # the FMU's ODE is its own (not build_step's): the remedies are not in it
+        out.append("the learning-law remedies (" + ", ".join(st.learning) + ") switch the weight rate "
+                   "discontinuously (saturation, the ball's boundary) and are not part of the exported ODE; "
+                   "export without them")
     if scn.payload is not None:
         out.append(f"scenario {scn.name!r} drops a payload at t = {scn.payload.time:g} s: a parameter jump that a "
                    "Model Exchange FMU must announce as a time event, which the CasADi-generated FMU does not "
