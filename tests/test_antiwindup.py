@@ -192,3 +192,19 @@ def test_engines_agree_bit_for_bit_with_the_remedies():
     for name in ("q", "nu", "W", "tau"):
         assert np.array_equal(getattr(c, name), getattr(v, name)), name
     assert np.all(_excursion(c) <= 0.05 * (1 + 1e-12))
+
+
+def test_L_dot_of_the_unmodified_law_is_not_recorded_with_the_remedies():
+    with pytest.raises(UsageError, match="lyapunov L_dot"):
+        S.simulate(scenario="circle", controller="nn", projection_bound=1.0, lyapunov=True, overrides={"T": 0.5})
+    res = S.simulate(scenario="circle", controller="nn", projection_bound=1.0, lyapunov=["L"], overrides={"T": 0.5})
+    assert np.all(np.isfinite(res.extras["L"]))
+
+
+@pytest.mark.parametrize("controller", ["nn-printed", "nn-literal"])
+def test_remedies_on_the_other_nn_laws(controller):
+    kw = dict(scenario="circle", controller=controller, torque_limit=0.3, overrides={"T": 1.0})
+    plain = S.simulate(**kw)
+    bound = 0.3 * float(_excursion(plain).max())
+    res = S.simulate(**kw, projection_bound=bound, freeze_when_saturated=True)
+    assert np.all(_excursion(res) <= bound * (1 + 1e-12)) and _excursion(plain).max() > 2 * bound

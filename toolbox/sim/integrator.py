@@ -14,6 +14,8 @@ RK4 stages share)::
                      params_before, params_after (plant model), f1, f2, f_step,
                      torque_limit, dt, settings]`` -- ``settings`` only for a law that has them
                      (fierro_lewis: ``[K_Z, Z_B, kappa_e, kappa, F (n_h), G (7)]``)
+                     then ``antiwindup = [freeze, project, W_max, W_c (p)]`` only for a plan with
+                     the learning-law remedies (:mod:`toolbox.sim.antiwindup`)
 ``u`` (per step)     ``[ref(t), ref(t+dt/2), ref(t+dt) (3 x 7), s_payload, s_friction,
                      noise (5: x, y, theta, v, omega), sample]``
 ``y`` (per step)     ``[q (nq), nu (2), W (p), tau (2), vc (2), extras...]`` -- the state at the

@@ -358,7 +358,7 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
             if hold_every < 1 or abs(ratio - hold_every) > 1e-9 * max(1.0, ratio):
                 problems.append(f"{what} = {period!r} must be a multiple of dt = {scn.dt!r}")
     limit = scn.torque_limit if sim.torque_limit is None else sim.torque_limit
-    learning = _learning_remedies(problems, ctrl, sim, limit)
+    learning = _learning_remedies(problems, ctrl, sim, limit, opts.lyapunov)
     # one rule for every model (toolbox.model.params): a built-in model takes the scenario's m, I, R,
     # r, d; a user model its nominal values < the scenario's [params] < --set params.NAME=
     problems += RP.unknown_key_problems(scn, {"controller": (opts.controller_model, cinfo.parameters),
@@ -405,7 +405,8 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
     return _Prepared(scn, ctrl, settings, plan, hold_every, opts.cache, opts, fls)
 
 
-def _learning_remedies(problems: list[str], ctrl: Controller, sim: SimOptions, limit) -> dict:
+def _learning_remedies(problems: list[str], ctrl: Controller, sim: SimOptions, limit,
+                       lyapunov: tuple[str, ...] = ()) -> dict:
     """The remedies asked for (:mod:`toolbox.sim.antiwindup`) as ``{option: value}`` (empty: none);
     one that does not apply is a problem."""
     out: dict[str, Any] = {}
@@ -422,6 +423,10 @@ def _learning_remedies(problems: list[str], ctrl: Controller, sim: SimOptions, l
     if "freeze_when_saturated" in out and limit is None:
         problems.append("freeze_when_saturated needs a torque limit (the torque_limit option or the scenario's "
                         "torque_limit): without one no torque saturates and learning is never frozen")
+    if "L_dot" in lyapunov:  # the generated L_dot is the derivative along the derived (unmodified) law
+        problems.append(f"lyapunov L_dot is the derivative of L along the derived learning law, not along the law "
+                        f"modified by {', '.join(out)}: record L only (lyapunov = ['L']); the modified law's "
+                        "L_dot is the subject of the verify section 'learning-law remedies'")
     return out
 
 
