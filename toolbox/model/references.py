@@ -422,6 +422,43 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
 _SUBDIV = 32  # arc-length / heading table intervals per spline segment
 
 
+def _solve_tridiagonal(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``x`` with ``lower[i] x[i-1] + diag[i] x[i] + upper[i] x[i+1] = rhs[i]`` (``lower[0]`` and
+    ``upper[-1]`` are ignored): LAPACK's banded solver, O(n)."""
+    from scipy.linalg import solve_banded
+
+    n = len(diag)
+    ab = np.zeros((3, n))
+    ab[0, 1:] = upper[:-1]
+    ab[1] = diag
+    ab[2, :-1] = lower[1:]
+    return solve_banded((1, 1), ab, rhs)
+
+
+def _solve_cyclic_tridiagonal(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray,
+                              rhs: np.ndarray) -> np.ndarray:
+    """As :func:`_solve_tridiagonal` with the corners ``A[0, n-1] = lower[0]`` and
+    ``A[n-1, 0] = upper[-1]`` (a periodic spline): Sherman-Morrison on the banded solve, O(n)."""
+    n = len(diag)
+    if n <= 3:  # the corners overlap the band: a dense solve is exact and tiny
+        A = np.diag(diag).astype(float)
+        for i in range(n):
+            A[i, (i - 1) % n] += lower[i]
+            A[i, (i + 1) % n] += upper[i]
+        return np.linalg.solve(A, rhs)
+    gamma = -diag[0]
+    d = diag.astype(float).copy()
+    d[0] -= gamma
+    d[-1] -= upper[-1] * lower[0] / gamma
+    u = np.zeros(n)
+    u[0], u[-1] = gamma, upper[-1]
+    y = _solve_tridiagonal(lower, d, upper, np.column_stack([rhs, u]))
+    x, z = y[:, :-1], y[:, -1]
+    v_last = lower[0] / gamma  # v = [1, 0, ..., 0, lower[0] / gamma]
+    factor = (x[0] + v_last * x[-1]) / (1.0 + z[0] + v_last * z[-1])
+    return x - z[:, None] * factor[None, :]
+
+
 @dataclass(frozen=True)
 class Waypoints(Reference):
     """A C2 cubic spline through ``points`` travelled at constant ``speed``.
@@ -511,27 +548,17 @@ class Waypoints(Reference):
         n = len(h)  # number of segments
         knots = np.concatenate([[0.0], np.cumsum(h)])
         delta = np.diff(nodes, axis=0) / h[:, None]
+        # second derivatives M at the knots: a tridiagonal system (cyclic when closed), solved
+        # in O(n) banded form (a dense solve is O(n^3) time and O(n^2) memory: 20,000 waypoints
+        # took minutes and 3 GB); diagonally dominant, so it is well conditioned
+        rhs = 6 * (delta[1:] - delta[:-1]) if not closed else 6 * (delta - np.roll(delta, 1, axis=0))
         if closed:
-            A = np.zeros((n, n))
-            rhs = np.zeros((n, 2))
-            for i in range(n):
-                hm, hi = h[i - 1], h[i]
-                A[i, (i - 1) % n] += hm
-                A[i, i] += 2 * (hm + hi)
-                A[i, (i + 1) % n] += hi
-                rhs[i] = 6 * (delta[i] - delta[i - 1])
-            M = np.linalg.solve(A, rhs)
+            M = _solve_cyclic_tridiagonal(np.roll(h, 1), 2 * (np.roll(h, 1) + h), h, rhs)
             M = np.vstack([M, M[:1]])
         else:
-            A = np.zeros((n + 1, n + 1))
-            rhs = np.zeros((n + 1, 2))
-            A[0, 0] = A[n, n] = 1.0
-            for i in range(1, n):
-                A[i, i - 1] = h[i - 1]
-                A[i, i] = 2 * (h[i - 1] + h[i])
-                A[i, i + 1] = h[i]
-                rhs[i] = 6 * (delta[i] - delta[i - 1])
-            M = np.linalg.solve(A, rhs)
+            M = np.zeros((n + 1, 2))  # natural spline: M_0 = M_n = 0
+            if n > 1:
+                M[1:n] = _solve_tridiagonal(h[:-1], 2 * (h[:-1] + h[1:]), h[1:], rhs)
         coef = np.empty((n, 4, 2))  # p = c0 + c1 s + c2 s^2 + c3 s^3, s = u - knot_i
         coef[:, 0] = nodes[:-1]
         coef[:, 1] = delta - h[:, None] * (2 * M[:-1] + M[1:]) / 6
