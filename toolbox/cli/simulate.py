@@ -20,7 +20,9 @@ records the SHA-256 of the ``result.npz`` it belongs to and is moved into place
 after it, so even a kill between the two moves leaves a mismatch that
 ``sha256sum DIR/result.npz`` detects.  The metrics are printed to stdout either way
 (JSON; non-finite numbers as ``null``, :mod:`toolbox.core.jsonio`).  ``--dt`` and
-``--set dt=`` together are an error (give one).  A diverging run is not an error: its metrics
+``--set dt=`` together are an error (give one).  A plausibility warning of the scenario (e.g. a
+step coarse against the loop's fastest time constant: docs/scenario-format.md) is printed to
+stderr as ``warning: ...`` and recorded in ``metrics.json`` (``settings.warnings``).  A diverging run is not an error: its metrics
 say so (exit code 0); bad input exits with 2.
 """
 from __future__ import annotations
@@ -203,6 +205,8 @@ def run(args) -> int:
             doc["result"] = {"file": "result.npz", "sha256": _file_digest(npz)}
             stage.write_json("metrics.json", doc, indent=2)
     print(jsonio.dumps(metrics, indent=2))
+    for warning in result.settings.get("warnings", ()):  # also in metrics.json (settings.warnings)
+        print(f"warning: {warning}", file=sys.stderr)
     if result.solver is not None:
         rec = _solver_record(result)
         print(f"solver: {rec['solver']} ({rec['method']}), {rec['n_solves']} solves, {rec['n_failed']} failed"

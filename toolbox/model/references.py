@@ -764,7 +764,15 @@ def _angle(problems: list[str], spec: Mapping, key: str, *, required: bool, defa
         val = _number(problems, spec, deg_key)
         return None if val is None else math.radians(val)
     if key in spec:
-        return _number(problems, spec, key)
+        val = _number(problems, spec, key)
+        if val is not None:  # plausibility: more than a full turn in radians is degrees given in radians
+            from toolbox.model.plausibility import radian_angle_problem
+
+            bad = radian_angle_problem(key, val, degree_key=deg_key)
+            if bad is not None:
+                problems.append(bad)
+                return None
+        return val
     if required:
         problems.append(f"missing key {key!r} (or {deg_key!r})")
     return default

@@ -35,6 +35,11 @@ stores the rounded time (``payload.time`` etc. and :meth:`Scenario.to_dict`) and
 ``notes`` records the change.  Overrides are applied to the values as given
 (before rounding), so changing ``dt`` re-rounds from the requested time.
 
+Plausibility (:mod:`toolbox.model.plausibility`): legal numbers that are almost certainly
+wrong -- an angle of more than a full turn in a radian key, a step ``dt`` longer than the
+closed loop's fastest time constant -- are problems like any other; a step merely coarse
+against it is recorded in ``warnings`` (a run carries them in ``settings["warnings"]``).
+
 TOML layout (all tables required unless marked optional)::
 
     name = "line"                # optional: defaults to the file name
@@ -68,6 +73,7 @@ from toolbox.core.checks import MAX_NESTING, nesting_depth, show
 from toolbox.errors import UsageError
 from toolbox.model import fierro_lewis as FLS
 from toolbox.model import nmpc_settings as NMS
+from toolbox.model import plausibility
 from toolbox.model.references import Reference, ReferenceSpecError, Waypoints, reference_from_spec
 
 __all__ = [
@@ -374,6 +380,10 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
     if init is not None:
         vals = {k: c.number(init, k, "initial", default=0.0 if k in ("v", "omega") else None)
                 for k in ("x", "y", "theta", "v", "omega")}
+        if vals["theta"] is not None:
+            bad_angle = plausibility.radian_angle_problem("initial.theta", vals["theta"])
+            if bad_angle is not None:
+                c.add(bad_angle)
         if all(v is not None for v in vals.values()):
             initial = InitialState(**vals)
 
@@ -493,6 +503,13 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
     nm_tbl = sub("nmpc")
     nmpc = NMS.parse_nmpc_table(nm_tbl, c.problems) if nm_tbl is not None else None
 
+    # plausibility (toolbox.model.plausibility): the step against the loop's fastest time constant
+    warnings: list[str] = []
+    if grid_ok:  # with every problem found elsewhere (its inputs are None where they have problems)
+        bad, warnings = plausibility.step_findings(dt=dt, gains=gains, params=params, payload=payload,
+                                                   reference=reference)
+        c.problems.extend(bad)
+
     if c.problems:
         return None, c.problems
     fields = dict(
@@ -501,7 +518,7 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
         payload=payload, noise=noise, torque_limit=torque_limit, extra_params=extra_params,
         fierro_lewis=fierro_lewis, nmpc=nmpc,
     )
-    return {"fields": fields, "notes": tuple(notes), "reference": reference}, []
+    return {"fields": fields, "notes": tuple(notes), "warnings": tuple(warnings), "reference": reference}, []
 
 
 # --------------------------------------------------------------------------- scenario
@@ -535,6 +552,8 @@ class Scenario:
     #: ``[nmpc]``: settings of the NMPC controllers (None: their defaults)
     nmpc: NMS.NMPCSettings | None = None
     notes: tuple[str, ...] = field(default=(), compare=False)
+    #: plausibility warnings (toolbox.model.plausibility): legal values that are probably not meant
+    warnings: tuple[str, ...] = field(default=(), compare=False)
     source: str | None = field(default=None, compare=False)
     reference: Reference = field(init=False, repr=False, compare=False)
     _input: dict = field(default=None, repr=False, compare=False)  # the values as given (before rounding)
@@ -547,6 +566,7 @@ class Scenario:
         for key, val in parsed["fields"].items():
             object.__setattr__(self, key, val)  # normalised values (floats, tuples, rounded times)
         object.__setattr__(self, "notes", tuple(dict.fromkeys((*self.notes, *parsed["notes"]))))
+        object.__setattr__(self, "warnings", parsed["warnings"])
         object.__setattr__(self, "reference", parsed["reference"])
         object.__setattr__(self, "_input", copy.deepcopy(raw))
 
@@ -643,6 +663,7 @@ class Scenario:
                 "event_time": self.event_time,
                 "events": [[t, label] for t, label in self.events],
                 "notes": list(self.notes),
+                "warnings": list(self.warnings),
                 "source": self.source,
                 "reference": jsonio.to_jsonable(self.reference.to_spec()),
             }
@@ -734,7 +755,7 @@ def _build(data: Mapping, *, source: str | None, label: str | None = None, owned
     raw = dict(data) if owned else copy.deepcopy(dict(data))
     scn = object.__new__(Scenario)
     values = {**parsed["fields"], "source": source, "reference": parsed["reference"], "_input": raw,
-              "notes": tuple(dict.fromkeys(parsed["notes"]))}
+              "notes": tuple(dict.fromkeys(parsed["notes"])), "warnings": parsed["warnings"]}
     for f in dataclass_fields(Scenario):
         if f.name in values:
             object.__setattr__(scn, f.name, values[f.name])

@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import Any, Mapping
 
 from toolbox.core import checks
+from toolbox.model import plausibility
 from toolbox.model.scenario import _on_grid
 
 __all__ = ["FAST_KEYS", "fast_overrides"]
@@ -22,11 +23,13 @@ __all__ = ["FAST_KEYS", "fast_overrides"]
 #: scenario keys a variation can set without rebuilding the scenario (``Context.bind(fast=True)``):
 #: key -> (table attribute, sub-table attribute or "", field, the validator's rule). Rules, as in
 #: :func:`toolbox.model.scenario._parse`: ">0", ">=0", "" (any finite number), "event" (an event
-#: time: finite, 0 <= t <= T, rounded to the step grid, its step <= N)
+#: time: finite, 0 <= t <= T, rounded to the step grid, its step <= N), "angle" (radians, |v| <= 2 pi:
+#: :func:`toolbox.model.plausibility.radian_angle_problem`)
 FAST_KEYS: dict[str, tuple[str, str, str, str]] = {
     **{f"params.{n}": ("params", "", n, ">0") for n in ("m", "I", "R", "r")},
     "params.d": ("params", "", "d", ""),
-    **{f"initial.{n}": ("initial", "", n, "") for n in ("x", "y", "theta", "v", "omega")},
+    **{f"initial.{n}": ("initial", "", n, "") for n in ("x", "y", "v", "omega")},
+    "initial.theta": ("initial", "", "theta", "angle"),
     **{f"gains.{n}": ("gains", "", n, ">0") for n in ("k1", "k2", "k3")},
     "friction.f1": ("friction", "", "f1", ">=0"),
     "friction.f2": ("friction", "", "f2", ">=0"),
@@ -55,7 +58,8 @@ def fast_overrides(tmpl, var: Mapping[str, Any]):
     for key, value in var.items():
         table, sub, name, rule = FAST_KEYS[key]
         v = checks.as_float(value)
-        if v is None or (rule == ">0" and not v > 0) or (rule == ">=0" and not v >= 0):
+        if v is None or (rule == ">0" and not v > 0) or (rule == ">=0" and not v >= 0) \
+                or (rule == "angle" and abs(v) > plausibility.TWO_PI):
             return None
         if notes:
             label = f"{key} = "
@@ -92,13 +96,24 @@ def fast_overrides(tmpl, var: Mapping[str, Any]):
             return None
         inner = _replaced(inner, values)
         new_parts[table] = _replaced(obj, {sub: inner}) if sub else inner
+    warnings = tmpl.warnings
+    if _STEP_TABLES.intersection(new_parts):  # the step rule's inputs changed: the validator's rule again
+        bad, warnings = plausibility.step_findings(
+            dt=tmpl.dt, gains=new_parts.get("gains", tmpl.gains), params=new_parts.get("params", tmpl.params),
+            payload=new_parts.get("payload", tmpl.payload), reference=tmpl.reference)
+        if bad:
+            return None
+        warnings = tuple(warnings)
     out = _replaced(tmpl, new_parts, validate=False)
     object.__setattr__(out, "notes", tuple(dict.fromkeys(notes)))
+    object.__setattr__(out, "warnings", warnings)
     object.__setattr__(out, "_input", raw)
     return out
 
 
 _KEY_PARTS = {k: tuple(k.split(".")) for k in FAST_KEYS}
+#: the tables whose values enter the step rule (toolbox.model.plausibility.step_findings)
+_STEP_TABLES = frozenset(("gains", "params", "payload"))
 
 
 def _replaced(obj, values: Mapping[str, Any], *, validate: bool = True):

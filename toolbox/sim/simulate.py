@@ -659,6 +659,8 @@ def _result(prep: _Prepared, lay, Y: np.ndarray, reference: np.ndarray, meta: di
     settings["n_instructions"] = meta.get("n_instructions")
     settings["engine"] = meta.get("engine", "casadi")
     settings["timing"] = timing
+    if scn.warnings:  # plausibility warnings of the scenario (toolbox.model.plausibility); absent when none
+        settings["warnings"] = list(scn.warnings)
     return SimulationResult(
         scenario=scn.name, controller=prep.controller.name, t=t, q=col("q")[:, :3], nu=col("nu"),
         W=col("W"), tau=col("tau")[: t.size - 1], reference=reference, vc=col("vc"), extras=extras,

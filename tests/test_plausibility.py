@@ -1,0 +1,173 @@
+"""Plausibility checks (docs/scenario-format.md, "Plausibility checks"; toolbox.model.plausibility):
+legal numbers that are almost certainly wrong are errors naming every problem at once, a merely
+coarse step is a warning recorded in the scenario, the run's settings and metrics.json; the fast
+binding of campaign samples applies the same rules; the committed scenarios and campaign specs
+raise none of them."""
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from toolbox.design.gains import kinematic_closed_loop
+from toolbox.model import plausibility as P
+from toolbox.model.scenario import ScenarioError, load_scenario
+from toolbox.model.scenario_fast import fast_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _problems(scn, overrides) -> list[str]:
+    with pytest.raises(ScenarioError) as exc:
+        scn.with_overrides(overrides)
+    return exc.value.problems
+
+
+# ----------------------------------------------------------------------------- angles
+
+
+@pytest.mark.parametrize("key, value, scenario", [
+    ("initial.theta", 90, "line"),
+    ("initial.theta", -7.0, "circle"),
+])
+def test_degrees_in_the_initial_heading_are_refused(key, value, scenario):
+    probs = _problems(load_scenario(scenario), {key: value})
+    assert len(probs) == 1 and probs[0].startswith(f"{key} = {float(value)!r}") and "2 pi" in probs[0]
+
+
+@pytest.mark.parametrize("scenario, spec", [
+    ("line", {"reference.heading_deg": None, "reference.heading": 25.56}),
+    ("circle", {"reference.start": None, "reference.start_angle": -90.0}),
+    ("ellipse", {"reference.start": None, "reference.start_angle": 270.0}),
+])
+def test_degrees_in_a_radian_reference_key_are_refused_with_the_degree_key_named(scenario, spec):
+    probs = _problems(load_scenario(scenario), spec)
+    key = [k for k, v in spec.items() if v is not None][0].split(".")[1]
+    assert any(f"{key} = " in p and f"{key}_deg" in p for p in probs), probs
+
+
+def test_a_full_turn_is_still_an_angle():
+    scn = load_scenario("line")
+    for theta in (P.TWO_PI, -P.TWO_PI, 6.0):
+        assert scn.with_overrides({"initial.theta": theta}).initial.theta == theta
+    assert not math.isclose(np.nextafter(P.TWO_PI, 7.0), P.TWO_PI, rel_tol=0, abs_tol=0)
+    _problems(scn, {"initial.theta": float(np.nextafter(P.TWO_PI, 7.0))})
+
+
+# ----------------------------------------------------------------------------- the step
+
+
+def test_a_step_longer_than_the_fastest_time_constant_is_an_error_named_with_the_others():
+    """dt = 1 s ran silently (exit 0); line: lam = K4[1] / I = 18 / 5 = 3.6 1/s, so dt lam = 3.6."""
+    probs = _problems(load_scenario("line"), {"dt": 1.0, "initial.theta": 90})
+    assert len(probs) == 2
+    step = [p for p in probs if p.startswith("dt = 1.0")]
+    assert step and "dt * lam = 3.6 > 1" in step[0] and "K4[1] / I = 18 / 5" in step[0]
+
+
+def test_a_coarse_step_is_a_warning_not_an_error():
+    scn = load_scenario("circle").with_overrides({"dt": 0.2, "T": 2.0})  # dt lam = 0.72
+    assert len(scn.warnings) == 1 and "dt * lam = 0.72 > 0.5" in scn.warnings[0]
+    assert scn.to_dict(derived=True)["derived"]["warnings"] == list(scn.warnings)
+    fine = load_scenario("circle").with_overrides({"dt": 0.05, "T": 2.0})  # dt lam = 0.18
+    assert fine.warnings == ()
+
+
+def test_a_payload_drop_counts_with_the_lighter_robot():
+    """ellipse: I = 5 before, 3.75 after its payload drop: lam = 18 / 3.75 = 4.8 1/s."""
+    scn = load_scenario("ellipse")
+    ok = scn.with_overrides({"dt": 0.2})  # 0.2 * 4.8 = 0.96: a warning
+    assert ok.warnings and "K4[1] / I = 18 / 3.75" in ok.warnings[0]
+    assert "dt * lam = 1.01 > 1" in _problems(scn, {"dt": 0.21})[0]  # 0.21 * 4.8 = 1.008
+
+
+def test_the_kinematic_rate_is_the_fastest_linearised_pole():
+    """At omega_r = 0 the kinematic estimate is exact: the largest |eigenvalue| of the linearised
+    loop A0 + B0 K(k) (toolbox.design.gains, an independent matrix route)."""
+    rng = np.random.default_rng(19)
+    for _ in range(50):
+        k1, k2, k3 = rng.uniform(0.1, 20.0, 3)
+        v_r, d = rng.uniform(0.05, 3.0), rng.uniform(-0.3, 0.3)
+        lam, _what = P.fastest_rate(k1=k1, k2=k2, k3=k3, K4=(1e-9, 1e-9), m=1.0, I=1.0, d=d, v_r=v_r)
+        exact = np.abs(np.linalg.eigvals(kinematic_closed_loop(k1, k2, k3, v_r, 0.0, d))).max()
+        assert lam == pytest.approx(exact, rel=1e-9)
+
+
+@pytest.mark.slow
+def test_the_estimate_is_within_a_factor_two_of_the_exact_closed_loop():
+    """Against the exact linearisation of the whole closed loop (kinematic + velocity loop, SymPy
+    Jacobians; toolbox.design.linearize), paper model at d = 0: the documented estimate
+    diag(m, I) for Mbar, no coupling, is within a factor 2 of the fastest |pole|."""
+    from toolbox.design.linearize import linearize
+    from toolbox.model.scenario import RobotParams
+
+    rng = np.random.default_rng(5)
+    for _ in range(6):
+        k1, k2, k3 = rng.uniform(0.5, 5.0, 3)
+        K4 = tuple(rng.uniform(1.0, 50.0, 2))
+        m, I, v_r = rng.uniform(1.0, 20.0), rng.uniform(0.1, 10.0), rng.uniform(0.1, 2.0)  # noqa: E741
+        lin = linearize("closed", v_r=v_r, gains={"k1": k1, "k2": k2, "k3": k3, "K4": list(K4)},
+                        params=RobotParams(m, I, 0.5, 0.05, 0.0), model="paper")
+        exact = np.abs(np.linalg.eigvals(lin.A)).max()
+        lam, _ = P.fastest_rate(k1=k1, k2=k2, k3=k3, K4=K4, m=m, I=I, d=0.0, v_r=v_r)
+        assert 0.5 <= lam / exact <= 2.0, (lam, exact)
+
+
+def test_control_period_and_dt_longer_than_the_run_are_errors():
+    from toolbox.errors import UsageError
+    from toolbox.sim.simulate import simulate
+
+    with pytest.raises(ScenarioError, match="must not exceed T"):
+        load_scenario("circle").with_overrides({"T": 0.01, "dt": 0.02})
+    with pytest.raises(UsageError, match="control_period = 0.05 must not exceed the run's length"):
+        simulate(scenario="circle", controller="nn", overrides={"T": 0.01}, control_period=0.05)
+
+
+# ----------------------------------------------------------------------------- the fast binding
+
+
+def test_the_fast_binding_applies_the_same_rules():
+    scn = load_scenario("line")
+    for var in ({"initial.theta": 90.0}, {"params.I": 0.01, "params.m": 10.0}, {"gains.k1": 3000.0}):
+        assert fast_overrides(scn, var) is None, var  # the full route then names the problem
+        _problems(scn, var)
+    coarse = load_scenario("line").with_overrides({"dt": 0.01})  # lam 3.6: dt lam = 0.036
+    var = {"params.I": 0.3}  # lam = 60: dt lam = 0.6, a warning
+    fast = fast_overrides(coarse, var)
+    assert fast is not None and fast.warnings == coarse.with_overrides(var).warnings != ()
+    back = fast_overrides(fast, {"params.I": 5.0})
+    assert back is not None and back.warnings == ()
+
+
+# ----------------------------------------------------------------------------- what is committed
+
+
+@pytest.mark.parametrize("source", ["line", "circle", "ellipse", str(ROOT / "examples/robots/tool_point_route.toml")])
+def test_committed_scenarios_raise_no_warning(source):
+    assert load_scenario(source).warnings == ()
+
+
+@pytest.mark.parametrize("spec", sorted(p.name for p in (ROOT / "campaigns").glob("*.toml")))
+def test_committed_campaigns_and_their_samples_raise_no_warning(spec):
+    from toolbox.studies.campaign import draws, load_spec, variations
+
+    campaign = load_spec(ROOT / "campaigns" / spec, runs=64)
+    for index, plan in enumerate(campaign.scenarios):
+        base = plan.scenario()
+        assert base.warnings == ()
+        _, values = draws(campaign, index)
+        for var in variations(values, range(64)):
+            scn = fast_overrides(base, var) or base.with_overrides(var)
+            assert scn.warnings == ()
+
+
+def test_simulate_prints_and_records_a_warning(tmp_path, run_cli):
+    run = run_cli(["simulate", "--scenario", "circle", "--controller", "kinematic", "--dt", "0.2", "--set", "T=0.4",
+                   "--out", tmp_path])
+    assert run.code == 0, run.stderr
+    assert "warning: dt = 0.2 s against the closed loop's fastest time constant" in run.stderr
+    doc = json.loads((tmp_path / "metrics.json").read_text())
+    assert len(doc["settings"]["warnings"]) == 1 and "dt * lam = 0.72" in doc["settings"]["warnings"][0]
+    quiet = run_cli(["simulate", "--scenario", "circle", "--controller", "kinematic", "--set", "T=0.05"])
+    assert quiet.code == 0 and "warning" not in quiet.stderr
