@@ -199,7 +199,53 @@ def reference_markdown() -> str:
             (row.required, row.type, row.unit, row.default or "-", row.meaning)) + " |")
     lines += ["", "`reference[TYPE].KEY`: the keys of the reference table when `type = \"TYPE\"`; which of",
               "them are required is stated in the meaning (e.g. `speed` or `duration`).", ""]
+    lines += PLAUSIBILITY_SECTION
     return "\n".join(lines)
+
+
+#: the "Plausibility checks" section of docs/scenario-format.md (the rules of toolbox.model.plausibility)
+PLAUSIBILITY_SECTION = [
+    "## Plausibility checks",
+    "",
+    "Legal numbers that are almost certainly wrong.  Each rule is a closed form of the scenario's own",
+    "numbers (IEEE `+ * / sqrt` and comparisons, never a computed trajectory; only the largest speed of",
+    "an ellipse or figure eight is sampled through sin/cos, whose last bit may differ between CPUs:",
+    "~1e-16 relative on λ), applied when a scenario is read or changed (`--set`, overrides) and to",
+    "every campaign sample (`toolbox/model/plausibility.py`).  An *error* is reported with every other",
+    "problem (exit code 2); a *warning* is printed by `simulate` (`warning: ...` on stderr) and recorded",
+    "in `Scenario.warnings`, in the run's `settings[\"warnings\"]` and so in `metrics.json`.",
+    "",
+    "| rule | threshold | kind | why |",
+    "|---|---|---|---|",
+    "| an angle in a radian key (`initial.theta`, `reference.heading`, `reference.start_angle`, "
+    "`reference.phase`) | \\|angle\\| > 2π | error | more than a full turn is not meant; degrees given in a "
+    "radian key are (`theta = 90`); the message names the `_deg` key where there is one |",
+    "| `dt` against the closed loop's fastest time constant 1/λ | dt·λ > 1 | error | the step is longer "
+    "than the fastest mode's time constant: RK4's amplification on it is off by > 2 % per step, unstable "
+    "beyond dt·λ = 2.79; no result of such a run describes the controller |",
+    "| the same | dt·λ > 0.5 | warning | the fastest mode is integrated coarsely (~1e-3 relative error "
+    "per step); the message gives the dt that resolves it (dt·λ ≤ 0.1) |",
+    "| `T` against `dt` | dt > T | error | not one step (since the format's first version) |",
+    "| `T` against the control period (`control_period`, `nmpc.control_period`) | period > T | error | not "
+    "one control period (checked when the run is bound to its controller) |",
+    "",
+    "λ [1/s] is the fastest rate of the closed loop linearised about the reference, from the gains:",
+    "",
+    "* the kinematic loop (21) at ω_r = 0 (closed forms in `toolbox/design/gains.py`): the pole k1 and",
+    "  the roots of s² + v_r (k3 + d k2) s + k2 v_r² (their exact magnitudes), with v_r the",
+    "  reference's largest speed (its `speed`; ellipse and figure eight: the maximum over one lap,",
+    "  1025 samples);",
+    "* the velocity loop M̄ ė_c = −K4 e_c: K4[0]/m and K4[1]/I, i.e. M̄ estimated as diag(m, I)",
+    "  (exact for the `paper` model at d = 0), with the smaller mass and inertia of a payload drop.",
+    "",
+    "λ = max of these.  It is an estimate, not a bound: against the exact linearisation of the whole",
+    "loop (`toolbox/design/linearize.py`, paper model) it is within a factor 2 (tested).  Not counted:",
+    "the robust term's slope k_d/ε (an option, not a scenario key), friction and torque limits (they",
+    "slow the loop), a user model's inertia beyond `m` and `I`.  The rule uses the scenario's gains",
+    "whichever controller runs.  The committed scenarios sit at dt·λ ≤ 0.005 (line, circle, ellipse)",
+    "and 0.25 (`examples/robots/tool_point_route.toml`).",
+    "",
+]
 
 
 def template_toml(name: str = "line") -> str:
