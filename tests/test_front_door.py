@@ -30,6 +30,7 @@ PUBLIC = {
     "UsageError": "toolbox.errors",
     "resolve_model": "toolbox.model.loader",
     "run_campaign": "toolbox.studies.campaign",
+    "examples_dir": "toolbox.model.examples",
 }
 
 

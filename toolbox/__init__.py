@@ -19,7 +19,8 @@ Everything a user needs for a simulation is one attribute away::
 * ``resolve_model(ref)``: a model reference (registry name, ``RobotModel``, ``module:function``,
   ``path/to/robot.py:function``) checked and made usable as ``plant_model=``/``controller_model=``
   (:mod:`toolbox.model.loader`); ``run_campaign(spec, ...)``: a robustness campaign
-  (:mod:`toolbox.studies.campaign`);
+  (:mod:`toolbox.studies.campaign`); ``examples_dir()``: the checkout's ``examples/`` folder, for
+  referring to the shipped example robots and scenarios from any directory (:mod:`toolbox.model.examples`);
 * ``UsageError``: bad user input, a ``ValueError`` naming every problem (:mod:`toolbox.errors`).
 
 Importing :mod:`toolbox` is cheap: nothing of the toolbox is imported until a name is first
@@ -47,6 +48,7 @@ _EXPORTS: dict[str, str] = {
     "UsageError": "toolbox.errors",
     "resolve_model": "toolbox.model.loader",
     "run_campaign": "toolbox.studies.campaign",
+    "examples_dir": "toolbox.model.examples",
 }
 
 __all__ = list(_EXPORTS)

@@ -104,7 +104,9 @@ def resolve_inputs(args, checks) -> dict[str, Path | None]:
         elif raw.strip().lower() == "none":
             got[flag] = None
         elif raw == "" or not Path(raw).is_file():
-            checks.add(f"{flag} {raw!r}: no such file ({what})")
+            from toolbox.core.checks import missing_path
+
+            checks.add(f"{missing_path(flag, raw)} ({what})")
             got[flag] = None
         else:
             got[flag] = Path(raw)
@@ -144,7 +146,9 @@ def run(args) -> int:
     cost = None
     if args.cost is not None:
         if args.cost == "" or not Path(args.cost).is_file():
-            checks.add(f"--cost {args.cost!r}: no such file (the bench's compute-cost.json: make bench)")
+            from toolbox.core.checks import missing_path
+
+            checks.add(f"{missing_path('--cost', args.cost)} (the bench's compute-cost.json: make bench)")
         else:
             try:
                 cost = load_compute_cost(args.cost)

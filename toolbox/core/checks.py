@@ -31,6 +31,8 @@ __all__ = [
     "one_of",
     "nesting_depth",
     "show",
+    "missing_path",
+    "cwd_note",
 ]
 
 #: Deepest nesting of tables/lists accepted in a scenario or an option value.
@@ -175,3 +177,27 @@ def nesting_depth(value: Any, limit: int = MAX_NESTING) -> int:
         deepest = max(deepest, depth)
         stack.extend((child, depth) for child in children)
     return deepest
+
+
+
+def cwd_note(raw: Any) -> str:
+    """`` (relative to the current directory /x/y)`` for a relative path the user gave, else ``""``:
+    every path a user gives is taken from the current working directory, as by any Unix tool
+    (never from the toolbox's checkout), and a message about a missing one says which it was."""
+    import os
+
+    try:
+        if isinstance(raw, (str, os.PathLike)) and not os.path.isabs(os.fspath(raw)):
+            return f" (relative to the current directory {os.getcwd()})"
+    except (OSError, ValueError):  # a removed working directory, an embedded NUL byte
+        pass
+    return ""
+
+
+def missing_path(label: str, raw: Any, what: str = "file") -> str:
+    """The message for a path the user gave that is not there: ``LABEL 'path': no such WHAT``
+    and, for a relative path, the directory it was taken from (:func:`cwd_note`)."""
+    import os
+
+    text = show(os.fspath(raw)) if isinstance(raw, (str, os.PathLike)) else show(raw)
+    return f"{label} {text}: no such {what}{cwd_note(raw)}"

@@ -335,8 +335,8 @@ def gains_vector(gains: Any, model: str = "paper") -> np.ndarray:
         except (TypeError, ValueError):
             problems.append(f"gain {key} must be {length} numbers, got {val!r}")
             return [math.nan] * length
-        if arr.size == 1:
-            arr = np.repeat(arr, length)
+        if arr.size == 1 or (arr.size != length and arr.size > 1 and np.all(arr == arr[0])):
+            arr = np.repeat(arr[:1], length)  # equal entries broadcast to the model's count, as in simulate
         if arr.size != length or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
             problems.append(f"gain {key} must be {length} finite numbers > 0, got {val!r}")
             return [math.nan] * length

@@ -14,7 +14,8 @@ a :class:`derivation.model.RobotModel`
 ``"package.module:function"`` / ``"path/to/robot.py:function"``
     the factory ``function()`` (no arguments) imported from the module or executed from
     the file (relative to the working directory), which must return a RobotModel; then as
-    above.  ``"path/to/robot.py"`` alone means its function ``robot``.
+    above.  ``"path/to/robot.py"`` alone (or a :class:`pathlib.Path` to it) means its function
+    ``robot``.  The shipped examples: ``toolbox.examples_dir() / "robots" / "pioneer.py"``.
 
 Python references are accepted only from the command line and the Python API
 (``allow_code=True``, the default); a scenario file never names a model (a shared
@@ -30,6 +31,7 @@ Every problem is a :class:`ModelReferenceError` (a :class:`~toolbox.errors.Usage
 """
 from __future__ import annotations
 
+import os
 from typing import Any, Mapping
 
 from toolbox.codegen import keys
@@ -74,6 +76,8 @@ def load_model(ref: Any, *, allow_code: bool = True):
     """The checked :class:`~derivation.model.RobotModel` of a reference (see the module doc)."""
     if _is_robot_model(ref):
         return _check(ref, "the RobotModel given")
+    if isinstance(ref, os.PathLike):  # a model file as a Path: its function ``robot``
+        ref = os.fspath(ref)
     if not isinstance(ref, str) or not ref:
         raise ModelReferenceError(f"a model must be a name, a 'module:function' / 'file.py:function' reference "
                                   f"or a RobotModel, got {type(ref).__name__}")

@@ -790,7 +790,7 @@ def _resolve(name_or_path: str | Path) -> Path:
         except (OSError, ValueError):  # e.g. an embedded NUL byte, a name too long
             is_file = False
         if not is_file:
-            raise ScenarioError(f"no scenario file {str(path)!r}")
+            raise ScenarioError(f"no scenario file {show(str(path))}{checks.cwd_note(name_or_path)}")
         return path
     names = list_scenarios()
     if name_or_path not in names:

@@ -224,6 +224,12 @@ def _read_spec(source) -> tuple[dict, Path | None, str]:
         return copy.deepcopy(dict(source)), None, "<spec>"
     path = Path(os.fspath(source))
     try:
+        missing = not path.exists()
+    except (OSError, ValueError):
+        missing = True
+    if missing:  # the path as given and the directory a relative one is taken from
+        raise UsageError(checks.missing_path("campaign spec", source))
+    try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise UsageError(f"campaign spec {str(path)!r}: cannot read it ({getattr(exc, 'strerror', None) or exc})"
