@@ -58,28 +58,51 @@ def test_a_full_turn_is_still_an_angle():
 # ----------------------------------------------------------------------------- the step
 
 
-def test_a_step_longer_than_the_fastest_time_constant_is_an_error_named_with_the_others():
-    """dt = 1 s ran silently (exit 0); line: lam = K4[1] / I = 18 / 5 = 3.6 1/s, so dt lam = 3.6."""
-    probs = _problems(load_scenario("line"), {"dt": 1.0, "initial.theta": 90})
+def test_a_step_longer_than_the_kinematic_time_constant_is_an_error_named_with_the_others():
+    """circle with k1 = 10: lam = k1 = 10 1/s, dt = 0.2 s gives dt lam = 2 (checked with the scenario)."""
+    probs = _problems(load_scenario("circle"), {"gains.k1": 10.0, "dt": 0.2, "initial.theta": 90})
     assert len(probs) == 2
+    step = [p for p in probs if p.startswith("dt = 0.2")]
+    assert step and "dt * lam = 2 > 1" in step[0] and "the kinematic pole k1 = 10" in step[0]
+
+
+def test_dt_one_second_is_refused_by_the_velocity_loop():
+    """dt = 1 s ran silently (exit 0); line: lam = K4[1] / I = 18 / 5 = 3.6 1/s (the velocity loop,
+    checked when the run is bound to the built-in plant), so dt lam = 3.6; every problem at once."""
+    from toolbox.errors import UsageError
+    from toolbox.sim.simulate import simulate
+
+    over = {"dt": 1.0, "T": 2.0, "friction": None}
+    with pytest.raises(UsageError) as exc:
+        simulate(scenario="line", controller="nn", overrides=over, W0=[1.0, 2.0])
+    probs = exc.value.problems
     step = [p for p in probs if p.startswith("dt = 1.0")]
     assert step and "dt * lam = 3.6 > 1" in step[0] and "K4[1] / I = 18 / 5" in step[0]
+    assert any(p.startswith("W0 has 2 entries") for p in probs), probs
+    # the kinematic robot has no velocity loop: the same step is not refused for it; its kinematic
+    # loop (lam = k1 = 1 1/s, dt lam = 1) is only warned about
+    res = simulate(scenario="line", controller="ideal-kinematic", overrides=over)
+    assert len(res.settings["warnings"]) == 1 and "the kinematic pole k1 = 1" in res.settings["warnings"][0]
 
 
 def test_a_coarse_step_is_a_warning_not_an_error():
-    scn = load_scenario("circle").with_overrides({"dt": 0.2, "T": 2.0})  # dt lam = 0.72
-    assert len(scn.warnings) == 1 and "dt * lam = 0.72 > 0.5" in scn.warnings[0]
+    scn = load_scenario("circle").with_overrides({"gains.k1": 3.0, "dt": 0.2, "T": 2.0})  # dt k1 = 0.6
+    assert len(scn.warnings) == 1 and "dt * lam = 0.6 > 0.5" in scn.warnings[0]
     assert scn.to_dict(derived=True)["derived"]["warnings"] == list(scn.warnings)
-    fine = load_scenario("circle").with_overrides({"dt": 0.05, "T": 2.0})  # dt lam = 0.18
+    fine = load_scenario("circle").with_overrides({"dt": 0.05, "T": 2.0})  # dt lam = 0.05
     assert fine.warnings == ()
 
 
 def test_a_payload_drop_counts_with_the_lighter_robot():
     """ellipse: I = 5 before, 3.75 after its payload drop: lam = 18 / 3.75 = 4.8 1/s."""
-    scn = load_scenario("ellipse")
-    ok = scn.with_overrides({"dt": 0.2})  # 0.2 * 4.8 = 0.96: a warning
-    assert ok.warnings and "K4[1] / I = 18 / 3.75" in ok.warnings[0]
-    assert "dt * lam = 1.01 > 1" in _problems(scn, {"dt": 0.21})[0]  # 0.21 * 4.8 = 1.008
+    from toolbox.errors import UsageError
+    from toolbox.sim.simulate import simulate
+
+    with pytest.raises(UsageError) as exc:  # 0.21 * 4.8 = 1.008 (without the drop: 0.21 * 3.6 = 0.76)
+        simulate(scenario="ellipse", controller="kinematic", overrides={"T": 0.42, "payload.time": 0.21, "dt": 0.21})
+    assert any("dt * lam = 1.01 > 1" in p and "K4[1] / I = 18 / 3.75" in p for p in exc.value.problems)
+    res = simulate(scenario="ellipse", controller="kinematic", overrides={"T": 0.4, "payload.time": 0.2, "dt": 0.2})
+    assert len(res.settings["warnings"]) == 1 and "dt * lam = 0.96 > 0.5" in res.settings["warnings"][0]
 
 
 def test_the_kinematic_rate_is_the_fastest_linearised_pole():
@@ -129,25 +152,45 @@ def test_control_period_and_dt_longer_than_the_run_are_errors():
 
 def test_the_fast_binding_applies_the_same_rules():
     scn = load_scenario("line")
-    for var in ({"initial.theta": 90.0}, {"params.I": 0.01, "params.m": 10.0}, {"gains.k1": 3000.0}):
+    for var in ({"initial.theta": 90.0}, {"gains.k1": 3000.0}, {"gains.k3": 3000.0}):
         assert fast_overrides(scn, var) is None, var  # the full route then names the problem
         _problems(scn, var)
-    coarse = load_scenario("line").with_overrides({"dt": 0.01})  # lam 3.6: dt lam = 0.036
-    var = {"params.I": 0.3}  # lam = 60: dt lam = 0.6, a warning
+    coarse = load_scenario("line").with_overrides({"dt": 0.01})  # lam = k1 = 1: dt lam = 0.01
+    var = {"gains.k1": 60.0}  # dt lam = 0.6, a warning
     fast = fast_overrides(coarse, var)
     assert fast is not None and fast.warnings == coarse.with_overrides(var).warnings != ()
-    back = fast_overrides(fast, {"params.I": 5.0})
+    back = fast_overrides(fast, {"gains.k1": 1.0})
     assert back is not None and back.warnings == ()
+
+
+def test_a_campaign_sample_breaking_the_velocity_rule_is_named():
+    """The campaign's fast binding goes through the simulator's _bind: the velocity-loop rule too."""
+    from toolbox.errors import UsageError
+    from toolbox.sim.simulate import simulate_batch
+
+    with pytest.raises(UsageError) as exc:
+        simulate_batch(scenario="circle", controller="nn", overrides={"T": 0.2, "dt": 0.01},
+                       variations=[{"params.I": 5.0}, {"params.I": 0.1}])  # 18 / 0.1 * 0.01 = 1.8
+    assert any(p.startswith("variation 1") or "dt * lam = 1.8" in p for p in exc.value.problems), exc.value.problems
 
 
 # ----------------------------------------------------------------------------- what is committed
 
 
-@pytest.mark.parametrize("source", ["line", "circle", "ellipse", str(ROOT / "examples/robots/tool_point_route.toml")])
+@pytest.mark.parametrize("source", ["line", "circle", "ellipse", pytest.param(
+    str(ROOT / "examples/robots/tool_point_route.toml"), marks=pytest.mark.slow)])  # slow: derives the model
 def test_committed_scenarios_raise_no_warning(source):
+    from toolbox.sim.simulate import _prepare
+
     assert load_scenario(source).warnings == ()
+    for dt in (None, 0.01):  # as given, and as `study --quick` runs it
+        over = {} if dt is None else {"dt": dt}
+        models = {} if source in ("line", "circle", "ellipse") else \
+            dict.fromkeys(("plant_model", "controller_model"), str(ROOT / "examples/robots/tool_point.py"))
+        assert _prepare(source, "nn", overrides=over, **models).warnings == ()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("spec", sorted(p.name for p in (ROOT / "campaigns").glob("*.toml")))
 def test_committed_campaigns_and_their_samples_raise_no_warning(spec):
     from toolbox.studies.campaign import draws, load_spec, variations
@@ -160,6 +203,8 @@ def test_committed_campaigns_and_their_samples_raise_no_warning(spec):
         for var in variations(values, range(64)):
             scn = fast_overrides(base, var) or base.with_overrides(var)
             assert scn.warnings == ()
+            assert P.velocity_step_findings(dt=scn.dt, K4=scn.gains.K4, m=scn.params.m, I=scn.params.I,
+                                            payload=scn.payload) == ([], [])
 
 
 def test_simulate_prints_and_records_a_warning(tmp_path, run_cli):

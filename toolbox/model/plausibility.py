@@ -10,30 +10,31 @@ the same inputs give the same verdict on every CPU), applied by the scenario val
 ``reference.phase``): ``|angle| > 2 pi`` is an error (:func:`radian_angle_problem`): nobody means
 more than a full turn, a degree value in a radian key (``theta = 90``) does.
 
-*The step against the closed loop's fastest time constant* (:func:`step_findings`): ``lam`` is
-the fastest rate [1/s] of the loop linearised about the reference, from the gains:
+*The step against the closed loop's fastest time constant*: ``lam`` is the fastest rate [1/s] of
+the loop linearised about the reference, from the gains:
 
 * the kinematic loop (21) at ``omega_r = 0`` (:mod:`toolbox.design.gains`): the pole ``-k1`` and
   the roots of ``s^2 + v_r (k3 + d k2) s + k2 v_r^2`` (exact magnitudes), with ``v_r`` the
-  reference's largest speed;
+  reference's largest speed: :func:`step_findings`, checked with the scenario (model-free);
 * the velocity loop ``Mbar e_c_dot = -K4 e_c``: ``K4[0] / m`` and ``K4[1] / I`` with ``Mbar``
-  estimated as ``diag(m, I)`` (exact for the `paper` model at d = 0), the smallest mass and
-  inertia of the run (a payload drop counts).
+  estimated as ``diag(m, I)`` (exact for the `paper` model at d = 0) at the plant's parameters, the
+  smaller mass and inertia of a payload drop: :func:`velocity_step_findings`, checked when a run
+  of a controller with a velocity loop is bound to a *built-in* plant model (a user model's inertia
+  is in its own parameters: not estimated).
 
 ``dt * lam > STEP_ERROR`` (1: the step is longer than the fastest time constant; RK4's
 amplification on that mode is then off by > 2 % per step, unstable beyond 2.79) is an error;
 ``dt * lam > STEP_WARNING`` (0.5: ~1e-3 per step) is a warning, recorded in
-``Scenario.warnings`` and in a run's ``settings["warnings"]``.  Not counted: the robust term's
-slope (an option), friction and torque limits (they slow the loop down), a user model's own
-inertia beyond ``m`` and ``I``.
+``Scenario.warnings`` (kinematic) and in a run's ``settings["warnings"]`` (both).  Not counted:
+the robust term's slope (an option), friction and torque limits (they slow the loop down).
 """
 from __future__ import annotations
 
 import math
 from typing import Any
 
-__all__ = ["TWO_PI", "STEP_ERROR", "STEP_WARNING", "radian_angle_problem", "reference_speed", "fastest_rate",
-           "step_findings"]
+__all__ = ["TWO_PI", "STEP_ERROR", "STEP_WARNING", "radian_angle_problem", "reference_speed", "kinematic_rate",
+           "velocity_rate", "fastest_rate", "step_findings", "velocity_step_findings"]
 
 TWO_PI = 2.0 * math.pi
 #: ``dt * lam`` above this is an error (the step is longer than the loop's fastest time constant)
@@ -79,46 +80,77 @@ def reference_speed(reference: Any) -> float | None:
     return v
 
 
-def fastest_rate(*, k1: float, k2: float, k3: float, K4, m: float, I: float, d: float,  # noqa: E741
-                 v_r: float, describe: bool = True) -> tuple[float, str]:
-    """``(lam, what)``: the fastest rate [1/s] of the linearised closed loop (module docstring)
-    and the term that gives it (``""`` without ``describe``)."""
+def kinematic_rate(*, k1: float, k2: float, k3: float, d: float, v_r: float,
+                   describe: bool = True) -> tuple[float, str]:
+    """``(lam, what)``: the fastest rate [1/s] of the kinematic loop (21) linearised at
+    ``omega_r = 0`` (the pole ``-k1`` and the exact roots of its (e2, e3) quadratic) and the
+    term that gives it (``""`` without ``describe``)."""
     a = v_r * (k3 + d * k2)
     b = k2 * v_r * v_r
     disc = a * a - 4.0 * b
     lat = (abs(a) + math.sqrt(disc)) / 2.0 if disc >= 0.0 else math.sqrt(b)
-    rates = (k1, lat, K4[0] / m, K4[1] / I)
-    lam = max(rates)
-    which = rates.index(lam)  # the text only for the term that gives it (the fast binding's hot path)
-    what = (f"the kinematic pole k1 = {k1:g}",
-            f"the kinematic (e2, e3) poles at v_r = {v_r:g} m/s (k2 = {k2:g}, k3 = {k3:g}, d = {d:g})",
-            f"the velocity loop K4[0] / m = {K4[0]:g} / {m:g}",
-            f"the velocity loop K4[1] / I = {K4[1]:g} / {I:g}")[which] if describe else ""
-    return lam, what
+    if k1 >= lat:
+        return k1, (f"the kinematic pole k1 = {k1:g}" if describe else "")
+    return lat, (f"the kinematic (e2, e3) poles at v_r = {v_r:g} m/s (k2 = {k2:g}, k3 = {k3:g}, d = {d:g})"
+                 if describe else "")
 
 
-def step_findings(*, dt: float, gains, params, payload, reference) -> tuple[list[str], list[str]]:
-    """``(problems, warnings)`` of the step ``dt`` against the closed loop's fastest time
-    constant (module docstring); empty when a number is missing (other checks name it)."""
-    v_r = reference_speed(reference) if reference is not None else None
-    if gains is None or params is None or v_r is None:
-        return [], []
-    m, I = params.m, params.I  # noqa: E741
-    if payload is not None:
-        m, I = min(m, payload.m), min(I, payload.I)  # noqa: E741
-    positive = (dt, v_r, m, I, gains.k1, gains.k2, gains.k3, gains.K4[0], gains.K4[1])
-    if not (min(positive) > 0 and max(positive) < math.inf and math.isfinite(params.d)):
-        return [], []  # a value that breaks its own rule: named by the validator, no estimate from it
-    lam, _ = fastest_rate(k1=gains.k1, k2=gains.k2, k3=gains.k3, K4=gains.K4, m=m, I=I, d=params.d, v_r=v_r,
-                          describe=False)
+def velocity_rate(*, K4, m: float, I: float, describe: bool = True) -> tuple[float, str]:  # noqa: E741
+    """``(lam, what)``: the velocity loop's rate ``max(K4[0] / m, K4[1] / I)`` [1/s] (Mbar
+    estimated as ``diag(m, I)``) and the term that gives it."""
+    r0, r1 = K4[0] / m, K4[1] / I
+    if r0 >= r1:
+        return r0, (f"the velocity loop K4[0] / m = {K4[0]:g} / {m:g}" if describe else "")
+    return r1, (f"the velocity loop K4[1] / I = {K4[1]:g} / {I:g}" if describe else "")
+
+
+def fastest_rate(*, k1: float, k2: float, k3: float, K4, m: float, I: float, d: float,  # noqa: E741
+                 v_r: float) -> tuple[float, str]:
+    """The larger of :func:`kinematic_rate` and :func:`velocity_rate`."""
+    kin = kinematic_rate(k1=k1, k2=k2, k3=k3, d=d, v_r=v_r)
+    vel = velocity_rate(K4=K4, m=m, I=I)
+    return kin if kin[0] >= vel[0] else vel
+
+
+def _positive(*values: float) -> bool:
+    return min(values) > 0 and max(values) < math.inf
+
+
+def _verdict(dt: float, lam: float, what) -> tuple[list[str], list[str]]:
     rho = dt * lam
     if not rho > STEP_WARNING:
         return [], []
-    _, what = fastest_rate(k1=gains.k1, k2=gains.k2, k3=gains.k3, K4=gains.K4, m=m, I=I, d=params.d, v_r=v_r)
     text = (f"dt = {dt!r} s against the closed loop's fastest time constant 1/lam = {1.0 / lam:.3g} s "
-            f"(lam = {lam:.4g} 1/s, from {what}): dt * lam = {rho:.3g}")
+            f"(lam = {lam:.4g} 1/s, from {what()}): dt * lam = {rho:.3g}")
     if rho > STEP_ERROR:
         return [f"{text} > {STEP_ERROR:g}: the step is longer than the loop's fastest time constant (RK4 is "
                 f"inaccurate there and unstable beyond 2.79); use dt <= {0.1 / lam:.2g} (dt * lam <= 0.1)"], []
     return [], [f"{text} > {STEP_WARNING:g}: the fastest mode is integrated coarsely (~1e-3 relative error "
                 f"per step); dt <= {0.1 / lam:.2g} resolves it"]
+
+
+def step_findings(*, dt: float, gains, params, reference) -> tuple[list[str], list[str]]:
+    """``(problems, warnings)`` of the step ``dt`` against the kinematic loop's fastest time
+    constant (the scenario's own numbers: checked by the scenario validator); empty when a
+    number is missing or breaks its own rule (other checks name it)."""
+    v_r = reference_speed(reference) if reference is not None else None
+    if gains is None or params is None or v_r is None:
+        return [], []
+    if not (_positive(dt, v_r, gains.k1, gains.k2, gains.k3) and math.isfinite(params.d)):
+        return [], []
+    kw = dict(k1=gains.k1, k2=gains.k2, k3=gains.k3, d=params.d, v_r=v_r)
+    lam, _ = kinematic_rate(**kw, describe=False)
+    return _verdict(dt, lam, lambda: kinematic_rate(**kw)[1])
+
+
+def velocity_step_findings(*, dt: float, K4, m: float, I: float,  # noqa: E741
+                           payload=None) -> tuple[list[str], list[str]]:
+    """``(problems, warnings)`` of the step ``dt`` against the velocity loop's fastest time
+    constant, with the plant's mass ``m`` and inertia ``I`` (the smaller ones after a payload
+    drop): checked when a run is bound to a built-in plant model (:mod:`toolbox.sim.simulate`)."""
+    if payload is not None:
+        m, I = min(m, payload.m), min(I, payload.I)  # noqa: E741
+    if not _positive(dt, m, I, K4[0], K4[1]):
+        return [], []
+    lam, _ = velocity_rate(K4=K4, m=m, I=I, describe=False)
+    return _verdict(dt, lam, lambda: velocity_rate(K4=K4, m=m, I=I)[1])

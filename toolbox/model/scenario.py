@@ -37,7 +37,7 @@ stores the rounded time (``payload.time`` etc. and :meth:`Scenario.to_dict`) and
 
 Plausibility (:mod:`toolbox.model.plausibility`): legal numbers that are almost certainly
 wrong -- an angle of more than a full turn in a radian key, a step ``dt`` longer than the
-closed loop's fastest time constant -- are problems like any other; a step merely coarse
+kinematic loop's fastest time constant -- are problems like any other; a step merely coarse
 against it is recorded in ``warnings`` (a run carries them in ``settings["warnings"]``).
 
 TOML layout (all tables required unless marked optional)::
@@ -503,11 +503,11 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
     nm_tbl = sub("nmpc")
     nmpc = NMS.parse_nmpc_table(nm_tbl, c.problems) if nm_tbl is not None else None
 
-    # plausibility (toolbox.model.plausibility): the step against the loop's fastest time constant
+    # plausibility (toolbox.model.plausibility): the step against the kinematic loop's fastest time
+    # constant (the velocity loop's needs the plant model: checked when a run is bound)
     warnings: list[str] = []
     if grid_ok:  # with every problem found elsewhere (its inputs are None where they have problems)
-        bad, warnings = plausibility.step_findings(dt=dt, gains=gains, params=params, payload=payload,
-                                                   reference=reference)
+        bad, warnings = plausibility.step_findings(dt=dt, gains=gains, params=params, reference=reference)
         c.problems.extend(bad)
 
     if c.problems:

@@ -100,7 +100,7 @@ def fast_overrides(tmpl, var: Mapping[str, Any]):
     if _STEP_TABLES.intersection(new_parts):  # the step rule's inputs changed: the validator's rule again
         bad, warnings = plausibility.step_findings(
             dt=tmpl.dt, gains=new_parts.get("gains", tmpl.gains), params=new_parts.get("params", tmpl.params),
-            payload=new_parts.get("payload", tmpl.payload), reference=tmpl.reference)
+            reference=tmpl.reference)
         if bad:
             return None
         warnings = tuple(warnings)
@@ -113,7 +113,7 @@ def fast_overrides(tmpl, var: Mapping[str, Any]):
 
 _KEY_PARTS = {k: tuple(k.split(".")) for k in FAST_KEYS}
 #: the tables whose values enter the step rule (toolbox.model.plausibility.step_findings)
-_STEP_TABLES = frozenset(("gains", "params", "payload"))
+_STEP_TABLES = frozenset(("gains", "params"))
 
 
 def _replaced(obj, values: Mapping[str, Any], *, validate: bool = True):

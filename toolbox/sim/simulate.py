@@ -66,6 +66,7 @@ from toolbox.core import checks, jsonio
 from toolbox.errors import UsageError
 from toolbox.model import fierro_lewis as FLS
 from toolbox.model import loader as model_loader
+from toolbox.model import plausibility
 from toolbox.model.controllers import Controller, Signals, get_controller
 from toolbox.model.plant import Plant
 from toolbox.model.scenario_fast import FAST_KEYS, fast_overrides
@@ -254,6 +255,7 @@ class _Prepared:
     cache: Any = None
     options: _Options | None = None
     fierro_lewis: FLS.FierroLewisSettings | None = None  # the fierro-lewis controller's settings
+    warnings: tuple[str, ...] = ()  # plausibility warnings of the run (scenario's and binding's)
 
 
 def _options(controller, sim: SimOptions | None, *, cache=None, problems: list[str]) -> _Options | None:
@@ -359,6 +361,14 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
     problems += model_loader.parameter_problems("controller parameter", opts.controller_model, cpar)
     problems += [p for p in model_loader.parameter_problems("plant parameter", opts.plant_model, ppar)
                  if p not in problems]
+    warnings = scn.warnings
+    if ppar is not None and ctrl.needs_dynamics and ctrl.engine != "solver" \
+            and model_loader.is_builtin(opts.plant_model):
+        # the step against the velocity loop's time constant, at the plant's m and I (toolbox.model.plausibility)
+        bad, more = plausibility.velocity_step_findings(dt=scn.dt, K4=g.K4, m=ppar.get("m", scn.params.m),
+                                                        I=ppar.get("I", scn.params.I), payload=scn.payload)
+        problems += bad
+        warnings = (*warnings, *more)
     if len(problems) > n0:
         return None
     noisy = scn.noise is not None and (scn.noise.std_pose > 0 or scn.noise.std_velocity > 0)
@@ -373,7 +383,7 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
         t_final=scn.t_final, controller_params=cpar, plant_params=ppar, torque_limit=limit,
         lyapunov=opts.lyapunov, overrides=dict(overrides or {}), record_every=sim.record_every,
         step_function=plan.name, controller_settings=fls.to_table() if fls is not None else {})
-    return _Prepared(scn, ctrl, settings, plan, hold_every, opts.cache, opts, fls)
+    return _Prepared(scn, ctrl, settings, plan, hold_every, opts.cache, opts, fls, tuple(warnings))
 
 
 def _fierro_lewis_weights(problems: list[str], scn: Scenario, sim: SimOptions):
@@ -659,8 +669,8 @@ def _result(prep: _Prepared, lay, Y: np.ndarray, reference: np.ndarray, meta: di
     settings["n_instructions"] = meta.get("n_instructions")
     settings["engine"] = meta.get("engine", "casadi")
     settings["timing"] = timing
-    if scn.warnings:  # plausibility warnings of the scenario (toolbox.model.plausibility); absent when none
-        settings["warnings"] = list(scn.warnings)
+    if prep.warnings:  # plausibility warnings of the run (toolbox.model.plausibility); absent when none
+        settings["warnings"] = list(prep.warnings)
     return SimulationResult(
         scenario=scn.name, controller=prep.controller.name, t=t, q=col("q")[:, :3], nu=col("nu"),
         W=col("W"), tau=col("tau")[: t.size - 1], reference=reference, vc=col("vc"), extras=extras,
