@@ -20,10 +20,10 @@ records the SHA-256 of the ``result.npz`` it belongs to and is moved into place
 after it, so even a kill between the two moves leaves a mismatch that
 ``sha256sum DIR/result.npz`` detects.  The metrics are printed to stdout either way
 (JSON; non-finite numbers as ``null``, :mod:`toolbox.core.jsonio`).  ``--dt`` and
-``--set dt=`` together are an error (give one).  A plausibility warning of the scenario (e.g. a
-step coarse against the loop's fastest time constant: docs/scenario-format.md) is printed to
-stderr as ``warning: ...`` and recorded in ``metrics.json`` (``settings.warnings``).  A diverging run is not an error: its metrics
-say so (exit code 0); bad input exits with 2.
+``--set dt=`` together are an error (give one).  A plausibility warning of the run (e.g. a step
+coarse against the loop's fastest time constant: docs/scenario-format.md) is printed to stderr as
+``warning: ...`` and recorded in ``metrics.json`` (``settings.warnings``).  A diverging run is not
+an error: its metrics say so (exit code 0); bad input exits with 2.
 """
 from __future__ import annotations
 
