@@ -66,23 +66,22 @@ def test_a_step_longer_than_the_kinematic_time_constant_is_an_error_named_with_t
     assert step and "dt * lam = 2 > 1" in step[0] and "the kinematic pole k1 = 10" in step[0]
 
 
-def test_dt_one_second_is_refused_by_the_velocity_loop():
-    """dt = 1 s ran silently (exit 0); line: lam = K4[1] / I = 18 / 5 = 3.6 1/s (the velocity loop,
-    checked when the run is bound to the built-in plant), so dt lam = 3.6; every problem at once."""
-    from toolbox.errors import UsageError
+def test_dt_one_second_is_warned_about_by_the_velocity_loop():
+    """dt = 1 s ran silently (exit 0). line: lam = K4[1] / I = 18 / 5 = 3.6 1/s for the velocity loop
+    (checked when the run is bound to the built-in plant; a warning: an estimate at the plant's
+    parameters, which a campaign samples), dt lam = 3.6 beyond RK4's limit; and the kinematic
+    loop's lam = k1 = 1 1/s, dt lam = 1 (a warning: not above 1)."""
     from toolbox.sim.simulate import simulate
 
     over = {"dt": 1.0, "T": 2.0, "friction": None}
-    with pytest.raises(UsageError) as exc:
-        simulate(scenario="line", controller="nn", overrides=over, W0=[1.0, 2.0])
-    probs = exc.value.problems
-    step = [p for p in probs if p.startswith("dt = 1.0")]
-    assert step and "dt * lam = 3.6 > 1" in step[0] and "K4[1] / I = 18 / 5" in step[0]
-    assert any(p.startswith("W0 has 2 entries") for p in probs), probs
-    # the kinematic robot has no velocity loop: the same step is not refused for it; its kinematic
-    # loop (lam = k1 = 1 1/s, dt lam = 1) is only warned about
+    warnings = simulate(scenario="line", controller="nn", overrides=over).settings["warnings"]
+    assert len(warnings) == 2
+    assert "the kinematic pole k1 = 1" in warnings[0] and "dt * lam = 1 > 0.5" in warnings[0]
+    assert "K4[1] / I = 18 / 5" in warnings[1] and "dt * lam = 3.6 > 1" in warnings[1]
+    assert "the run may diverge" in warnings[1]
+    # the kinematic robot has no velocity loop
     res = simulate(scenario="line", controller="ideal-kinematic", overrides=over)
-    assert len(res.settings["warnings"]) == 1 and "the kinematic pole k1 = 1" in res.settings["warnings"][0]
+    assert res.settings["warnings"] == warnings[:1]
 
 
 def test_a_coarse_step_is_a_warning_not_an_error():
@@ -95,14 +94,27 @@ def test_a_coarse_step_is_a_warning_not_an_error():
 
 def test_a_payload_drop_counts_with_the_lighter_robot():
     """ellipse: I = 5 before, 3.75 after its payload drop: lam = 18 / 3.75 = 4.8 1/s."""
-    from toolbox.errors import UsageError
     from toolbox.sim.simulate import simulate
 
-    with pytest.raises(UsageError) as exc:  # 0.21 * 4.8 = 1.008 (without the drop: 0.21 * 3.6 = 0.76)
-        simulate(scenario="ellipse", controller="kinematic", overrides={"T": 0.42, "payload.time": 0.21, "dt": 0.21})
-    assert any("dt * lam = 1.01 > 1" in p and "K4[1] / I = 18 / 3.75" in p for p in exc.value.problems)
+    res = simulate(scenario="ellipse", controller="kinematic", overrides={"T": 0.42, "payload.time": 0.21, "dt": 0.21})
+    # 0.21 * 4.8 = 1.008 (without the drop: 0.21 * 3.6 = 0.76)
+    assert any("dt * lam = 1.01 > 1" in p and "K4[1] / I = 18 / 3.75" in p for p in res.settings["warnings"])
     res = simulate(scenario="ellipse", controller="kinematic", overrides={"T": 0.4, "payload.time": 0.2, "dt": 0.2})
     assert len(res.settings["warnings"]) == 1 and "dt * lam = 0.96 > 0.5" in res.settings["warnings"][0]
+
+
+def test_rk4_error_is_the_amplification_against_the_exponential():
+    """An independent route: RK4's four stages applied to x' = -x for one step of dt = rho."""
+    for rho in (0.1, 0.5, 1.0, 2.0):
+        f = lambda x: -x  # noqa: E731
+        k1 = f(1.0)
+        k2 = f(1.0 + rho / 2 * k1)
+        k3 = f(1.0 + rho / 2 * k2)
+        k4 = f(1.0 + rho * k3)
+        x1 = 1.0 + rho / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        assert P.rk4_error(rho) == pytest.approx(abs(x1 / math.exp(-rho) - 1.0), rel=1e-9)
+    assert P.rk4_error(P.RK4_LIMIT) > 0 and abs(1 - P.RK4_LIMIT + P.RK4_LIMIT**2 / 2 - P.RK4_LIMIT**3 / 6
+                                                + P.RK4_LIMIT**4 / 24) == pytest.approx(1.0, abs=1e-3)
 
 
 def test_the_kinematic_rate_is_the_fastest_linearised_pole():
@@ -163,15 +175,15 @@ def test_the_fast_binding_applies_the_same_rules():
     assert back is not None and back.warnings == ()
 
 
-def test_a_campaign_sample_breaking_the_velocity_rule_is_named():
-    """The campaign's fast binding goes through the simulator's _bind: the velocity-loop rule too."""
-    from toolbox.errors import UsageError
+def test_a_batch_sample_gets_its_own_velocity_warning():
+    """simulate_batch (and the campaign's binding) binds every variation through the simulator's _bind:
+    the velocity-loop rule is judged per sample, at its parameters."""
     from toolbox.sim.simulate import simulate_batch
 
-    with pytest.raises(UsageError) as exc:
-        simulate_batch(scenario="circle", controller="nn", overrides={"T": 0.2, "dt": 0.01},
-                       variations=[{"params.I": 5.0}, {"params.I": 0.1}])  # 18 / 0.1 * 0.01 = 1.8
-    assert any(p.startswith("variation 1") or "dt * lam = 1.8" in p for p in exc.value.problems), exc.value.problems
+    results = simulate_batch(scenario="circle", controller="kinematic", overrides={"T": 0.05, "dt": 0.01},
+                             variations=[{"params.I": 5.0}, {"params.I": 0.1}])  # 18 / 0.1 * 0.01 = 1.8
+    assert "warnings" not in results[0].settings
+    assert len(results[1].settings["warnings"]) == 1 and "dt * lam = 1.8 > 1" in results[1].settings["warnings"][0]
 
 
 # ----------------------------------------------------------------------------- what is committed

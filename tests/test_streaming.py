@@ -91,7 +91,10 @@ def test_line_with_a_diverging_run_and_per_run_event_times():
     """Fast tier: event times differ between runs of one call (simulate_batch rejects that) and
     one run diverges; the metrics still equal compute_metrics of each run."""
     over = {"T": 1.0, "friction.step.time": 0.5}
-    variations = [{"friction.step.time": 0.3}, {"friction.step.time": 0.7}, {"gains.k1": 1e5}, {}, {}]
+    # the diverging run: a robot 1e5 times lighter (K4 / m makes RK4 unstable at dt = 1 ms; a warning, not
+    # refused: gains.k1 = 1e5 is refused by the kinematic plausibility rule, docs/scenario-format.md)
+    variations = [{"friction.step.time": 0.3}, {"friction.step.time": 0.7}, {"params.m": 1e-4, "params.I": 1e-4},
+                  {}, {}]
     with pytest.raises(UsageError, match="changes what the runs share"):
         simulate_batch(scenario="line", controller="nn", variations=variations[:2], overrides=over)
     want = _trajectory_metrics("line", "nn", over, variations)

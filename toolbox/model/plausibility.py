@@ -22,10 +22,12 @@ the loop linearised about the reference, from the gains:
   of a controller with a velocity loop is bound to a *built-in* plant model (a user model's inertia
   is in its own parameters: not estimated).
 
-``dt * lam > STEP_ERROR`` (1: the step is longer than the fastest time constant; RK4's
-amplification on that mode is then off by > 2 % per step, unstable beyond 2.79) is an error;
-``dt * lam > STEP_WARNING`` (0.5: ~1e-3 per step) is a warning, recorded in
-``Scenario.warnings`` (kinematic) and in a run's ``settings["warnings"]`` (both).  Not counted:
+For the kinematic loop ``dt * lam > STEP_ERROR`` (1: the step is longer than the fastest time
+constant; RK4's amplification on that mode is then off by > 2 % per step, unstable beyond 2.79)
+is an error and ``dt * lam > STEP_WARNING`` (0.5: 4e-4 per step, :func:`rk4_error`) a warning, recorded in
+``Scenario.warnings`` and a run's ``settings["warnings"]``; for the velocity loop both are
+warnings (the run's, saying when RK4 is unstable there): an estimate at the plant's parameters,
+which a campaign samples after its spec is checked, where a diverging sample is a result.  Not counted:
 the robust term's slope (an option), friction and torque limits (they slow the loop down).
 """
 from __future__ import annotations
@@ -33,7 +35,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-__all__ = ["TWO_PI", "STEP_ERROR", "STEP_WARNING", "radian_angle_problem", "reference_speed", "kinematic_rate",
+__all__ = ["TWO_PI", "STEP_ERROR", "STEP_WARNING", "RK4_LIMIT", "rk4_error", "radian_angle_problem", "reference_speed", "kinematic_rate",
            "velocity_rate", "fastest_rate", "step_findings", "velocity_step_findings"]
 
 TWO_PI = 2.0 * math.pi
@@ -116,17 +118,34 @@ def _positive(*values: float) -> bool:
     return min(values) > 0 and max(values) < math.inf
 
 
-def _verdict(dt: float, lam: float, what) -> tuple[list[str], list[str]]:
+#: RK4's stability limit on the negative real axis (|R(z)| = 1 at z = -2.785)
+RK4_LIMIT = 2.785
+
+
+def _verdict(dt: float, lam: float, what, *, errors: bool = True) -> tuple[list[str], list[str]]:
+    """``dt * lam`` judged: above :data:`STEP_ERROR` an error (``errors``; else a warning that says
+    so), above :data:`STEP_WARNING` a warning."""
     rho = dt * lam
     if not rho > STEP_WARNING:
         return [], []
     text = (f"dt = {dt!r} s against the closed loop's fastest time constant 1/lam = {1.0 / lam:.3g} s "
             f"(lam = {lam:.4g} 1/s, from {what()}): dt * lam = {rho:.3g}")
     if rho > STEP_ERROR:
-        return [f"{text} > {STEP_ERROR:g}: the step is longer than the loop's fastest time constant (RK4 is "
-                f"inaccurate there and unstable beyond 2.79); use dt <= {0.1 / lam:.2g} (dt * lam <= 0.1)"], []
-    return [], [f"{text} > {STEP_WARNING:g}: the fastest mode is integrated coarsely (~1e-3 relative error "
-                f"per step); dt <= {0.1 / lam:.2g} resolves it"]
+        long = (f"{text} > {STEP_ERROR:g}: the step is longer than the loop's fastest time constant (RK4 is "
+                f"inaccurate there and unstable beyond {RK4_LIMIT:g}")
+        if errors:
+            return [f"{long}); use dt <= {0.1 / lam:.2g} (dt * lam <= 0.1)"], []
+        unstable = ": the run may diverge" if rho > RK4_LIMIT else ""
+        return [], [f"{long}{unstable}); dt <= {0.1 / lam:.2g} resolves it"]
+    return [], [f"{text} > {STEP_WARNING:g}: the fastest mode is integrated coarsely ({rk4_error(rho):.1g} "
+                f"relative error per step); dt <= {0.1 / lam:.2g} resolves it"]
+
+
+def rk4_error(rho: float) -> float:
+    """RK4's relative error per step on the mode ``x' = -lam x`` at ``dt * lam = rho``: its amplification
+    ``1 - rho + rho^2/2 - rho^3/6 + rho^4/24`` against ``exp(-rho)`` (shown in the messages only)."""
+    amp = 1.0 - rho + rho * rho / 2.0 - rho ** 3 / 6.0 + rho ** 4 / 24.0
+    return abs(amp * math.exp(rho) - 1.0)
 
 
 def step_findings(*, dt: float, gains, params, reference) -> tuple[list[str], list[str]]:
@@ -145,12 +164,14 @@ def step_findings(*, dt: float, gains, params, reference) -> tuple[list[str], li
 
 def velocity_step_findings(*, dt: float, K4, m: float, I: float,  # noqa: E741
                            payload=None) -> tuple[list[str], list[str]]:
-    """``(problems, warnings)`` of the step ``dt`` against the velocity loop's fastest time
-    constant, with the plant's mass ``m`` and inertia ``I`` (the smaller ones after a payload
-    drop): checked when a run is bound to a built-in plant model (:mod:`toolbox.sim.simulate`)."""
+    """``([], warnings)`` of the step ``dt`` against the velocity loop's fastest time constant, with
+    the plant's mass ``m`` and inertia ``I`` (the smaller ones after a payload drop): checked when a
+    run is bound to a built-in plant model (:mod:`toolbox.sim.simulate`).  Only warnings, never an
+    error: an estimate at the plant's parameters, which a campaign samples after its spec was
+    checked (a diverging sample is a result there, not bad input)."""
     if payload is not None:
         m, I = min(m, payload.m), min(I, payload.I)  # noqa: E741
     if not _positive(dt, m, I, K4[0], K4[1]):
         return [], []
     lam, _ = velocity_rate(K4=K4, m=m, I=I, describe=False)
-    return _verdict(dt, lam, lambda: velocity_rate(K4=K4, m=m, I=I)[1])
+    return _verdict(dt, lam, lambda: velocity_rate(K4=K4, m=m, I=I)[1], errors=False)

@@ -220,11 +220,16 @@ PLAUSIBILITY_SECTION = [
     "| an angle in a radian key (`initial.theta`, `reference.heading`, `reference.start_angle`, "
     "`reference.phase`) | \\|angle\\| > 2π | error | more than a full turn is not meant; degrees given in a "
     "radian key are (`theta = 90`); the message names the `_deg` key where there is one |",
-    "| `dt` against the closed loop's fastest time constant 1/λ | dt·λ > 1 | error | the step is longer "
+    "| `dt` against the kinematic loop's fastest time constant 1/λ | dt·λ > 1 | error | the step is longer "
     "than the fastest mode's time constant: RK4's amplification on it is off by > 2 % per step, unstable "
-    "beyond dt·λ = 2.79; no result of such a run describes the controller |",
-    "| the same | dt·λ > 0.5 | warning | the fastest mode is integrated coarsely (~1e-3 relative error "
-    "per step); the message gives the dt that resolves it (dt·λ ≤ 0.1) |",
+    "beyond dt·λ = 2.785; no result of such a run describes the controller |",
+    "| the same | dt·λ > 0.5 | warning | the fastest mode is integrated coarsely: RK4's relative error per "
+    "step on it is 4e-4 at dt·λ = 0.5, 2e-2 at 1 (the message gives it, and the dt that resolves the mode, "
+    "dt·λ ≤ 0.1) |",
+    "| `dt` against the velocity loop's fastest time constant 1/λ | dt·λ > 0.5 | warning (also above 1; "
+    "above 2.785 it says the run may diverge) | an estimate at the plant's parameters (below), which a "
+    "campaign samples after its spec is checked: a diverging sample is a result there, not bad input; "
+    "`dt = 1` on `line` (dt·λ = 3.6) warns and diverges |",
     "| `T` against `dt` | dt > T | error | not one step (since the format's first version) |",
     "| `T` against the control period (`control_period`, `nmpc.control_period`) | period > T | error | not "
     "one control period (checked when the run is bound to its controller) |",
@@ -242,7 +247,7 @@ PLAUSIBILITY_SECTION = [
     "  built-in plant model: a user model's inertia is in its own parameters (`examples/robots/",
     "  tool_point.py` ignores the format's `I`), so it is not estimated.",
     "",
-    "Each loop is judged on its own (a warning or an error names the term that gives λ).  λ is an",
+    "Each loop is judged on its own (the message names the term that gives λ).  λ is an",
     "estimate, not a bound: against the exact linearisation of the whole loop",
     "(`toolbox/design/linearize.py`, paper model) the larger of the two is within a factor 2 (tested).",
     "Not counted: the robust term's slope k_d/ε (an option), friction and torque limits (they slow",
