@@ -175,6 +175,22 @@ def test_the_fast_binding_applies_the_same_rules():
     assert back is not None and back.warnings == ()
 
 
+def test_fast_and_full_routes_agree_on_random_variations():
+    base = load_scenario("circle").with_overrides({"dt": 0.05, "T": 1.0})
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        var = {"gains.k1": float(rng.uniform(0.1, 40.0)), "gains.k3": float(rng.uniform(0.1, 60.0)),
+               "params.d": float(rng.uniform(-0.5, 0.5)), "params.m": float(rng.uniform(1.0, 20.0)),
+               "initial.theta": float(rng.uniform(-8.0, 8.0))}
+        fast = fast_overrides(base, var)
+        try:
+            full = base.with_overrides(var)
+        except ScenarioError:
+            assert fast is None, var
+            continue
+        assert fast is not None and fast.warnings == full.warnings, var
+
+
 def test_a_batch_sample_gets_its_own_velocity_warning():
     """simulate_batch (and the campaign's binding) binds every variation through the simulator's _bind:
     the velocity-loop rule is judged per sample, at its parameters."""

@@ -97,7 +97,7 @@ def fast_overrides(tmpl, var: Mapping[str, Any]):
         inner = _replaced(inner, values)
         new_parts[table] = _replaced(obj, {sub: inner}) if sub else inner
     warnings = tmpl.warnings
-    if _STEP_TABLES.intersection(new_parts):  # the step rule's inputs changed: the validator's rule again
+    if not _STEP_KEYS.isdisjoint(var):  # the step rule's inputs changed: the validator's rule again
         bad, warnings = plausibility.step_findings(
             dt=tmpl.dt, gains=new_parts.get("gains", tmpl.gains), params=new_parts.get("params", tmpl.params),
             reference=tmpl.reference)
@@ -112,8 +112,8 @@ def fast_overrides(tmpl, var: Mapping[str, Any]):
 
 
 _KEY_PARTS = {k: tuple(k.split(".")) for k in FAST_KEYS}
-#: the tables whose values enter the step rule (toolbox.model.plausibility.step_findings)
-_STEP_TABLES = frozenset(("gains", "params"))
+#: the keys whose values enter the scenario's step rule (toolbox.model.plausibility.step_findings)
+_STEP_KEYS = frozenset(("gains.k1", "gains.k2", "gains.k3", "params.d"))
 
 
 def _replaced(obj, values: Mapping[str, Any], *, validate: bool = True):
