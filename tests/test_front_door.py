@@ -31,6 +31,8 @@ PUBLIC = {
     "resolve_model": "toolbox.model.loader",
     "run_campaign": "toolbox.studies.campaign",
     "examples_dir": "toolbox.model.examples",
+    "make_controller": "toolbox.sim.stepwise",
+    "make_controller_batch": "toolbox.sim.stepwise_batch",
 }
 
 

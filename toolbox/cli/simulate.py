@@ -23,7 +23,9 @@ after it, so even a kill between the two moves leaves a mismatch that
 ``--set dt=`` together are an error (give one).  A plausibility warning of the run (e.g. a step
 coarse against the loop's fastest time constant: docs/scenario-format.md) is printed to stderr as
 ``warning: ...`` and recorded in ``metrics.json`` (``settings.warnings``).  A diverging run is not
-an error: its metrics say so (exit code 0); bad input exits with 2.
+an error: its metrics say so (exit code 0); bad input exits with 2.  A metric that is null for a
+complete run gets a note on stderr saying why (:func:`toolbox.analysis.metrics.undefined_metrics`,
+e.g. a torque variation of a run with fewer than two steps in its second half).
 """
 from __future__ import annotations
 
@@ -147,7 +149,7 @@ def _override_key_problems(overrides: dict) -> list[str]:
 
 
 def run(args) -> int:
-    from toolbox.analysis.metrics import compute_metrics
+    from toolbox.analysis.metrics import compute_metrics, undefined_metrics
     from toolbox.cli.args import Checks
     from toolbox.core import jsonio
     from toolbox.core.outputs import OutputSet
@@ -213,9 +215,15 @@ def run(args) -> int:
               + (f" (fallbacks: {rec['fallbacks']})" if rec["n_failed"] else "")
               + f"; solve time median {rec['solve_time_ms']['median']:.3g} ms, p99 {rec['solve_time_ms']['p99']:.3g}"
               f" ms, max {rec['solve_time_ms']['max']:.3g} ms; iterations median {rec['iterations_median']:g}"
+              f", max {rec['iterations_max']:g}"
+              + (f"; {rec['time_limit_hits']} solve(s) past the wall-time limit" if rec["time_limit_hits"] else "")
               + (f"; {rec['note']}" if rec["note"] else ""), file=sys.stderr)
     if not result.success:
         print(f"note: {result.message}", file=sys.stderr)
+    else:
+        for name, why in undefined_metrics(result, metrics).items():  # a null metric is never silent
+            if not (name == "max_position_error_after_event" and result.event_time is None):  # by design
+                print(f"note: {name} is null: {why}", file=sys.stderr)
     return 0
 
 
@@ -235,4 +243,6 @@ def _solver_record(result) -> dict:
                               "p99": float(np.percentile(times, 99)) if times.size else float("nan"),
                               "max": float(times.max()) if times.size else float("nan")},
             "iterations_median": float(np.median(sv["iterations"])) if ok.size else float("nan"),
+            "iterations_max": float(np.max(sv["iterations"])) if ok.size else float("nan"),
+            "time_limit_hits": int(np.sum(sv.get("time_limit_hit", ()))),
             "failed_steps": failed}

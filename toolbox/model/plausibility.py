@@ -153,11 +153,12 @@ def step_findings(*, dt: float, gains, params, reference) -> tuple[list[str], li
     constant (the scenario's own numbers: checked by the scenario validator); empty when a
     number is missing or breaks its own rule (other checks name it)."""
     v_r = reference_speed(reference) if reference is not None else None
-    if gains is None or params is None or v_r is None:
+    if gains is None or v_r is None:
         return [], []
-    if not (_positive(dt, v_r, gains.k1, gains.k2, gains.k3) and math.isfinite(params.d)):
+    d = params.d if params is not None else 0.0  # no paper parameters (a user model's scenario): d = 0
+    if not (_positive(dt, v_r, gains.k1, gains.k2, gains.k3) and math.isfinite(d)):
         return [], []
-    kw = dict(k1=gains.k1, k2=gains.k2, k3=gains.k3, d=params.d, v_r=v_r)
+    kw = dict(k1=gains.k1, k2=gains.k2, k3=gains.k3, d=d, v_r=v_r)
     lam, _ = kinematic_rate(**kw, describe=False)
     return _verdict(dt, lam, lambda: kinematic_rate(**kw)[1])
 

@@ -49,7 +49,7 @@ TOML layout (all tables required unless marked optional)::
     torque_limit = 20.0          # optional: max |wheel torque| [N m]
     [reference]                  # see toolbox.model.references.reference_from_spec
     [initial]   x, y, theta, v = 0, omega = 0
-    [params]    m, I, R, r, d = 0
+    [params]    m, I, R, r, d = 0 (the paper's robot; a user model: its own names, toolbox.model.params)
     [gains]     k1, k2, k3, K4 = [.,.], kd = [.,.], Gamma = [...], W0 = [...]   (len Gamma == len W0)
     [friction]  f1, f2, step = {time, value}      # optional; step optional
     [payload]   time, m, I                        # optional: new m, I from `time` on
@@ -126,13 +126,17 @@ class ScenarioError(UsageError):
 
 def check_physical_parameter(name: str, key: str, value: Any, problems: list[str]) -> float | None:
     """The value of physical parameter ``key`` (shown as ``name``): a finite number, > 0 for
-    :data:`POSITIVE_PARAMETERS`, any sign for :data:`SIGNED_PARAMETERS`, else >= 0; or a
-    problem and None."""
+    :data:`POSITIVE_PARAMETERS`, any sign for :data:`SIGNED_PARAMETERS`, else >= 0, within the
+    physical magnitudes of :func:`toolbox.core.checks.physical_magnitude`; or a problem and None."""
     if key in SIGNED_PARAMETERS:
-        return checks.finite_number(name, value, problems)
-    if key in POSITIVE_PARAMETERS:
-        return checks.finite_positive(name, value, problems)
-    return checks.finite_nonnegative(name, value, problems)
+        out = checks.finite_number(name, value, problems)
+    elif key in POSITIVE_PARAMETERS:
+        out = checks.finite_positive(name, value, problems)
+    else:
+        out = checks.finite_nonnegative(name, value, problems)
+    if out is not None and not checks.physical_magnitude(name, out, problems, positive=key in POSITIVE_PARAMETERS):
+        return None
+    return out
 
 
 # --------------------------------------------------------------------------- data
@@ -380,6 +384,9 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
     if init is not None:
         vals = {k: c.number(init, k, "initial", default=0.0 if k in ("v", "omega") else None)
                 for k in ("x", "y", "theta", "v", "omega")}
+        for k in ("x", "y", "v", "omega"):  # absurd magnitudes (the heading's range is a plausibility matter)
+            if vals[k] is not None and not checks.physical_magnitude(f"initial.{k}", vals[k], c.problems):
+                vals[k] = None
         if vals["theta"] is not None:
             bad_angle = plausibility.radian_angle_problem("initial.theta", vals["theta"])
             if bad_angle is not None:
@@ -402,12 +409,23 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
                 v = c.number(par, k, "params")
                 if v is not None:
                     extra_params[k] = v
-        c.keys(par, "params", _TABLES["params"][0], (*_TABLES["params"][1], *extra))
+        # m, I, R, r are the paper robot's: required only when a built-in model is run (the
+        # simulator names them then); a user model takes its own (toolbox.model.params)
+        c.keys(par, "params", (), (*_TABLES["params"][0], *_TABLES["params"][1], *extra))
         vals = {k: c.number(par, k, "params", rule=None if k in SIGNED_PARAMETERS else ">0")
                 for k in ("m", "I", "R", "r")}
         vals["d"] = c.number(par, "d", "params", default=0.0, rule=None if "d" in SIGNED_PARAMETERS else ">0")
+        for k, v in [*vals.items(), *extra_params.items()]:  # absurd magnitudes (1e-320, 1e300)
+            if v is not None and not checks.physical_magnitude(f"params.{k}", v, c.problems,
+                                                               positive=k in POSITIVE_PARAMETERS):
+                if k in vals:
+                    vals[k] = None
         if all(v is not None for v in vals.values()):
             params = RobotParams(**vals)
+        else:  # the paper's parameters given in part: kept by name, as a user model's
+            for k in ("m", "I", "R", "r", "d"):
+                if vals.get(k) is not None and k in par:
+                    extra_params[k] = vals[k]
 
     # gains
     g = sub("gains")
@@ -545,7 +563,8 @@ class Scenario:
     payload: Payload | None = None
     noise: Noise | None = None
     torque_limit: float | None = None
-    #: ``[params]`` entries beyond m, I, R, r, d: parameters of a user's robot model
+    #: ``[params]`` entries beyond m, I, R, r, d (all of them when m, I, R, r are not all given):
+    #: parameters of a user's robot model
     extra_params: Mapping[str, float] = field(default_factory=dict)
     #: ``[fierro_lewis]``: settings of the fierro-lewis controller (None: its defaults)
     fierro_lewis: FLS.FierroLewisSettings | None = None
@@ -610,8 +629,22 @@ class Scenario:
         ev = self.events
         return ev[0][0] if ev else None
 
-    def params_at(self, t: float) -> RobotParams:
-        """The true physical parameters in force at time ``t`` (after a payload change)."""
+    @property
+    def param_values(self) -> dict[str, float]:
+        """Every ``[params]`` entry the scenario gives (the paper's and a user model's, by
+        name; ``d`` only when given).  :mod:`toolbox.model.params` turns them into a model's values."""
+        vals = {} if self.params is None else _fields_of(self.params)
+        vals.update(self.extra_params)
+        given = self._input.get("params") if isinstance(self._input, dict) else None
+        if not isinstance(given, dict):
+            return vals
+        return {k: float(vals[k]) for k in given if k in vals}
+
+    def params_at(self, t: float) -> RobotParams | None:
+        """The true physical parameters in force at time ``t`` (after a payload change);
+        None when the scenario does not give the paper's ``m, I, R, r``."""
+        if self.params is None:
+            return None
         if self.payload is not None and t >= self.payload.time:
             return RobotParams(self.payload.m, self.payload.I, self.params.R, self.params.r, self.params.d)
         return self.params
@@ -630,7 +663,8 @@ class Scenario:
             "reference": copy.deepcopy(dict(self.reference_spec)) if isinstance(self.reference_spec, Mapping)
             else self.reference_spec,
             "initial": _fields_of(self.initial),
-            "params": None if self.params is None else {**_fields_of(self.params), **dict(self.extra_params)},
+            "params": dict(self.extra_params) if self.params is None else
+            {**_fields_of(self.params), **dict(self.extra_params)},
             "gains": None if self.gains is None else {
                 "k1": self.gains.k1, "k2": self.gains.k2, "k3": self.gains.k3,
                 "K4": vec(self.gains.K4), "kd": vec(self.gains.kd),

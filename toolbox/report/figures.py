@@ -51,6 +51,7 @@ __all__ = [
     "paper_figure",
     "render_jobs",
     "save_figure",
+    "png_metadata",
     "study_figure_jobs",
     "tradeoff_figure",
     "compute_cost_figure",
@@ -496,18 +497,37 @@ def save_figure(fig: Figure, directory: str | Path, stem: str, *, dpi: int = 100
     out = {}
     for fmt in formats:
         path = directory / f"{stem}.{fmt}"
-        fig.savefig(path, dpi=dpi, format=fmt, metadata=_metadata(fmt))
+        fig.savefig(path, dpi=dpi, format=fmt, metadata=_metadata(fmt, fig))
         out[fmt] = path
     return out
 
 
-def _metadata(fmt: str) -> dict:
+def _metadata(fmt: str, fig: Figure | None = None) -> dict:
     # no dates in the files: a regenerated report differs only where the numbers do
     if fmt == "svg":
         return {"Date": None}
     if fmt == "png":
-        return {"Software": None}
+        return png_metadata(fig) if fig is not None else {"Software": None}
     return {}
+
+
+def figure_text(fig: Figure) -> list[str]:
+    """Every visible string drawn in ``fig`` (titles, labels, tick labels, legends, annotations), in
+    drawing order; tick labels exist only after a draw, so the figure is laid out first (no pixels)."""
+    from matplotlib.text import Text  # noqa: PLC0415
+
+    fig.draw_without_rendering()
+    return [t.get_text() for t in fig.findobj(Text) if t.get_visible() and t.get_text()]
+
+
+def png_metadata(fig: Figure) -> dict:
+    """The PNG text chunks of a toolbox figure: no software/date stamp, and ``nhbot-text``, a digest of
+    :func:`figure_text`.  :mod:`toolbox.core.equivalence` compares PNGs by pixels within a tolerance and
+    their text chunks exactly, so a figure whose any label, title or tick changed is always rewritten."""
+    import hashlib  # noqa: PLC0415
+
+    digest = hashlib.sha256("\x1f".join(figure_text(fig)).encode("utf-8")).hexdigest()[:32]
+    return {"Software": None, "nhbot-text": digest}
 
 
 # --------------------------------------------------------------------------- the study's figures
@@ -532,6 +552,9 @@ class FigureJob:
 
             last = re.split(r"[/\\]", self.stem)[-1].replace(".toml", "")
             object.__setattr__(self, "stem", re.sub(r"[^\w.-]+", "_", last).strip("_") or "scenario")
+        from toolbox.core.names import file_stem  # noqa: PLC0415 - a scenario's name is data, not a path
+
+        object.__setattr__(self, "stem", file_stem(self.stem))
 
 
 def _metric(rec, key):
@@ -776,17 +799,25 @@ def _warm_up() -> None:
 
 def _prune(cache_dir: Path, keep: int = 300) -> None:
     """Keep the ``keep`` most recently used figure entries (by their manifest's mtime);
-    delete the others' files, manifest first (an entry without a manifest is a miss)."""
-    manifests = sorted(cache_dir.glob(f"*{MANIFEST_SUFFIX}"), key=lambda p: p.stat().st_mtime, reverse=True)
+    delete the others' files, manifest first (an entry without a manifest is a miss).  Only
+    the cache's own names are touched (``<32 hex>[-<8 hex>].png|.svg|.manifest.json``): a
+    user's file in the folder ``$NHBOT_FIGURE_CACHE`` names stays."""
+    import re  # noqa: PLC0415
+
+    own = re.compile(r"([0-9a-f]{32})(-[0-9a-f]{8})?\.(png|svg)\Z")
+    manifests = sorted((m for m in cache_dir.glob(f"*{MANIFEST_SUFFIX}")
+                        if re.fullmatch(r"[0-9a-f]{32}", m.name[: -len(MANIFEST_SUFFIX)])),
+                       key=lambda p: p.stat().st_mtime, reverse=True)
     for m in manifests[keep:]:
         stem = m.name[: -len(MANIFEST_SUFFIX)]
         m.unlink(missing_ok=True)
         for p in cache_dir.glob(f"{stem}*"):
-            p.unlink(missing_ok=True)
+            if own.match(p.name) and p.is_file():
+                p.unlink(missing_ok=True)
     live = {m.name[: -len(MANIFEST_SUFFIX)] for m in manifests[:keep]}
     for p in cache_dir.iterdir():  # figures of the unverified layout (no manifest): never used again
-        if p.is_file() and not p.name.startswith(".") and p.name.split(".", 1)[0].split("-")[0] not in live \
-                and not p.name.endswith(MANIFEST_SUFFIX):
+        hit = own.match(p.name)
+        if hit and p.is_file() and not p.is_symlink() and hit.group(1) not in live:
             p.unlink(missing_ok=True)
 
 

@@ -63,10 +63,12 @@ import numpy as np
 from toolbox.codegen import functions as F
 from toolbox.codegen.cache import FunctionCache
 from toolbox.core import checks, jsonio
+from toolbox.core.broadcast import per_weight
 from toolbox.errors import UsageError
 from toolbox.model import fierro_lewis as FLS
 from toolbox.model import loader as model_loader
 from toolbox.model import plausibility
+from toolbox.model import params as RP
 from toolbox.model.controllers import Controller, Signals, get_controller
 from toolbox.model.plant import Plant
 from toolbox.model.scenario_fast import FAST_KEYS, fast_overrides
@@ -167,15 +169,10 @@ def _as_scenario(scenario) -> Scenario:
     raise UsageError(f"scenario must be a Scenario, a scenario name or a TOML path, got {type(scenario).__name__}")
 
 
-def _weights(problems, name, value, n, *, source=""):
-    """A per-weight vector of length ``n``; a vector of one repeated value is broadcast."""
-    if len(value) == n:
-        return tuple(value)
-    if len(value) >= 1 and len(set(value)) == 1:
-        return tuple(value[:1] * n)  # a uniform vector is broadcast to the model's weight count
-    problems.append(f"{name}{source} has {len(value)} entries but the controller model has {n} weights "
-                    "(give one entry per weight, or equal entries to broadcast)")
-    return None
+def _weights(problems, name, value, n, *, source="", option=False, model=""):
+    """A per-weight vector of length ``n``: the one broadcasting rule (:mod:`toolbox.core.broadcast`;
+    ``option``: a ``gamma`` / ``W0`` option given in code, one number or exactly ``n`` values)."""
+    return per_weight(name, value, n, problems, source=source, option=option, model=model)
 
 
 _LAW_PARAMETERS: dict[tuple[str, str, int], tuple[str, ...]] = {}
@@ -204,10 +201,14 @@ def controller_parameters(controller: Controller, model: str, cache=None) -> tup
 
 
 def _params(problems, what, names, valid, base: Mapping[str, float], given: Mapping[str, float] | None, *,
-            model: str, user: str = ""):
-    """Values of the parameters ``names`` of ``model``: ``given`` (only ``valid`` names
-    accepted: the others are not parameters of the model, or not used by ``user``), else
-    the scenario's, else :data:`~toolbox.sim.options.PARAMETER_DEFAULTS`."""
+            model: str, user: str = "", needed: Sequence[str] | None = None,
+            fallback: Mapping[str, float] | None = None):
+    """Values of the parameters ``names`` of ``model``: ``given`` (only ``valid`` names, the
+    model's parameters, accepted), else the scenario's / the model's nominal (``base``, see
+    :mod:`toolbox.model.params`), else :data:`~toolbox.sim.options.PARAMETER_DEFAULTS`.
+    ``needed`` (None: all) are the names that must have a value, the ``valid`` ones: one that
+    need not (the controller's law does not use it, so a value given for it is refused) and has
+    none takes ``fallback``'s value (the plant's; it is recorded, never used)."""
     given = dict(given or {})
     bad = sorted(set(given) - set(valid))
     for n in bad:
@@ -221,10 +222,12 @@ def _params(problems, what, names, valid, base: Mapping[str, float], given: Mapp
             out[n] = float(base[n])
         elif n in PARAMETER_DEFAULTS:
             out[n] = float(PARAMETER_DEFAULTS[n])
+        elif needed is not None and n not in needed and fallback is not None and n in fallback:
+            out[n] = float(fallback[n])  # not used by the law: recorded as the plant's value
         else:  # a user model's parameter without a nominal value
             problems.append(f"{what}: no value for parameter {n} of model {model_loader.describe(model)} "
-                            f"(give it in the model's nominal values, the scenario's [params] or "
-                            f"--set params.{n}=VALUE)")
+                            f"(give it in the model's nominal values, the scenario's [params], "
+                            f"--set params.{n}=VALUE or {what}={{'{n}': VALUE}})")
     return out
 
 
@@ -261,6 +264,9 @@ class _Prepared:
 def _options(controller, sim: SimOptions | None, *, cache=None, problems: list[str]) -> _Options | None:
     """Bind ``sim`` to ``controller``; problems go to ``problems`` (None if any)."""
     n0 = len(problems)
+    if cache is not None and not isinstance(cache, FunctionCache):
+        problems.append(f"cache must be a toolbox.codegen.cache.FunctionCache or None (the default cache; its "
+                        f"directory is NHBOT_CACHE), got {type(cache).__name__} {checks.show(cache)}")
     ctrl = None
     try:
         ctrl = get_controller(controller)
@@ -308,6 +314,8 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
     n0 = len(problems)
     sim = opts.sim
     ctrl, cinfo, pinfo = opts.controller, opts.cinfo, opts.pinfo
+    # a built-in scenario's own [params] (the paper's robot's) never reach a user model
+    scn = RP.for_models(scn, (opts.controller_model, opts.plant_model), keep=tuple(overrides or ()))
     if ctrl.gain_design == "lqr":
         # designed gains replace the scenario's k1..k3, unless the user set them explicitly
         from toolbox.design.gains import lqr_kinematic_overrides
@@ -321,10 +329,13 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
     if ctrl.family == "fierro_lewis":  # its own weights (W, V) and tuning gains: the [fierro_lewis] table
         fls, gam, w0 = _fierro_lewis_weights(problems, scn, sim)
     else:
+        model = f" {model_loader.describe(opts.controller_model)}"
         gam = _weights(problems, "gamma", g.Gamma if sim.gamma is None else sim.gamma, p,
-                       source="" if sim.gamma is not None else " (scenario gains.Gamma)")
+                       source="" if sim.gamma is not None else " (scenario gains.Gamma)",
+                       option=sim.gamma is not None, model=model)
         w0 = _weights(problems, "W0", g.W0 if sim.W0 is None else sim.W0, p,
-                      source="" if sim.W0 is not None else " (scenario gains.W0)")
+                      source="" if sim.W0 is not None else " (scenario gains.W0)", option=sim.W0 is not None,
+                      model=model)
     hold_every = 1
     period = sim.control_period
     what = "control_period"
@@ -342,31 +353,39 @@ def _bind(opts: _Options, scn: Scenario, *, overrides, problems: list[str]) -> _
             if hold_every < 1 or abs(ratio - hold_every) > 1e-9 * max(1.0, ratio):
                 problems.append(f"{what} = {period!r} must be a multiple of dt = {scn.dt!r}")
     limit = scn.torque_limit if sim.torque_limit is None else sim.torque_limit
-    base = {"m": scn.params.m, "I": scn.params.I, "d": scn.params.d, "R": scn.params.R, "r": scn.params.r,
-            **dict(scn.extra_params)}
-    known = set(cinfo.parameters) | set(pinfo.parameters)
-    for n in sorted(set(scn.extra_params) - known):  # m, I, R, r, d are the format's: never refused
-        problems.append(f"params.{n} is not a parameter of the models run (controller model "
-                        f"{model_loader.describe(opts.controller_model)}: {', '.join(cinfo.parameters)}; plant model "
-                        f"{model_loader.describe(opts.plant_model)}: {', '.join(pinfo.parameters)})")
-    nominal = _nominal_parameters(opts) if sim.controller_params else cinfo.parameters
-    # a user model's nominal values, overridden by the scenario's [params] (and --set params.NAME=)
-    cpar = _params(problems, "controller_params", cinfo.parameters, nominal,
-                   {**model_loader.nominal_values(opts.controller_model), **base}, sim.controller_params,
-                   model=opts.controller_model,
-                   user=f"controller {ctrl.name!r} on model {opts.controller_model!r}")
-    ppar = _params(problems, "plant_params", pinfo.parameters, pinfo.parameters,
-                   {**model_loader.nominal_values(opts.plant_model), **base}, sim.plant_params,
-                   model=opts.plant_model)
+    # one rule for every model (toolbox.model.params): a built-in model takes the scenario's m, I, R,
+    # r, d; a user model its nominal values < the scenario's [params] < --set params.NAME=
+    problems += RP.unknown_key_problems(scn, {"controller": (opts.controller_model, cinfo.parameters),
+                                              "plant": (opts.plant_model, pinfo.parameters)})
+    problems += RP.payload_problems(scn, opts.plant_model, pinfo.parameters)
+    missing = RP.missing_paper_problems(opts.controller_model, scn, "controller model")
+    missing += [p for p in RP.missing_paper_problems(opts.plant_model, scn, "plant model") if p not in missing]
+    problems += missing
+    ppar = cpar = {}
+    if not missing:
+        # (a user model run beside a built-in one on a built-in scenario: still its own values)
+        keep = tuple(overrides or ())
+        ppar = _params(problems, "plant_params", pinfo.parameters, pinfo.parameters,
+                       RP.model_values(opts.plant_model, scn, keep=keep), sim.plant_params,
+                       model=opts.plant_model)
+        # controller_params: only the parameters the controller's law uses (a value it would
+        # ignore is refused); only those need a value
+        cbase = RP.model_values(opts.controller_model, scn, keep=keep)
+        lacking = [n for n in cinfo.parameters if n not in cbase and n not in PARAMETER_DEFAULTS]
+        used = _nominal_parameters(opts) if sim.controller_params or lacking else cinfo.parameters
+        cpar = _params(problems, "controller_params", cinfo.parameters,
+                       used if sim.controller_params else cinfo.parameters, cbase, sim.controller_params,
+                       model=opts.controller_model, needed=used, fallback=ppar,
+                       user=f"controller {ctrl.name!r} on model {opts.controller_model!r}")
     problems += model_loader.parameter_problems("controller parameter", opts.controller_model, cpar)
     problems += [p for p in model_loader.parameter_problems("plant parameter", opts.plant_model, ppar)
                  if p not in problems]
     warnings = scn.warnings
-    if ppar is not None and ctrl.needs_dynamics and ctrl.engine != "solver" \
+    if ppar and "m" in ppar and "I" in ppar and ctrl.needs_dynamics and ctrl.engine != "solver" \
             and model_loader.is_builtin(opts.plant_model):
         # the step against the velocity loop's time constant, at the plant's m and I (toolbox.model.plausibility)
-        bad, more = plausibility.velocity_step_findings(dt=scn.dt, K4=g.K4, m=ppar.get("m", scn.params.m),
-                                                        I=ppar.get("I", scn.params.I), payload=scn.payload)
+        bad, more = plausibility.velocity_step_findings(dt=scn.dt, K4=g.K4, m=ppar["m"], I=ppar["I"],
+                                                        payload=scn.payload)
         problems += bad
         warnings = (*warnings, *more)
     if len(problems) > n0:
@@ -396,10 +415,11 @@ def _fierro_lewis_weights(problems: list[str], scn: Scenario, sim: SimOptions):
         problems.append("gamma does not apply to controller 'fierro-lewis' (its tuning gains are "
                         "fierro_lewis.F and fierro_lewis.G: --set fierro_lewis.F=VALUE)")
     if sim.W0 is not None:
-        w0 = _weights(problems, "W0", sim.W0, fls.n_weights)
+        w0 = _weights(problems, "W0", sim.W0, fls.n_weights, option=True)
         if w0 is None:
             problems[-1] = (f"W0 has {len(sim.W0)} entries but controller 'fierro-lewis' with n_h = {fls.n_h} has "
-                            f"{fls.n_weights} weights (W: 2 n_h, then V: 7 n_h; or equal entries to broadcast)")
+                            f"{fls.n_weights} weights (W: 2 n_h, then V: 7 n_h): give one number (the same for "
+                            f"every weight) or exactly {fls.n_weights} values")
     else:
         w0 = tuple(float(w) for w in fls.initial_weights())
     return fls, (), w0
@@ -701,8 +721,9 @@ def simulate(*, scenario, controller: str, plant_model: str = DEFAULTS["plant_mo
     ``'paper-wheels'``, or any model reference of :mod:`toolbox.model.loader`: a RobotModel,
     ``'module:function'``, ``'path/to/robot.py:function'``), ``plant`` (``'reduced'`` | ``'full'``; ignored for
     ``ideal-kinematic``, whose robot is kinematic), ``robust``, ``epsilon`` (the robust
-    term of the ``nn`` laws), ``gamma``, ``W0`` (default: the scenario's; a uniform
-    vector is broadcast to the controller model's weight count), ``control_period``
+    term of the ``nn`` laws), ``gamma``, ``W0`` (default: the scenario's, whose vector of one
+    repeated value is broadcast to the controller model's weight count; given here: one
+    number for every weight, or exactly one value per weight), ``control_period``
     (``None``: continuous control, evaluated at every RK4 stage; else a zero-order hold
     with that period, a multiple of dt), ``overrides`` (scenario overrides,
     ``{"gains.k1": 2.0, "dt": 0.002}``), ``plant_params`` / ``controller_params`` (true /

@@ -58,6 +58,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from toolbox.core import checks
+from toolbox.core.names import file_stem
 from toolbox.errors import UsageError
 from toolbox.studies import sampling
 
@@ -208,6 +209,33 @@ class CampaignSpec:
         return hashlib.sha256(dumps(self.to_dict(), indent=None, sort_keys=True).encode()).hexdigest()
 
 
+def _for_user_models(scn, options: Mapping[str, Any], vary: Sequence[Vary], problems: list[str], where: str):
+    """The base scenario as the run's user models see it (one rule: :mod:`toolbox.model.params`):
+    a built-in scenario's own ``[params]`` left out, and each sampled ``params.NAME`` that the
+    scenario does not give restated with the plant model's value (its nominal one), so that
+    ``mode = "scale"`` / ``"offset"`` scale the robot's own value."""
+    from toolbox.model import loader  # noqa: PLC0415
+    from toolbox.model import params as RP  # noqa: PLC0415
+    from toolbox.model.scenario import ScenarioError  # noqa: PLC0415
+    from toolbox.sim.options import DEFAULTS  # noqa: PLC0415
+
+    models = tuple(options.get(k, DEFAULTS[k]) for k in MODEL_OPTIONS)
+    if any(loader.is_builtin(m) for m in models):
+        return scn
+    scn = RP.for_models(scn, models)
+    given = scn.param_values
+    values = RP.model_values(options.get("plant_model", DEFAULTS["plant_model"]), scn, builtin_scenario=False)
+    fill = {k: values[k.split(".", 1)[1]] for v in vary for k in v.keys
+            if k.startswith("params.") and k.split(".", 1)[1] not in given and k.split(".", 1)[1] in values}
+    if not fill:
+        return scn
+    try:
+        return scn.with_overrides(fill)
+    except ScenarioError as exc:  # pragma: no cover - the model's own values passed its checks
+        problems.extend(f"{where}: {p}" for p in exc.problems)
+        return scn
+
+
 def _get(data: Mapping, key: str):
     node: Any = data
     for part in key.split("."):
@@ -222,6 +250,9 @@ def _read_spec(source) -> tuple[dict, Path | None, str]:
 
     if isinstance(source, Mapping):
         return copy.deepcopy(dict(source)), None, "<spec>"
+    if not isinstance(source, (str, os.PathLike)) or source == "":
+        raise UsageError(f"the campaign spec must be a CampaignSpec, a mapping (the TOML's tables) or the path "
+                         f"of a TOML file, got {type(source).__name__} {checks.show(source)}")
     path = Path(os.fspath(source))
     try:
         missing = not path.exists()
@@ -340,6 +371,21 @@ def portable_reference(ref: Any) -> Any:
 MODEL_OPTIONS = ("plant_model", "controller_model")
 
 
+def _builtin_models_only(options: dict, where: str, problems: list[str]) -> None:
+    """The spec's own ``[options]`` model names, resolved with the file rule of
+    :func:`toolbox.model.loader.resolve_model` (``from_file``: a registry name only, never a
+    Python reference, which would run code); a refused one is dropped from ``options``."""
+    from toolbox.model.loader import ModelReferenceError, resolve_model  # noqa: PLC0415
+
+    for key in MODEL_OPTIONS:
+        if key in options:
+            try:
+                options[key] = resolve_model(options[key], from_file=where)
+            except ModelReferenceError as exc:
+                problems.extend(f"[options] {key}: {p}" for p in exc.problems)
+                del options[key]
+
+
 def load_spec(source, *, runs: int | None = None, seed: int | None = None, chunk: int | None = None,
               models: Mapping[str, Any] | None = None) -> CampaignSpec:
     """Validate a campaign spec (a TOML path or a mapping; ``runs``/``seed``/``chunk`` replace
@@ -401,6 +447,8 @@ def load_spec(source, *, runs: int | None = None, seed: int | None = None, chunk
         problems.append(f"[options] must be a table of simulator options, got {checks.show(options)}")
         options = {}
     options = dict(options) if isinstance(options, Mapping) else options
+    if isinstance(options, dict):  # a spec names built-in models only: a shared file never runs code
+        _builtin_models_only(options, where, problems)
     for key, ref in dict(models or {}).items():
         if key not in MODEL_OPTIONS:
             raise TypeError(f"load_spec: models keys are {MODEL_OPTIONS}, got {key!r}")  # a caller's bug
@@ -453,6 +501,8 @@ def load_spec(source, *, runs: int | None = None, seed: int | None = None, chunk
             if v.name in names:
                 problems.append(f"{w}.vary.{v.name}: also in the common [vary] (give it once)")
         vary = (*common, *[v for v in own if v.name not in names])
+        if options_ok and isinstance(options, Mapping):
+            scn = _for_user_models(scn, options, vary, problems, w)
         median = _check_vary(scn.name, scn, vary, problems)
         medians.append(median)
         plans.append(ScenarioPlan(scn.name, base, scn.to_dict(), tuple(vary)))
@@ -631,7 +681,7 @@ def tasks(spec: CampaignSpec, *, threads: int = 2, engine: str = "streaming",
             rows = range(c * spec.chunk, min((c + 1) * spec.chunk, spec.runs))
             part = {k: _read_only_view(col[rows.start:rows.stop]) for k, col in values.items()}
             for ctrl in spec.controllers:
-                key = f"{j:02d}-{plan.label}/{ctrl}/{c:06d}"
+                key = f"{j:02d}-{file_stem(plan.label)}/{ctrl}/{c:06d}"  # a name is data, not a path
                 out.append(ChunkTask(key, j, c, ctrl, plan.data, plan.source, part, opts[ctrl], threads, engine,
                                      models))
     return out
@@ -804,6 +854,27 @@ def check_scheduler(scheduler: str, problems: list[str]) -> None:
                     "(valid: local, dask, tcp://HOST:PORT)")
 
 
+def work_dir_problems(work_dir, problems: list[str]) -> None:
+    """``work_dir`` of :func:`run_campaign`: None, or a path (str / os.PathLike) that is a directory
+    or can become one, and whose ``chunks`` is a directory or absent (checked before any run)."""
+    if work_dir is None:
+        return
+    if not isinstance(work_dir, (str, os.PathLike)) or work_dir == "":
+        problems.append(f"work_dir must be the path of a directory (or None: no chunks kept), got "
+                        f"{type(work_dir).__name__} {checks.show(work_dir)}")
+        return
+    path = Path(os.fspath(work_dir))
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                problems.append(f"work_dir {str(path)!r}: {str(p)!r} is not a directory (the chunks are written "
+                                f"to {str(path / 'chunks')!r})")
+            elif p == path and (path / "chunks").exists() and not (path / "chunks").is_dir():
+                problems.append(f"work_dir {str(path)!r}: its 'chunks' is not a directory (the chunks are "
+                                "written there)")
+            return
+
+
 def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: str | os.PathLike | None = None,
                  resume: bool = False, scheduler: str = "local", workers: int = 1, threads: int = 2,
                  engine: str = "streaming", quiet: bool = True, dask_processes: bool = False,
@@ -822,14 +893,19 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
     from toolbox.studies import chunks as store  # noqa: PLC0415
 
     t_start = time.perf_counter()
-    spec = spec if isinstance(spec, CampaignSpec) else load_spec(spec)
     problems: list[str] = []
+    if not isinstance(spec, CampaignSpec):
+        try:
+            spec = load_spec(spec)
+        except UsageError as exc:  # with the other arguments' problems, at once
+            problems += exc.problems
     check_scheduler(scheduler, problems)
     checks.integer("workers", workers, problems, minimum=1, maximum=1024)
     checks.integer("threads", threads, problems, minimum=1, maximum=256)
     checks.one_of("engine", engine, ENGINES, problems)
     if resume and work_dir is None:
         problems.append("resume needs a work directory (--out DIR) holding the chunks of the earlier run")
+    work_dir_problems(work_dir, problems)
     if problems:
         raise UsageError(problems)
     table = _Table(spec)  # the draws, once, into the table's columns
@@ -838,7 +914,8 @@ def run_campaign(spec: CampaignSpec | Mapping | str | os.PathLike, *, work_dir: 
     have: set[str] = set()
     st = None
     if work_dir is not None:
-        st = store.ChunkStore(Path(work_dir) / "chunks", digest=spec.digest, engine=engine)
+        st = store.ChunkStore(Path(work_dir) / "chunks", digest=spec.digest, engine=engine,
+                              keys=[t.key for t in todo])
         reused = st.open(resume=resume)
         for t in todo:
             got = reused.pop(t.key, None)
