@@ -36,7 +36,7 @@ def test_spline_is_scipys_natural_or_periodic_cubic_spline(n, closed):
 
 def test_no_dense_solve_of_the_spline_system(monkeypatch):
     """The work bound without timing: no n x n matrix is formed for n waypoints (a dense solve
-    is O(n^3) time and O(n^2) memory); at most the tiny closed case n <= 3 solves densely."""
+    is O(n^3) time and O(n^2) memory); nothing goes through NumPy's dense solver at all."""
     sizes: list[tuple[int, ...]] = []
     real_solve = np.linalg.solve
 
@@ -47,7 +47,7 @@ def test_no_dense_solve_of_the_spline_system(monkeypatch):
     monkeypatch.setattr(np.linalg, "solve", recording_solve)
     Waypoints(tuple(map(tuple, _wavy(400))), speed=0.5)
     Waypoints(tuple(map(tuple, _ring(400, seed=1))), speed=0.5, closed=True)
-    assert all(max(s, default=0) <= 3 for s in sizes), sizes
+    assert sizes == []
 
 
 @pytest.mark.slow

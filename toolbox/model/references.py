@@ -425,28 +425,37 @@ _SUBDIV = 32  # arc-length / heading table intervals per spline segment
 
 def _solve_tridiagonal(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """``x`` with ``lower[i] x[i-1] + diag[i] x[i] + upper[i] x[i+1] = rhs[i]`` (``lower[0]`` and
-    ``upper[-1]`` are ignored): LAPACK's banded solver, O(n)."""
-    from scipy.linalg import solve_banded
-
+    ``upper[-1]`` are ignored; ``rhs`` one column per right-hand side): the Thomas algorithm, O(n),
+    in Python floats (IEEE operations one by one: the same bits on every CPU, unlike a BLAS-backed
+    solve); without pivoting, which the spline's strictly diagonally dominant systems do not need."""
     n = len(diag)
-    ab = np.zeros((3, n))
-    ab[0, 1:] = upper[:-1]
-    ab[1] = diag
-    ab[2, :-1] = lower[1:]
-    return solve_banded((1, 1), ab, rhs)
+    a, b, c = lower.tolist(), diag.tolist(), upper.tolist()
+    cols = np.asarray(rhs, dtype=float).reshape(n, -1).T.tolist()
+    cp = [0.0] * n
+    denom = b[0]
+    cp[0] = c[0] / denom if n > 1 else 0.0
+    outs = []
+    for d in cols:
+        dp = [0.0] * n
+        dp[0] = d[0] / b[0]
+        outs.append(dp)
+    for i in range(1, n):
+        denom = b[i] - a[i] * cp[i - 1]
+        if i < n - 1:
+            cp[i] = c[i] / denom
+        for d, dp in zip(cols, outs):
+            dp[i] = (d[i] - a[i] * dp[i - 1]) / denom
+    for dp in outs:
+        for i in range(n - 2, -1, -1):
+            dp[i] -= cp[i] * dp[i + 1]
+    return np.array(outs).T.reshape(np.shape(rhs))
 
 
 def _solve_cyclic_tridiagonal(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray,
                               rhs: np.ndarray) -> np.ndarray:
     """As :func:`_solve_tridiagonal` with the corners ``A[0, n-1] = lower[0]`` and
-    ``A[n-1, 0] = upper[-1]`` (a periodic spline): Sherman-Morrison on the banded solve, O(n)."""
-    n = len(diag)
-    if n <= 3:  # the corners overlap the band: a dense solve is exact and tiny
-        A = np.diag(diag).astype(float)
-        for i in range(n):
-            A[i, (i - 1) % n] += lower[i]
-            A[i, (i + 1) % n] += upper[i]
-        return np.linalg.solve(A, rhs)
+    ``A[n-1, 0] = upper[-1]`` (a periodic spline): Sherman-Morrison on the tridiagonal solve, O(n)."""
+    n = len(diag)  # n >= 2 (with n = 2 the corners add to the band's entries, which B + u v' also gives)
     gamma = -diag[0]
     d = diag.astype(float).copy()
     d[0] -= gamma
@@ -550,7 +559,7 @@ class Waypoints(Reference):
         knots = np.concatenate([[0.0], np.cumsum(h)])
         delta = np.diff(nodes, axis=0) / h[:, None]
         # second derivatives M at the knots: a tridiagonal system (cyclic when closed), solved
-        # in O(n) banded form (a dense solve is O(n^3) time and O(n^2) memory: 20,000 waypoints
+        # in O(n) by the Thomas algorithm (a dense solve is O(n^3) time and O(n^2) memory: 20,000 waypoints
         # took minutes and 3 GB); diagonally dominant, so it is well conditioned
         rhs = 6 * (delta[1:] - delta[:-1]) if not closed else 6 * (delta - np.roll(delta, 1, axis=0))
         if closed:
@@ -575,7 +584,7 @@ class Waypoints(Reference):
         s_inc = self._arc(lo, hi)
         s_grid = np.concatenate([[0.0], np.cumsum(s_inc)])
         d1 = self._eval(u_grid, 1)
-        speed_u = pm.hypot(d1[:, 0], d1[:, 1])
+        speed_u = np.sqrt(d1[:, 0] * d1[:, 0] + d1[:, 1] * d1[:, 1])  # IEEE-exact, as in _arc
         if speed_u.min() <= 1e-6 * speed_u.max():
             problems.append("the spline through these points has a cusp (|dp/du| = 0): heading undefined, v_r = 0")
             return
@@ -614,8 +623,17 @@ class Waypoints(Reference):
         segq = None if seg is None else np.repeat(seg, len(_GL_X))
         if segq is None:
             segq = np.repeat(self._segment(mid), len(_GL_X))
-        d = self._eval(uq, 1, segq)
-        f = pm.hypot(d[:, 0], d[:, 1]).reshape(-1, len(_GL_X))
+        # p'(u) per component, the arithmetic of _eval(uq, 1) without gathering the (nodes, 4, 2)
+        # coefficient block (256 nodes per segment: 5e6 for 20,000 waypoints), and |p'| by
+        # sqrt(x^2 + y^2): IEEE-exact operations (the same bits on every CPU, as the libm route of
+        # toolbox.core.portable) at NumPy speed
+        s = uq - self._knots[segq]
+        sq = []
+        for k in (0, 1):
+            c1, c2, c3 = (self._coef[:, j, k][segq] for j in (1, 2, 3))
+            dk = c1 + s * (2 * c2 + 3 * s * c3)
+            sq.append(dk * dk)
+        f = np.sqrt(sq[0] + sq[1]).reshape(-1, len(_GL_X))
         return half * (f @ _GL_W)
 
     @property
