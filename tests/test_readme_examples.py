@@ -2,7 +2,8 @@
 relative to the current working directory, never to the checkout.
 
 The snippets are the ones proposed for README.md, kept in ``tests/readme_snippets/`` (once README.md
-carries them, read its blocks instead: the ```python blocks and the ```sh block of "Your own robot").
+carries them, read its blocks instead: the ```python blocks and the ```sh blocks of "Your own robot";
+``tool_point.sh`` is the second sh block, not run here: bench, fmu, campaign take minutes).
 Each runs in a fresh interpreter whose working directory is an empty temporary folder; the
 checkout under test is put on ``PYTHONPATH`` (what the venv's ``.pth`` does after ``make``)."""
 import os
@@ -43,14 +44,18 @@ def _run(cmd, cwd: Path, env: dict, timeout: float = 300) -> subprocess.Complete
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize("name", ["from_python.py", "your_own_robot.py"])
+@pytest.mark.parametrize("name", ["from_python.py", "stepwise.py",
+                                  pytest.param("your_own_robot.py", marks=pytest.mark.slow)])  # derives a model
 def test_python_snippets_run_from_any_directory(name, tmp_path):
     work = tmp_path / "somewhere"
     work.mkdir()
     proc = _run([sys.executable, SNIPPETS / name], work, _env(tmp_path))
     assert proc.returncode == 0, proc.stderr
-    success, iae = proc.stdout.split()
-    assert success == "True" and 0 < float(iae) < 10
+    if name == "stepwise.py":
+        assert proc.stdout.startswith("position error ")
+    else:
+        success, iae = proc.stdout.split()
+        assert success == "True" and 0 < float(iae) < 10
     assert sorted(p.name for p in work.iterdir()) == []  # a snippet writes nothing where it runs
 
 
@@ -80,8 +85,8 @@ def test_sh_snippet_runs_from_any_directory(tmp_path):
 
 @pytest.mark.slow
 def test_sh_snippet_linearize_line(tmp_path):
-    """The README's linearize line for pioneer with the line template (3 equal Gamma entries, the
-    model has 12 weights): the equal entries broadcast, as in simulate (it was exit 2)."""
+    """The README's linearize line for pioneer on the template written for it (12 weights; an equal
+    Gamma broadcasts, toolbox.core.broadcast.per_weight)."""
     work = tmp_path / "somewhere"
     work.mkdir()
     script = _sh_script({"python -m toolbox scenarios": "", **SLOW_SH}).replace(
@@ -91,6 +96,7 @@ def test_sh_snippet_linearize_line(tmp_path):
     assert (work / "lin" / "linearization.json").is_file()
 
 
+@pytest.mark.slow
 def test_user_paths_are_relative_to_the_working_directory(tmp_path):
     """A model file and a scenario file of the user's, named relative to where the user is: found
     there (not in the checkout); from another directory, one message naming each path and the
