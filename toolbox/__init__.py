@@ -19,7 +19,8 @@ Everything a user needs for a simulation is one attribute away::
 * ``resolve_model(ref)``: a model reference (registry name, ``RobotModel``, ``module:function``,
   ``path/to/robot.py:function``) checked and made usable as ``plant_model=``/``controller_model=``
   (:mod:`toolbox.model.loader`); ``run_campaign(spec, ...)``: a robustness campaign
-  (:mod:`toolbox.studies.campaign`);
+  (:mod:`toolbox.studies.campaign`); ``examples_dir()``: the checkout's ``examples/`` folder, for
+  referring to the shipped example robots and scenarios from any directory (:mod:`toolbox.model.examples`);
 * ``make_controller(name, scenario=..., model=..., **options)``: any registered controller as a
   step-wise object for a plant of your own (``ctl.reset()``, ``tau = ctl.step(t, q, nu)``,
   ``ctl.state``, ``ctl.control_period``; :mod:`toolbox.sim.stepwise`), and
@@ -52,6 +53,7 @@ _EXPORTS: dict[str, str] = {
     "UsageError": "toolbox.errors",
     "resolve_model": "toolbox.model.loader",
     "run_campaign": "toolbox.studies.campaign",
+    "examples_dir": "toolbox.model.examples",
     "make_controller": "toolbox.sim.stepwise",
     "make_controller_batch": "toolbox.sim.stepwise_batch",
 }

@@ -423,6 +423,52 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
 _SUBDIV = 32  # arc-length / heading table intervals per spline segment
 
 
+def _solve_tridiagonal(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``x`` with ``lower[i] x[i-1] + diag[i] x[i] + upper[i] x[i+1] = rhs[i]`` (``lower[0]`` and
+    ``upper[-1]`` are ignored; ``rhs`` one column per right-hand side): the Thomas algorithm, O(n),
+    in Python floats (IEEE operations one by one: the same bits on every CPU, unlike a BLAS-backed
+    solve); without pivoting, which the spline's strictly diagonally dominant systems do not need."""
+    n = len(diag)
+    a, b, c = lower.tolist(), diag.tolist(), upper.tolist()
+    cols = np.asarray(rhs, dtype=float).reshape(n, -1).T.tolist()
+    cp = [0.0] * n
+    denom = b[0]
+    cp[0] = c[0] / denom if n > 1 else 0.0
+    outs = []
+    for d in cols:
+        dp = [0.0] * n
+        dp[0] = d[0] / b[0]
+        outs.append(dp)
+    for i in range(1, n):
+        denom = b[i] - a[i] * cp[i - 1]
+        if i < n - 1:
+            cp[i] = c[i] / denom
+        for d, dp in zip(cols, outs):
+            dp[i] = (d[i] - a[i] * dp[i - 1]) / denom
+    for dp in outs:
+        for i in range(n - 2, -1, -1):
+            dp[i] -= cp[i] * dp[i + 1]
+    return np.array(outs).T.reshape(np.shape(rhs))
+
+
+def _solve_cyclic_tridiagonal(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray,
+                              rhs: np.ndarray) -> np.ndarray:
+    """As :func:`_solve_tridiagonal` with the corners ``A[0, n-1] = lower[0]`` and
+    ``A[n-1, 0] = upper[-1]`` (a periodic spline): Sherman-Morrison on the tridiagonal solve, O(n)."""
+    n = len(diag)  # n >= 2 (with n = 2 the corners add to the band's entries, which B + u v' also gives)
+    gamma = -diag[0]
+    d = diag.astype(float).copy()
+    d[0] -= gamma
+    d[-1] -= upper[-1] * lower[0] / gamma
+    u = np.zeros(n)
+    u[0], u[-1] = gamma, upper[-1]
+    y = _solve_tridiagonal(lower, d, upper, np.column_stack([rhs, u]))
+    x, z = y[:, :-1], y[:, -1]
+    v_last = lower[0] / gamma  # v = [1, 0, ..., 0, lower[0] / gamma]
+    factor = (x[0] + v_last * x[-1]) / (1.0 + z[0] + v_last * z[-1])
+    return x - z[:, None] * factor[None, :]
+
+
 @dataclass(frozen=True)
 class Waypoints(Reference):
     """A C2 cubic spline through ``points`` travelled at constant ``speed``.
@@ -512,27 +558,17 @@ class Waypoints(Reference):
         n = len(h)  # number of segments
         knots = np.concatenate([[0.0], np.cumsum(h)])
         delta = np.diff(nodes, axis=0) / h[:, None]
+        # second derivatives M at the knots: a tridiagonal system (cyclic when closed), solved
+        # in O(n) by the Thomas algorithm (a dense solve is O(n^3) time and O(n^2) memory: 20,000 waypoints
+        # took minutes and 3 GB); diagonally dominant, so it is well conditioned
+        rhs = 6 * (delta[1:] - delta[:-1]) if not closed else 6 * (delta - np.roll(delta, 1, axis=0))
         if closed:
-            A = np.zeros((n, n))
-            rhs = np.zeros((n, 2))
-            for i in range(n):
-                hm, hi = h[i - 1], h[i]
-                A[i, (i - 1) % n] += hm
-                A[i, i] += 2 * (hm + hi)
-                A[i, (i + 1) % n] += hi
-                rhs[i] = 6 * (delta[i] - delta[i - 1])
-            M = np.linalg.solve(A, rhs)
+            M = _solve_cyclic_tridiagonal(np.roll(h, 1), 2 * (np.roll(h, 1) + h), h, rhs)
             M = np.vstack([M, M[:1]])
         else:
-            A = np.zeros((n + 1, n + 1))
-            rhs = np.zeros((n + 1, 2))
-            A[0, 0] = A[n, n] = 1.0
-            for i in range(1, n):
-                A[i, i - 1] = h[i - 1]
-                A[i, i] = 2 * (h[i - 1] + h[i])
-                A[i, i + 1] = h[i]
-                rhs[i] = 6 * (delta[i] - delta[i - 1])
-            M = np.linalg.solve(A, rhs)
+            M = np.zeros((n + 1, 2))  # natural spline: M_0 = M_n = 0
+            if n > 1:
+                M[1:n] = _solve_tridiagonal(h[:-1], 2 * (h[:-1] + h[1:]), h[1:], rhs)
         coef = np.empty((n, 4, 2))  # p = c0 + c1 s + c2 s^2 + c3 s^3, s = u - knot_i
         coef[:, 0] = nodes[:-1]
         coef[:, 1] = delta - h[:, None] * (2 * M[:-1] + M[1:]) / 6
@@ -548,7 +584,7 @@ class Waypoints(Reference):
         s_inc = self._arc(lo, hi)
         s_grid = np.concatenate([[0.0], np.cumsum(s_inc)])
         d1 = self._eval(u_grid, 1)
-        speed_u = pm.hypot(d1[:, 0], d1[:, 1])
+        speed_u = np.sqrt(d1[:, 0] * d1[:, 0] + d1[:, 1] * d1[:, 1])  # IEEE-exact, as in _arc
         if speed_u.min() <= 1e-6 * speed_u.max():
             problems.append("the spline through these points has a cusp (|dp/du| = 0): heading undefined, v_r = 0")
             return
@@ -587,8 +623,17 @@ class Waypoints(Reference):
         segq = None if seg is None else np.repeat(seg, len(_GL_X))
         if segq is None:
             segq = np.repeat(self._segment(mid), len(_GL_X))
-        d = self._eval(uq, 1, segq)
-        f = pm.hypot(d[:, 0], d[:, 1]).reshape(-1, len(_GL_X))
+        # p'(u) per component, the arithmetic of _eval(uq, 1) without gathering the (nodes, 4, 2)
+        # coefficient block (256 nodes per segment: 5e6 for 20,000 waypoints), and |p'| by
+        # sqrt(x^2 + y^2): IEEE-exact operations (the same bits on every CPU, as the libm route of
+        # toolbox.core.portable) at NumPy speed
+        s = uq - self._knots[segq]
+        sq = []
+        for k in (0, 1):
+            c1, c2, c3 = (self._coef[:, j, k][segq] for j in (1, 2, 3))
+            dk = c1 + s * (2 * c2 + 3 * s * c3)
+            sq.append(dk * dk)
+        f = np.sqrt(sq[0] + sq[1]).reshape(-1, len(_GL_X))
         return half * (f @ _GL_W)
 
     @property
@@ -738,7 +783,15 @@ def _angle(problems: list[str], spec: Mapping, key: str, *, required: bool, defa
         val = _number(problems, spec, deg_key)
         return None if val is None else math.radians(val)
     if key in spec:
-        return _number(problems, spec, key)
+        val = _number(problems, spec, key)
+        if val is not None:  # plausibility: more than a full turn in radians is degrees given in radians
+            from toolbox.model.plausibility import radian_angle_problem
+
+            bad = radian_angle_problem(key, val, degree_key=deg_key)
+            if bad is not None:
+                problems.append(bad)
+                return None
+        return val
     if required:
         problems.append(f"missing key {key!r} (or {deg_key!r})")
     return default

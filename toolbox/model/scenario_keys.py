@@ -203,7 +203,62 @@ def reference_markdown() -> str:
             (row.required, row.type, row.unit, row.default or "-", row.meaning)) + " |")
     lines += ["", "`reference[TYPE].KEY`: the keys of the reference table when `type = \"TYPE\"`; which of",
               "them are required is stated in the meaning (e.g. `speed` or `duration`).", ""]
+    lines += PLAUSIBILITY_SECTION
     return "\n".join(lines)
+
+
+#: the "Plausibility checks" section of docs/scenario-format.md (the rules of toolbox.model.plausibility)
+PLAUSIBILITY_SECTION = [
+    "## Plausibility checks",
+    "",
+    "Legal numbers that are almost certainly wrong.  Each rule is a closed form of the scenario's own",
+    "numbers (IEEE `+ * / sqrt` and comparisons, never a computed trajectory; only the largest speed of",
+    "an ellipse or figure eight is sampled through sin/cos, whose last bit may differ between CPUs:",
+    "~1e-16 relative on λ), applied when a scenario is read or changed (`--set`, overrides) and to",
+    "every campaign sample (`toolbox/model/plausibility.py`).  An *error* is reported with every other",
+    "problem (exit code 2); a *warning* is printed by `simulate` (`warning: ...` on stderr) and recorded",
+    "in `Scenario.warnings`, in the run's `settings[\"warnings\"]` and so in `metrics.json`.",
+    "",
+    "| rule | threshold | kind | why |",
+    "|---|---|---|---|",
+    "| an angle in a radian key (`initial.theta`, `reference.heading`, `reference.start_angle`, "
+    "`reference.phase`) | \\|angle\\| > 2π | error | more than a full turn is not meant; degrees given in a "
+    "radian key are (`theta = 90`); the message names the `_deg` key where there is one |",
+    "| `dt` against the kinematic loop's fastest time constant 1/λ | dt·λ > 1 | error | the step is longer "
+    "than the fastest mode's time constant: RK4's amplification on it is off by > 2 % per step, unstable "
+    "beyond dt·λ = 2.785; no result of such a run describes the controller |",
+    "| the same | dt·λ > 0.5 | warning | the fastest mode is integrated coarsely: RK4's relative error per "
+    "step on it is 4e-4 at dt·λ = 0.5, 2e-2 at 1 (the message gives it, and the dt that resolves the mode, "
+    "dt·λ ≤ 0.1) |",
+    "| `dt` against the velocity loop's fastest time constant 1/λ | dt·λ > 0.5 | warning (also above 1; "
+    "above 2.785 it says the run may diverge) | an estimate at the plant's parameters (below), which a "
+    "campaign samples after its spec is checked: a diverging sample is a result there, not bad input; "
+    "`dt = 1` on `line` (dt·λ = 3.6) warns and diverges |",
+    "| `T` against `dt` | dt > T | error | not one step (since the format's first version) |",
+    "| `T` against the control period (`control_period`, `nmpc.control_period`) | period > T | error | not "
+    "one control period (checked when the run is bound to its controller) |",
+    "",
+    "λ [1/s] is the fastest rate of the closed loop linearised about the reference, from the gains:",
+    "",
+    "* the kinematic loop (21) at ω_r = 0 (closed forms in `toolbox/design/gains.py`): the pole k1 and",
+    "  the roots of s² + v_r (k3 + d k2) s + k2 v_r² (their exact magnitudes), with v_r the",
+    "  reference's largest speed (its `speed`; ellipse and figure eight: the maximum over one lap,",
+    "  1025 samples).  Checked with the scenario itself (every model, every controller);",
+    "* the velocity loop M̄ ė_c = −K4 e_c: K4[0]/m and K4[1]/I at the plant's parameters (`--set",
+    "  plant_params.I=` counts), i.e. M̄ estimated as diag(m, I) (exact for the `paper` model at d = 0),",
+    "  with the smaller mass and inertia of a payload drop.  Checked when a run is bound to its",
+    "  controller, for the controllers with a velocity loop (not `ideal-kinematic`, not NMPC) on a",
+    "  built-in plant model: a user model's inertia is in its own parameters (`examples/robots/",
+    "  tool_point.py` ignores the format's `I`), so it is not estimated.",
+    "",
+    "Each loop is judged on its own (the message names the term that gives λ).  λ is an",
+    "estimate, not a bound: against the exact linearisation of the whole loop",
+    "(`toolbox/design/linearize.py`, paper model) the larger of the two is within a factor 2 (tested).",
+    "Not counted: the robust term's slope k_d/ε (an option), friction and torque limits (they slow",
+    "the loop).  The committed scenarios sit at dt·λ ≤ 0.005 (line, circle, ellipse; `study --quick`",
+    "at dt = 0.01: ≤ 0.05), the committed campaigns' samples likewise.",
+    "",
+]
 
 
 def template_toml(name: str = "line", model: str | None = None) -> str:
