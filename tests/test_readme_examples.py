@@ -1,9 +1,9 @@
 """The README's snippets run from any directory (issue 19, point 5), and every path a user gives is
 relative to the current working directory, never to the checkout.
 
-The snippets are the ones proposed for README.md, kept in ``tests/readme_snippets/`` (once README.md
-carries them, read its blocks instead: the ```python blocks and the ```sh blocks of "Your own robot";
-``tool_point.sh`` is the second sh block, not run here: bench, fmu, campaign take minutes).
+The snippets are README.md's own fenced blocks, found by what they contain: the ```python blocks
+("From Python", the step-wise controller, "Your own robot") and the first ```sh block of "Your own
+robot" (the second one, bench/fmu/linearize/campaign of the tool-point robot, is not run here: minutes).
 Each runs in a fresh interpreter whose working directory is an empty temporary folder; the
 checkout under test is put on ``PYTHONPATH`` (what the venv's ``.pth`` does after ``make``)."""
 import os
@@ -15,7 +15,22 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SNIPPETS = ROOT / "tests" / "readme_snippets"
+README = ROOT / "README.md"
+
+#: a README block, named by a string only it contains
+BLOCKS = {"from_python.py": ("python", 'plant_model="com"'), "stepwise.py": ("python", "make_controller("),
+          "your_own_robot.py": ("python", "examples_dir()"), "your_own_robot.sh": ("sh", "--template line --model")}
+
+
+def readme_block(name: str) -> str:
+    """The text of the README's fenced block ``name`` (:data:`BLOCKS`); exactly one block must match."""
+    import re
+
+    lang, marker = BLOCKS[name]
+    found = [m.group(1) for m in re.finditer(rf"^```{lang}\n(.*?)^```$", README.read_text(), re.S | re.M)
+             if marker in m.group(1)]
+    assert len(found) == 1, f"README.md: {len(found)} ```{lang} blocks contain {marker!r}"
+    return found[0]
 
 #: the sh lines run here: cheap, with a short horizon where a run is simulated (the line template's
 #: friction step at 8 s is after T = 0.5 s: the override removes it). The others (derivation, verify,
@@ -49,7 +64,9 @@ def _run(cmd, cwd: Path, env: dict, timeout: float = 300) -> subprocess.Complete
 def test_python_snippets_run_from_any_directory(name, tmp_path):
     work = tmp_path / "somewhere"
     work.mkdir()
-    proc = _run([sys.executable, SNIPPETS / name], work, _env(tmp_path))
+    script = tmp_path / name
+    script.write_text(readme_block(name))
+    proc = _run([sys.executable, script], work, _env(tmp_path))
     assert proc.returncode == 0, proc.stderr
     if name == "stepwise.py":
         assert proc.stdout.startswith("position error ")
@@ -60,7 +77,7 @@ def test_python_snippets_run_from_any_directory(name, tmp_path):
 
 
 def _sh_script(selection: dict[str, str]) -> str:
-    lines = (SNIPPETS / "your_own_robot.sh").read_text().splitlines()
+    lines = readme_block("your_own_robot.sh").splitlines()
     out = ["set -eu", lines[0]]  # EX=...: the examples' folder
     for line in lines[1:]:
         command = line.split("  #")[0].split(" # ")[0].rstrip()
