@@ -75,9 +75,14 @@ def test_invalid_spec_names_every_problem_at_once():
 
 def test_bounds_decide_whether_a_parameter_can_become_non_physical():
     ok = _spec()
-    ok["vary"] = {**ok["vary"], "params.m": {"dist": "normal", "mean": 10.0, "std": 1.0, "low": 5.0}}
+    ok["vary"] = {**ok["vary"], "params.m": {"dist": "normal", "mean": 10.0, "std": 1.0, "low": 5.0, "high": 15.0}}
     ok["vary"].pop("mass")
-    C.load_spec(ok)  # a lower bound > 0: accepted
+    C.load_spec(ok)  # a lower bound > 0 (and an upper one: without it a mass beyond 1e9 kg has positive probability)
+    unbounded = _spec()
+    unbounded["vary"] = {**unbounded["vary"], "params.m": {"dist": "normal", "mean": 10.0, "std": 1.0, "low": 5.0}}
+    unbounded["vary"].pop("mass")
+    with pytest.raises(UsageError, match="beyond 1e.09 in magnitude"):
+        C.load_spec(unbounded)
     zero = _spec()
     zero["vary"] = {**zero["vary"], "mass": {"keys": ["params.m"], "dist": "uniform", "low": 0.0, "high": 1.3,
                                              "mode": "scale"}}
