@@ -534,13 +534,27 @@ class Certifier:
         node.children = (left, right)
         return left, right
 
+    def _candidates(self, lo, hi, lo2, hi2):
+        """Points tried as counterexamples: the centre of the face monotonicity picked, the centre,
+        then the vertex the gradient of L_dot at the centre points to (L_dot is affine in many
+        variables, whose largest values lie at vertices)."""
+        c = [(p + q) / 2 for p, q in zip(lo, hi)]
+        yield [(p + q) / 2 for p, q in zip(lo2, hi2)]
+        yield c
+        z = c
+        for it in range(3):  # ascent over vertices: each coordinate to the end its partial points to
+            _, _, fgrad = self._program(self._signs(z, z))
+            G = fgrad(self._boxes(z, z))[1:]
+            z = [b if g[0] > 0 else a if g[1] < 0 else (b if it == 0 else t) for a, b, t, g in zip(lo, hi, z, G)]
+            yield z
+
     def _decide(self, lo, hi, exhaustive: bool):
         b = self.bound(lo, hi)
         if b["upper"] <= 0:
             return {"status": "certified", "form": b["form"], "fix": b["fix"], "upper": _exact(b["upper"])}, None, 0.0
         # a counterexample: the centre of the face monotonicity picked, then the centre
         lo2, hi2 = b["face"]
-        for z in ([(p + q) / 2 for p, q in zip(lo2, hi2)], [(p + q) / 2 for p, q in zip(lo, hi)]):
+        for z in self._candidates(lo, hi, lo2, hi2):
             val = self.value(z)
             if val[0] > 0:
                 low, form = self.lower_f(lo, hi)
