@@ -219,3 +219,46 @@ def test_changed_function_and_hashes_is_rejected(doc):
         bad[key]["sha256"] = hashlib.sha256(bad[key]["srepr"].encode()).hexdigest()
     with pytest.raises(CertificateError):
         check_certificate(bad)
+
+
+# --------------------------------------------------------------------------- the command line
+
+
+@pytest.mark.slow
+def test_cli_certify_writes_certificates_that_the_checker_accepts(tmp_path, capsys):
+    import gzip
+    import json
+
+    from toolbox.__main__ import main
+
+    out = tmp_path / "rep"
+    rc = main(["verify", "--controller", "nn", "--samples", "200", "--starts", "0", "--no-trajectories",
+               "--no-figures", "--quiet", "--certify", "--budget", "250", "--out", str(out)])
+    assert rc == 0
+    files = sorted(p.name for p in out.glob("certificate-*.json.gz"))
+    assert "certificate-derived-law-d-0.json.gz" in files and len(files) == 5  # the nn conditions
+    data = json.loads((out / "verify.json").read_text())
+    by_label = {c["label"]: c for c in data["certificates"]}
+    assert by_label["derived law, d = 0"]["verdict"] == "certified"
+    assert "timings_s" not in by_label["derived law, d = 0"]  # volatile: in provenance.json
+    assert "## Certificates" in (out / "verify.md").read_text()
+    capsys.readouterr()
+    path = out / "certificate-derived-law-d-0.json.gz"
+    assert main(["verify", "--check-certificate", str(path)]) == 0
+    assert "verifies" in capsys.readouterr().out
+    doc = json.loads(gzip.decompress(path.read_bytes()))
+    doc["summary"]["verdict"] = "refuted"
+    bad = tmp_path / "bad.json.gz"
+    bad.write_bytes(gzip.compress(json.dumps(doc).encode()))
+    assert main(["verify", "--check-certificate", str(bad)]) == 2
+    assert "stated verdict" in capsys.readouterr().err
+
+
+def test_cli_rejects_bad_budget_and_alpha(tmp_path, capsys):
+    from toolbox.__main__ import main
+
+    rc = main(["verify", "--no-trajectories", "--certify", "--budget", "0", "--alpha", "x",
+               "--out", str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--budget" in err and "--alpha" in err

@@ -554,16 +554,18 @@ class Certifier:
             return {"status": "certified", "form": b["form"], "fix": b["fix"], "upper": _exact(b["upper"])}, None, 0.0
         # a counterexample: the centre of the face monotonicity picked, then the centre
         lo2, hi2 = b["face"]
+        best_z, best_low = None, None
         for z in self._candidates(lo, hi, lo2, hi2):
             val = self.value(z)
-            if val[0] > 0:
-                low, form = self.lower_f(lo, hi)
-                if low > 0:
-                    return {"status": "positive", "form": form, "lower": _exact(low)}, None, 0.0
-                if not exhaustive:
-                    return {"status": "refuted", "point": [fraction_text(t) for t in z],
-                            "lower": _exact(val[0])}, None, 0.0
-                break
+            if val[0] > 0 and (best_low is None or val[0] > best_low):
+                best_z, best_low = z, val[0]
+        if best_z is not None:
+            low, form = self.lower_f(lo, hi)
+            if low > 0:
+                return {"status": "positive", "form": form, "lower": _exact(low)}, None, 0.0
+            if not exhaustive:
+                return {"status": "refuted", "point": [fraction_text(t) for t in best_z],
+                        "lower": _exact(best_low)}, None, 0.0
         # bisect: the largest mean-value contribution |G_i| w_i, else the widest scaled width
         best, j = -1.0, None
         for i, gi in enumerate(b["grad"]):
@@ -722,3 +724,41 @@ def counterexample_state(fns, cond, scenario, leaf: dict) -> dict:
     state = _closed_loop_state(fns, z, c, cond.switches())
     return {"point": leaf["point"], "L_dot_lower_bound": leaf["lower"], "L_dot_generated_function": float(
         fns.at_point(z, c)["L_dot"]), "closed_loop_state": state}
+
+
+def certificate_name(label: str) -> str:
+    """``certificate-<condition>.json.gz`` (the label made file-name safe)."""
+    import re  # noqa: PLC0415
+
+    slug = re.sub(r"[^A-Za-z0-9.]+", "-", label).strip("-.").lower() or "condition"
+    return f"certificate-{slug}.json.gz"
+
+
+def certify_run(run, *, budget: int = 2000, alpha: Fraction = Fraction(1, 64), progress=None) -> list[dict]:
+    """A certificate per condition of a :class:`~toolbox.analysis.verify.VerifyRun` (the same
+    conditions, region and gains as its region checks): ``[{file, data (gzip bytes), summary}]``."""
+    from toolbox.analysis.lyapunov import lyapunov_functions  # noqa: PLC0415
+    from toolbox.analysis.verify import default_conditions  # noqa: PLC0415
+    from toolbox.model.scenario import load_scenario  # noqa: PLC0415
+
+    say = progress or (lambda msg: None)
+    s = run.settings
+    fns = lyapunov_functions(s.model)
+    gscen = load_scenario(s.gains_scenario)
+    conditions = s.conditions or default_conditions(s.epsilon, min(gscen.gains.kd), leftover=run.leftover or None)
+    out = []
+    for cond in conditions:
+        if cond.controller not in s.controllers:
+            continue
+        say(f"certificate: {cond.controller} / {cond.label}")
+        res = certify_condition(fns, cond, run.region, gscen, budget=budget, alpha=alpha)
+        summary = res.summary()
+        summary["controller"] = cond.controller
+        summary["timings_s"] = {"branch_and_bound": summary.pop("wall_time_s"),
+                                "boxes_per_second": summary.pop("boxes_per_second")}
+        if res.counterexample is not None:
+            summary["counterexample"] = counterexample_state(fns, cond, gscen, res.counterexample)
+        name = certificate_name(cond.label)
+        summary["file"] = name
+        out.append({"file": name, "data": write_certificate(certificate_document(res)), "summary": summary})
+    return out

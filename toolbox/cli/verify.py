@@ -24,6 +24,7 @@ MAX_SAMPLES = 5_000_000  # points per region check held in memory at once (~0.1 
 MAX_STARTS = 1000
 MAX_THREADS = 256
 MAX_SEED = 2 ** 63 - 1
+MAX_BUDGET = 10_000_000
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -58,6 +59,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-trajectories", action="store_true", help="skip the trajectory checks")
     parser.add_argument("--no-figures", action="store_true", help="write no figures")
     parser.add_argument("--quiet", action="store_true", help="no progress messages")
+    parser.add_argument("--certify", action="store_true",
+                        help="also prove or refute L_dot <= 0 on each check's box by interval branch-and-bound "
+                             "(python-flint); writes certificate-<condition>.json.gz")
+    parser.add_argument("--budget", type=_int, default=2000,
+                        help="boxes evaluated per certificate (default 2000)")
+    parser.add_argument("--alpha", default="1/64",
+                        help="certify L_dot <= -alpha * (sum of the decomposition's squares), an exact rational "
+                             ">= 0 (default 1/64)")
+    parser.add_argument("--check-certificate", metavar="FILE", default=None,
+                        help="re-verify a certificate file independently and exit (0: it verifies, 2: rejected)")
 
 
 def _settings(args):
@@ -94,6 +105,15 @@ def _settings(args):
     checks.integer("--starts", args.starts, low=0, high=MAX_STARTS)
     checks.integer("--threads", args.threads, low=1, high=MAX_THREADS)
     checks.integer("--seed", args.seed, low=0, high=MAX_SEED)
+    checks.integer("--budget", args.budget, low=1, high=MAX_BUDGET)
+    from fractions import Fraction
+
+    try:
+        alpha = Fraction(args.alpha)
+        if alpha < 0:
+            problems.append(f"--alpha must be >= 0, got {args.alpha!r}")
+    except (ValueError, ZeroDivisionError):
+        problems.append(f"--alpha must be an exact rational such as 1/64 or 0.01, got {args.alpha!r}")
     if not (math.isfinite(args.epsilon) and args.epsilon > 0):
         problems.append(f"--epsilon must be a finite number > 0, got {args.epsilon!r}")
     from toolbox.cli.models import resolve_one
@@ -121,15 +141,43 @@ def _settings(args):
                           trajectories=not args.no_trajectories)
 
 
+def _check_certificate(path: str) -> int:
+    from toolbox.analysis.certificate_check import check_certificate
+
+    res = check_certificate(path)  # a CertificateError (UsageError) when rejected: exit 2
+    vf = res["volume_fraction"]
+    print(f"certificate {path} verifies: {res['label']}: {res['verdict']} "
+          f"(leaves {', '.join(f'{k} {v}' for k, v in res['leaves'].items())}; volume "
+          f"{', '.join(f'{k} {100 * v:.4g} %' for k, v in vf.items())})")
+    return 0
+
+
 def run(args) -> int:
+    if args.check_certificate is not None:
+        return _check_certificate(args.check_certificate)
     outputs, settings = _settings(args)  # every problem at once, --out included, before computing
     from toolbox.analysis.verify import run_verify
     from toolbox.report.verify import write_report
 
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    if args.certify:
+        from toolbox.analysis.certify import _flint
+
+        _flint()  # python-flint installed? (a UsageError before the computation)
     result = run_verify(settings, progress=say)
+    certificates = None
+    if args.certify:
+        from fractions import Fraction
+
+        from toolbox.analysis.certify import certify_run
+
+        certificates = certify_run(result, budget=args.budget, alpha=Fraction(args.alpha), progress=say)
+        for c in certificates:
+            print(f"{'certificate':>10}  {c['summary']['label']:<52} {c['summary']['verdict']:<10} "
+                  f"leaves {c['summary']['leaves']}")
     command = "python -m toolbox verify " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["verify"] else ""
-    out = write_report(result, outputs, command=command.strip(), figures=not args.no_figures)
+    out = write_report(result, outputs, command=command.strip(), figures=not args.no_figures,
+                       certificates=certificates)
     for c in result.checks:
         print(f"{c['controller']:>10}  {c['condition']['label']:<52} max L_dot = {c['max_L_dot']:+.4g}  "
               f"{c['verdict']}")

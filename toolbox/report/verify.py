@@ -32,7 +32,8 @@ __all__ = ["OWNED_FILES", "draw_figures", "figure_name", "layer_figure", "lyapun
            "region_checks_figure", "render_markdown", "split_volatile", "verify_outputs", "write_report"]
 
 #: the files ``verify`` owns in its folder (patterns for the figures; commit order: figures, then JSON, then Markdown)
-OWNED_FILES = ("L_*.png", "region_layer_*.png", "region_checks.png", "verify.json", "verify.md", "provenance.json")
+OWNED_FILES = ("L_*.png", "region_layer_*.png", "region_checks.png", "certificate-*.json.gz", "verify.json",
+               "verify.md", "provenance.json")
 #: keys of verify.json's objects that measure one execution (moved to provenance.json)
 VOLATILE_KEYS = ("timings_s", "wall_time_s")
 
@@ -398,9 +399,12 @@ def verify_outputs(out, *, flag: str = "--out"):
     return OutputSet(out, files=OWNED_FILES, flag=flag)
 
 
-def write_report(run: VerifyRun, out, *, command: str = "", figures: bool = True) -> Path:
+def write_report(run: VerifyRun, out, *, command: str = "", figures: bool = True,
+                 certificates: Sequence[dict] | None = None) -> Path:
     """Write ``verify.json``, ``verify.md`` and the figures of ``run`` into ``out`` (a folder
-    path or a checked :func:`verify_outputs`) as one set; returns the folder."""
+    path or a checked :func:`verify_outputs`) as one set; returns the folder.  ``certificates``
+    (:func:`toolbox.analysis.certify.certify_run`): their files, a ``certificates`` key in the JSON
+    and a section in the Markdown."""
     from toolbox.core.jsonio import dumps  # noqa: PLC0415
     from toolbox.core.outputs import OutputSet  # noqa: PLC0415
 
@@ -408,13 +412,61 @@ def write_report(run: VerifyRun, out, *, command: str = "", figures: bool = True
     outputs.check()
     with outputs.staging() as stage:
         names = draw_figures(run, stage.root) if figures else []
-        data, volatile = split_volatile(run.to_json())
+        full = run.to_json()
+        if certificates is not None:
+            for c in certificates:
+                stage.write_bytes(c["file"], c["data"])
+            full["certificates"] = [c["summary"] for c in certificates]
+        data, volatile = split_volatile(full)
         data["figures"] = names
         git = _git_state()
         stage.write_text("verify.json", dumps(data, indent=1) + "\n")
-        stage.write_text("verify.md", render_markdown(run, names, command))
+        md = render_markdown(run, names, command)
+        if certificates is not None:
+            md = md.rstrip("\n") + "\n\n" + certificates_section(data["certificates"])
+        stage.write_text("verify.md", md)
         stage.write_text("provenance.json", dumps(provenance(command, git, volatile), indent=1) + "\n")
     return outputs.out
+
+
+def certificates_section(summaries: Sequence[dict]) -> str:
+    """``## Certificates``: per condition, the verdict of the interval branch-and-bound and its file."""
+    lines = ["## Certificates (interval branch-and-bound)", "",
+             "A proof, not evidence: L_dot of the derivation with the condition's constants as exact rationals, "
+             "bounded in rigorous interval arithmetic (python-flint arb) on the boxes of a bisection tree of the "
+             "check's region. Claim: " + (summaries[0]["claim"] if summaries else "") + ". Each file re-verifies without "
+             "the branch-and-bound code: `python -m toolbox verify --check-certificate FILE`.", "",
+             "| controller | condition | verdict | certified | refuted | undecided | leaves | boxes | file |",
+             "|---|---|---|---:|---:|---:|---:|---:|---|"]
+    for c in summaries:
+        vf, lv = c["volume_fraction"], c["leaves"]
+        lines.append(f"| {c['controller']} | {c['label']} | **{c['verdict']}** | {_fmt(100 * vf['certified'])} % | "
+                     f"{_fmt(100 * (vf['refuted'] + vf['positive']))} % | {_fmt(100 * vf['undecided'])} % | "
+                     f"{sum(lv.values())} | {c['boxes_evaluated']} of {c['budget']} | `{c['file']}` |")
+    lines.append("")
+    lines.append("Volume fractions are of the region box (refuted: leaves holding a counterexample or with "
+                 "L_dot > 0 throughout; undecided: left when the box budget ran out). alpha = "
+                 + (summaries[0]["alpha"] if summaries else "-") + ".")
+    lines.append("")
+    for c in summaries:
+        cx = c.get("counterexample")
+        if not cx:
+            continue
+        cl = cx["closed_loop_state"]
+        lines.append(f"- {c['controller']} / {c['label']}: counterexample with L_dot >= "
+                     f"{_fmt(float(_fraction(cx['L_dot_lower_bound'])), 6)} (generated function: "
+                     f"{_fmt(cx['L_dot_generated_function'], 6)}) at the state robot (0, 0, 0), "
+                     f"v = {_fmt(cl['velocity']['v'])}, omega = {_fmt(cl['velocity']['omega'])}, "
+                     f"W = [{', '.join(_fmt(w) for w in cl['weights'])}], reference pose "
+                     f"({_fmt(cl['reference']['x_r'])}, {_fmt(cl['reference']['y_r'])}, "
+                     f"{_fmt(cl['reference']['theta_r'])}), taud = [{', '.join(_fmt(x) for x in cl['taud'])}]")
+    return "\n".join(lines) + "\n"
+
+
+def _fraction(text: str):
+    from fractions import Fraction  # noqa: PLC0415
+
+    return Fraction(text)
 
 
 def split_volatile(obj, keys: Sequence[str] = VOLATILE_KEYS, path: str = ""):
