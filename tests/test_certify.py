@@ -262,3 +262,37 @@ def test_cli_rejects_bad_budget_and_alpha(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "--budget" in err and "--alpha" in err
+
+
+# --------------------------------------------------------------------------- ultimate bounds (section 2)
+
+
+def test_ultimate_level_of_a_known_2d_system():
+    """L = x^2 + y^2, L_dot = 1/10 - L: L_dot < 0 exactly on {L > 1/10}; the tracking bound is sqrt(1/10)."""
+    import math
+
+    from toolbox.analysis.ultimate import ultimate_level
+
+    x, y = sp.symbols("x y", real=True)
+    p = Problem(names=("x", "y"), variables=(x, y), lo=(Fraction(-2),) * 2, hi=(Fraction(2),) * 2,
+                f=sp.Rational(1, 10) - x**2 - y**2, squares=sp.Integer(0), alpha=Fraction(0))
+    r = ultimate_level(p, x**2 + y**2, state=[0, 1], xy=(0, 1), k=Fraction(1), budget=400)
+    assert r.bound and r.level_region == 4  # the least L on the faces x = +-2, y = +-2
+    assert Fraction(1, 10) <= r.level <= Fraction(12, 100)  # sound (>= the true 1/10) and tight
+    assert math.sqrt(0.1) <= r.radius_m <= math.sqrt(0.12) + 1e-12
+    with pytest.raises(ValueError, match="not shown"):
+        ultimate_level(p, x**2 + y**2, state=[0, 1], xy=(0, 1), k=Fraction(2), budget=10)
+
+
+def test_ultimate_bound_of_d01_is_obstructed_by_phitilde(setting):
+    """d = 0.1: L_dot = 0 at e = 0 for every phi_tilde, where L = 3 * 20^2 / 2 = 600 > c_R = 4 k1 / k2."""
+    from toolbox.analysis.ultimate import condition_ultimate
+
+    fns, sc, base, conds = setting
+    r = condition_ultimate(fns, conds["derived law, d = 0.1"], base, sc, budget=30)
+    k1, k2 = sc.gains.k1, sc.gains.k2
+    assert float(r.level_region) == pytest.approx(4 * k1 / k2, rel=1e-12)  # the e3 = +-pi face
+    assert not r.bound and r.radius_m is None
+    ob = r.obstruction
+    assert ob["no_level_below_c_R"] and ob["L"] == pytest.approx(3 * 20.0**2 / 2, rel=1e-12)
+    assert Fraction(ob["L_dot_lower"]) >= 0 and r.level >= Fraction(600)

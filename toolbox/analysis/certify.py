@@ -734,9 +734,12 @@ def certificate_name(label: str) -> str:
     return f"certificate-{slug}.json.gz"
 
 
-def certify_run(run, *, budget: int = 2000, alpha: Fraction = Fraction(1, 64), progress=None) -> list[dict]:
+def certify_run(run, *, budget: int = 2000, alpha: Fraction = Fraction(1, 64), progress=None,
+                ultimate: bool = False) -> list[dict]:
     """A certificate per condition of a :class:`~toolbox.analysis.verify.VerifyRun` (the same
-    conditions, region and gains as its region checks): ``[{file, data (gzip bytes), summary}]``."""
+    conditions, region and gains as its region checks): ``[{file, data (gzip bytes), summary}]``.
+    ``ultimate``: where the decrease is not certified, also the ultimate bound
+    (:func:`toolbox.analysis.ultimate.condition_ultimate`, same budget) in ``summary["ultimate"]``."""
     from toolbox.analysis.lyapunov import lyapunov_functions  # noqa: PLC0415
     from toolbox.analysis.verify import default_conditions  # noqa: PLC0415
     from toolbox.model.scenario import load_scenario  # noqa: PLC0415
@@ -758,6 +761,11 @@ def certify_run(run, *, budget: int = 2000, alpha: Fraction = Fraction(1, 64), p
                                 "boxes_per_second": summary.pop("boxes_per_second")}
         if res.counterexample is not None:
             summary["counterexample"] = counterexample_state(fns, cond, gscen, res.counterexample)
+        if ultimate and res.verdict != "certified":
+            from toolbox.analysis.ultimate import condition_ultimate  # noqa: PLC0415
+
+            say(f"ultimate bound: {cond.controller} / {cond.label}")
+            summary["ultimate"] = condition_ultimate(fns, cond, run.region, gscen, budget=budget).summary()
         name = certificate_name(cond.label)
         summary["file"] = name
         out.append({"file": name, "data": write_certificate(certificate_document(res)), "summary": summary})

@@ -67,6 +67,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--alpha", default="1/64",
                         help="certify L_dot <= -alpha * (sum of the decomposition's squares), an exact rational "
                              ">= 0 (default 1/64)")
+    parser.add_argument("--ultimate", action="store_true",
+                        help="with --certify: where the decrease is not certified, a certified level c with "
+                             "L_dot < 0 on {L > c} and the tracking-error bound it gives (same --budget)")
     parser.add_argument("--check-certificate", metavar="FILE", default=None,
                         help="re-verify a certificate file independently and exit (0: it verifies, 2: rejected)")
 
@@ -106,6 +109,8 @@ def _settings(args):
     checks.integer("--threads", args.threads, low=1, high=MAX_THREADS)
     checks.integer("--seed", args.seed, low=0, high=MAX_SEED)
     checks.integer("--budget", args.budget, low=1, high=MAX_BUDGET)
+    if args.ultimate and not args.certify:
+        problems.append("--ultimate needs --certify")
     from fractions import Fraction
 
     try:
@@ -171,7 +176,8 @@ def run(args) -> int:
 
         from toolbox.analysis.certify import certify_run
 
-        certificates = certify_run(result, budget=args.budget, alpha=Fraction(args.alpha), progress=say)
+        certificates = certify_run(result, budget=args.budget, alpha=Fraction(args.alpha), progress=say,
+                                   ultimate=args.ultimate)
         for c in certificates:
             print(f"{'certificate':>10}  {c['summary']['label']:<52} {c['summary']['verdict']:<10} "
                   f"leaves {c['summary']['leaves']}")

@@ -460,6 +460,25 @@ def certificates_section(summaries: Sequence[dict]) -> str:
                      f"W = [{', '.join(_fmt(w) for w in cl['weights'])}], reference pose "
                      f"({_fmt(cl['reference']['x_r'])}, {_fmt(cl['reference']['y_r'])}, "
                      f"{_fmt(cl['reference']['theta_r'])}), taud = [{', '.join(_fmt(x) for x in cl['taud'])}]")
+    ult = [c for c in summaries if c.get("ultimate")]
+    if ult:
+        lines += ["", "### Ultimate bounds where the decrease is not certified", "",
+                  "| controller | condition | level c | c_R | bound | ||(e1, e2)|| <= | obstruction |",
+                  "|---|---|---:|---:|---|---:|---|"]
+        for c in ult:
+            u = c["ultimate"]
+            ob = u.get("obstruction")
+            obs = (f"L_dot >= 0 at a point with L = {_fmt(ob['L'])}" + (" >= c_R: none exists" if
+                                                                         ob["no_level_below_c_R"] else "")
+                   if ob else "–")
+            lines.append(f"| {c['controller']} | {c['label']} | {_fmt(u['level_c'])} | {_fmt(u['level_region_c_R'])} | "
+                         f"{'yes' if u['bound'] else 'no'} | "
+                         f"{_fmt(u['tracking_error_bound_m']) + ' m' if u['tracking_error_bound_m'] else '–'} | "
+                         f"{obs} |")
+        lines += ["", f"{ult[0]['ultimate']['statement'] if ult[0]['ultimate']['bound'] else ''}".strip(),
+                  "A bound needs c < c_R (the least L on the box's faces in e and phi_tilde). Where L_dot = 0 at "
+                  "e = 0 for every phi_tilde, c is at least the phi_tilde part of L at the box's corner, above c_R: "
+                  "this L gives no ultimate bound on such a box (no independent checker for this part yet).", ""]
     return "\n".join(lines) + "\n"
 
 
