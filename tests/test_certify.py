@@ -296,3 +296,29 @@ def test_ultimate_bound_of_d01_is_obstructed_by_phitilde(setting):
     ob = r.obstruction
     assert ob["no_level_below_c_R"] and ob["L"] == pytest.approx(3 * 20.0**2 / 2, rel=1e-12)
     assert Fraction(ob["L_dot_lower"]) >= 0 and r.level >= Fraction(600)
+
+
+def test_tanh_layer_refuted_at_a_given_point_inside_the_layer(setting):
+    """The thin tanh layer (|e4| < eps atanh(b_d / k_d)) is refuted through a given point (in verify:
+    the sampling / IPOPT worst point), certified there and re-checked; a tampered bound is rejected."""
+    import math
+
+    fns, sc, base, conds = setting
+    cond = conds["derived law, tanh layer eps = 0.05"]
+    names = condition_problem(fns, cond, base, sc).names
+    pt = dict.fromkeys(names, 0.0)
+    pt.update(e4=0.01, taud_1=0.8, v_r=0.5)
+    z = [pt[n] for n in names]
+    k4, kd = sc.gains.K4[0], sc.gains.kd[0]
+    expected = 0.8 * 0.01 - kd * 0.01 * math.tanh(0.01 / 0.05) - k4 * 0.01**2  # the other terms vanish there
+    assert expected > 0
+    res = certify_condition(fns, cond, base, sc, budget=5, seeds=[z])
+    assert res.verdict == "refuted" and len(res.seeded) == 1
+    exact, generated = _independent_ldot(setting, cond, res.seeded[0]["point"])
+    assert exact == pytest.approx(expected, rel=1e-9) and generated == pytest.approx(expected, rel=1e-9)
+    assert float(Fraction(res.seeded[0]["lower"])) == pytest.approx(expected, rel=1e-9)
+    doc = certificate_document(res)
+    assert check_certificate(doc)["verdict"] == "refuted"
+    doc["counterexamples"][0]["lower"] = "1"
+    with pytest.raises(CertificateError, match="counterexamples"):
+        check_certificate(doc)

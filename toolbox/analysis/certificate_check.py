@@ -10,6 +10,8 @@ of the box tree.  What is checked:
   ``g - (L_dot + alpha S)`` expands to 0 with ``alpha >= 0`` (so ``g <= 0`` gives ``L_dot <= 0``);
 * the tree covers the box exactly: every split point lies strictly inside its node's interval
   and every node is a leaf or has exactly two children (the halves), so the leaves tile the box;
+* every stated counterexample outside the tree (``counterexamples``: the region check's worst
+  point) lies in the box and L_dot there is > 0 (agreeing with the stated lower bound);
 * every certified leaf: each stated monotonicity step (the partial derivative of g has the
   stated sign on the leaf) and then the stated bound form give an upper bound <= 0 which agrees
   with the stated upper (relative 1e-9); a refuted leaf's point lies in the leaf and L_dot there
@@ -376,6 +378,29 @@ class _Checker:
                 self.problem(f"{where}: the lower bound of L_dot on the leaf is {float(low):.6g}, "
                              f"stated {node.get('lower')}")
 
+    def point(self, cx, where: str) -> None:
+        """A counterexample outside the tree: an exact point of the box with L_dot > 0."""
+        if not isinstance(cx, dict):
+            self.problem(f"{where}: not a counterexample")
+            return
+        try:
+            z = [Fraction(t) for t in cx["point"]]
+            stated = Fraction(cx["lower"])
+        except (KeyError, TypeError, ValueError):
+            self.problem(f"{where}: a counterexample needs an exact point and lower bound")
+            return
+        if len(z) != len(self.lo) or any(not (a <= t <= b) for t, a, b in zip(z, self.lo, self.hi)):
+            self.problem(f"{where}: the point is not in the box")
+            return
+        try:
+            signs = self._orthant(z, z, where)
+        except CertificateError as exc:
+            self.problem(str(exc.problems[0] if exc.problems else exc))
+            return
+        low = _exact(self.ev(self.forms(signs)[2], z, z)[0])
+        if not low > 0 or not self._agrees(low, stated):
+            self.problem(f"{where}: L_dot at the point is >= {float(low):.6g}, stated {cx['lower']}")
+
     def walk(self, tree: dict) -> None:
         stack = [(tree, list(self.lo), list(self.hi), Fraction(1), "root")]
         while stack:
@@ -411,12 +436,15 @@ def check_certificate(data_or_path) -> dict:
     data = data_or_path if isinstance(data_or_path, dict) else load_certificate(data_or_path)
     ck = _Checker(data)
     ck.walk(data.get("tree"))
+    seeded = data.get("counterexamples", [])
+    for k, cx in enumerate(seeded if isinstance(seeded, list) else [None]):
+        ck.point(cx, f"counterexamples[{k}]")
     stated = data.get("summary", {})
     if stated.get("leaves") != ck.counts:
         ck.problems.append(f"the stated leaf counts {stated.get('leaves')} are not the tree's {ck.counts}")
     if ck.problems:
         raise CertificateError(ck.problems)
-    if ck.counts["refuted"] or ck.counts["positive"]:
+    if ck.counts["refuted"] or ck.counts["positive"] or seeded:
         verdict = "refuted"
     elif ck.counts["undecided"]:
         verdict = "undecided"

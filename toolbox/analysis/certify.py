@@ -346,6 +346,7 @@ class CertifyResult:
     wall_time_s: float
     counterexample: dict | None
     verdict: str
+    seeded: list = field(default_factory=list)  # certified counterexamples at given points (outside the tree)
 
     @property
     def boxes_per_second(self) -> float:
@@ -356,7 +357,7 @@ class CertifyResult:
                 "volume_fraction": {k: float(v) for k, v in self.volumes.items()},
                 "budget": self.budget, "boxes_evaluated": self.boxes_evaluated,
                 "alpha": fraction_text(self.problem.alpha),
-                "claim": CLAIM, "counterexample": self.counterexample,
+                "claim": CLAIM, "counterexample": self.counterexample, "seeded_counterexamples": len(self.seeded),
                 "wall_time_s": self.wall_time_s, "boxes_per_second": self.boxes_per_second}
 
 
@@ -461,8 +462,21 @@ class Certifier:
         return (out[0][0], "naive") if out[0][0] > mv[0] else (mv[0], "mean-value")
 
     # -- the search
-    def run(self, budget: int = 2000, *, exhaustive: bool = False, time_limit: float | None = None) -> CertifyResult:
+    def certify_points(self, points) -> list[dict]:
+        """The given points (e.g. the sampling / IPOPT worst point of the region check) where L_dot
+        is certified > 0: ``[{point, lower}]`` (exact; points outside the box are clipped into it)."""
+        out = []
+        for pt in points:
+            z = [min(max(Fraction(float(t)), a), b) for t, a, b in zip(pt, self.p.lo, self.p.hi)]
+            val = self.value(z)
+            if val[0] > 0:
+                out.append({"point": [fraction_text(t) for t in z], "lower": _exact(val[0])})
+        return out
+
+    def run(self, budget: int = 2000, *, exhaustive: bool = False, time_limit: float | None = None,
+            seeds=()) -> CertifyResult:
         t0 = time.perf_counter()
+        seeded = self.certify_points(seeds)
         lo, hi = list(self.p.lo), list(self.p.hi)
         root = _Node(lo, hi, Fraction(1))
         # two queues over the same open boxes: the largest volume (for the certified volume) and the
@@ -513,14 +527,17 @@ class Certifier:
             counts[s] += 1
             volumes[s] = volumes.get(s, Fraction(0)) + leaf_node.vol
         volumes = {k: volumes.get(k, Fraction(0)) for k in counts}
-        if counts["refuted"] or counts["positive"]:
+        if counts["refuted"] or counts["positive"] or seeded:
             verdict = "refuted"
         elif counts["undecided"]:
             verdict = "undecided"
         else:
             verdict = "certified"
+        for sd in seeded:
+            if counterexample is None or Fraction(sd["lower"]) > Fraction(counterexample["lower"]):
+                counterexample = sd
         wall = time.perf_counter() - t0
-        return CertifyResult(self.p, root, counts, volumes, budget, evaluated, wall, counterexample, verdict)
+        return CertifyResult(self.p, root, counts, volumes, budget, evaluated, wall, counterexample, verdict, seeded)
 
     def _split(self, node: _Node, j: int, x: Fraction):
         a_hi = list(node.hi)
@@ -628,6 +645,7 @@ def certificate_document(result: CertifyResult) -> dict:
         "source": p.source,
         "summary": {k: v for k, v in result.summary().items() if k not in ("wall_time_s", "boxes_per_second")},
         "tree": _tree(result.root),
+        "counterexamples": result.seeded,
         "rules": {
             "tree": "a node is a leaf or {split: [variable index, point], children: [lower part, upper part]}; "
                     "the root is the box; a split point lies strictly inside the node's interval",
@@ -637,6 +655,8 @@ def certificate_document(result: CertifyResult) -> dict:
                          "bound by form 'naive' (interval extension) or 'mean-value' (about the centre of the "
                          "fixed box) is an upper bound <= the stated upper <= 0",
             "refuted": "point (exact) inside the leaf, L_dot there >= the stated lower > 0",
+            "counterexamples": "points (exact) of the box given to the branch-and-bound (the region check's worst "
+                               "point), L_dot there >= the stated lower > 0",
             "positive": "lower bound of L_dot on the leaf by form 'naive' or 'mean-value' >= lower > 0",
         },
     }
@@ -708,9 +728,9 @@ def condition_problem(fns, cond, base_region, scenario, *, alpha: Fraction = Fra
 
 
 def certify_condition(fns, cond, base_region, scenario, *, budget: int = 2000,
-                      alpha: Fraction = Fraction(1, 64), time_limit: float | None = None) -> CertifyResult:
+                      alpha: Fraction = Fraction(1, 64), time_limit: float | None = None, seeds=()) -> CertifyResult:
     problem = condition_problem(fns, cond, base_region, scenario, alpha=alpha)
-    return Certifier(problem).run(budget, time_limit=time_limit)
+    return Certifier(problem).run(budget, time_limit=time_limit, seeds=seeds)
 
 
 def counterexample_state(fns, cond, scenario, leaf: dict) -> dict:
@@ -754,7 +774,9 @@ def certify_run(run, *, budget: int = 2000, alpha: Fraction = Fraction(1, 64), p
         if cond.controller not in s.controllers:
             continue
         say(f"certificate: {cond.controller} / {cond.label}")
-        res = certify_condition(fns, cond, run.region, gscen, budget=budget, alpha=alpha)
+        seeds = [list(c["argmax"]["point"].values()) for c in run.checks
+                 if c["controller"] == cond.controller and c["condition"]["label"] == cond.label]
+        res = certify_condition(fns, cond, run.region, gscen, budget=budget, alpha=alpha, seeds=seeds)
         summary = res.summary()
         summary["controller"] = cond.controller
         summary["timings_s"] = {"branch_and_bound": summary.pop("wall_time_s"),
