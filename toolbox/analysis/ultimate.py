@@ -133,7 +133,7 @@ def ultimate_level(problem: Problem, L, *, state: Sequence[int], xy: tuple[int, 
     in_f = problem.f.free_symbols
     # an obstruction: a point of a kept leaf with L_dot >= 0 shows that no valid c is below L there
     obstruction = None
-    for _, _, _, lo, hi, _ in sorted(heap, key=lambda h: h[0])[:8]:
+    for lo, hi in [(lo0, hi0)] + [(h[3], h[4]) for h in sorted(heap, key=lambda h: h[0])[:8]]:
         far = [b if abs(b) >= abs(a) else a for a, b in zip(lo, hi)]  # the vertex farthest from 0
         # far in the variables L_dot does not depend on, nearest to 0 in the others
         mixed = [f_ if V[i] not in in_f else min(max(Fraction(0), a), b) for i, (a, b, f_) in enumerate(zip(lo, hi, far))]

@@ -463,7 +463,7 @@ def certificates_section(summaries: Sequence[dict]) -> str:
     ult = [c for c in summaries if c.get("ultimate")]
     if ult:
         lines += ["", "### Ultimate bounds where the decrease is not certified", "",
-                  "| controller | condition | level c | c_R | bound | ||(e1, e2)|| <= | obstruction |",
+                  "| controller | condition | level c | c_R | bound | bound on norm(e1, e2) | obstruction |",
                   "|---|---|---:|---:|---|---:|---|"]
         for c in ult:
             u = c["ultimate"]
