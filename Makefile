@@ -13,6 +13,11 @@ PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+# make verify CERTIFY=1 (or make study CERTIFY=1): also the interval certificates of L_dot <= 0 and
+# the ultimate bounds (verify --certify --ultimate, needs python-flint; CERTIFY_BUDGET boxes each)
+CERTIFY ?=
+CERTIFY_BUDGET ?= 2000
+VERIFY_ARGS := $(if $(CERTIFY),--certify --ultimate --budget $(CERTIFY_BUDGET))
 
 .PHONY: study test test-fast lint derivation bench verify clean-cache campaign check-reproducible
 
@@ -28,14 +33,14 @@ derivation: $(STAMP)
 
 study: derivation
 	$(PY) -m toolbox linearize --out reports/control --gains-study
-	$(PY) -m toolbox verify --out reports/lyapunov
+	$(PY) -m toolbox verify --out reports/lyapunov $(VERIFY_ARGS)
 	$(PY) -m toolbox study --out reports/paper-study $(if $(wildcard reports/bench/compute-cost.json),--cost reports/bench/compute-cost.json)
 
 bench: $(STAMP)
 	$(PY) -m toolbox bench --out reports/bench
 
 verify: $(STAMP)
-	$(PY) -m toolbox verify --out reports/lyapunov
+	$(PY) -m toolbox verify --out reports/lyapunov $(VERIFY_ARGS)
 
 # the committed robustness campaigns: campaigns/paper.toml (80,000 runs) into reports/campaign and
 # campaigns/baselines.toml (nn vs fierro-lewis, nmpc, nmpc-rti, computed-torque; 640 runs) into
