@@ -322,3 +322,15 @@ def test_tanh_layer_refuted_at_a_given_point_inside_the_layer(setting):
     doc["counterexamples"][0]["lower"] = "1"
     with pytest.raises(CertificateError, match="counterexamples"):
         check_certificate(doc)
+
+
+def test_certificate_is_bound_to_the_derivation(doc):
+    """A consistent certificate about another function (here: the constants' d changed) is rejected
+    by the rebuild of L_dot from the derivation; without the binding it would verify."""
+    out = check_certificate(doc)
+    assert out["bound_to"] and "paper" in out["bound_to"]
+    bad = copy.deepcopy(doc)
+    bad["source"]["constants"]["d"] = 0.2
+    with pytest.raises(CertificateError, match="not the derivation's L_dot"):
+        check_certificate(bad)
+    assert check_certificate(bad, bind=False)["verdict"] == "refuted"

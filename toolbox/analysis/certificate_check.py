@@ -5,6 +5,8 @@ branch-and-bound's: its own interval evaluator (a recursive walk over the SymPy 
 the rigorous rounding of each endpoint), its own derivatives (SymPy ``diff``) and its own walk
 of the box tree.  What is checked:
 
+* (``bind``, the default) L_dot is the derivation's L_dot for the certificate's source (the model
+  and the constants, each double as its exact binary rational), rebuilt here;
 * the three expressions (L_dot, the squares S, the certified function g) are the SymPy
   ``srepr`` texts whose SHA-256 the file states, with only the box's variables free, and
   ``g - (L_dot + alpha S)`` expands to 0 with ``alpha >= 0`` (so ``g <= 0`` gives ``L_dot <= 0``);
@@ -248,6 +250,7 @@ class _Checker:
             raise CertificateError("the certified function is not L_dot + alpha * squares")
         if S != 0 and not all(isinstance(t, sp.Pow) and t.exp == 2 for t in sp.Add.make_args(S)):
             raise CertificateError("the squares are not a sum of squares")
+        self.f_original = f
         self.f, self.g = self._rewrite(f), self._rewrite(g)
         self.abs_vars = {self.vars.index(a.args[0]) for e in (self.f, self.g) for a in e.atoms(sp.Abs)
                          if a.args[0] in self.vars}
@@ -430,11 +433,44 @@ class _Checker:
             stack.append((kids[0], list(lo), hi_a, vol * (x - lo[j]) / w, f"{where}.0"))
 
 
-def check_certificate(data_or_path) -> dict:
+def derivation_L_dot(source: dict, names):
+    """L_dot of the derivation for the certificate's ``source`` (model, constants): the derivation's
+    expression with each stated constant as the exact binary rational of its double."""
+    import sympy as sp  # noqa: PLC0415
+
+    from toolbox.codegen import functions as F  # noqa: PLC0415
+
+    Ld = F._derivation(source["model"]).quantities["L_dot"][0, 0]
+    consts = source.get("constants", {})
+    free = {str(s): s for s in Ld.free_symbols if str(s) not in set(names)}
+    missing = sorted(n for n in free if n not in consts)
+    if missing:
+        raise CertificateError(f"the certificate's source gives no value for {', '.join(missing)}")
+    rep = {}
+    for n, sym in free.items():
+        q = Fraction(float(consts[n]))
+        rep[sym] = sp.Rational(q.numerator, q.denominator)
+    return sp.expand(Ld.xreplace(rep))
+
+
+def check_certificate(data_or_path, *, bind: bool = True) -> dict:
     """Re-verify a certificate (a path or its loaded dict); returns the verdict and the counts,
-    raises :class:`CertificateError` listing the problems when it does not verify."""
+    raises :class:`CertificateError` listing the problems when it does not verify.  ``bind``: also
+    rebuild L_dot from the derivation for the certificate's source (model and constants) and
+    require the certificate's L_dot to be that expression (so the certificate is about the
+    toolbox's L_dot, not any function)."""
     data = data_or_path if isinstance(data_or_path, dict) else load_certificate(data_or_path)
     ck = _Checker(data)
+    bound_to = None
+    source = data.get("source") or {}
+    if bind and source.get("model"):
+        import sympy as sp  # noqa: PLC0415
+
+        expected = derivation_L_dot(source, [str(v) for v in ck.vars])
+        if sp.expand(ck.f_original - expected) != 0:
+            raise CertificateError(f"L_dot of the certificate is not the derivation's L_dot of model "
+                                   f"{source['model']!r} with the stated constants")
+        bound_to = f"the derivation's L_dot of model {source['model']!r} with the stated constants"
     ck.walk(data.get("tree"))
     seeded = data.get("counterexamples", [])
     for k, cx in enumerate(seeded if isinstance(seeded, list) else [None]):
@@ -452,6 +488,6 @@ def check_certificate(data_or_path) -> dict:
         verdict = "certified"
     if stated.get("verdict") != verdict:
         raise CertificateError(f"the stated verdict {stated.get('verdict')!r} is not the tree's {verdict!r}")
-    return {"verdict": verdict, "label": data.get("label", ""), "leaves": ck.counts,
+    return {"verdict": verdict, "label": data.get("label", ""), "leaves": ck.counts, "bound_to": bound_to,
             "volume_fraction": {k: float(v) for k, v in ck.volumes.items()},
             "variables": [str(v) for v in ck.vars]}

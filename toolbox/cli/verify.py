@@ -153,7 +153,8 @@ def _check_certificate(path: str) -> int:
     vf = res["volume_fraction"]
     print(f"certificate {path} verifies: {res['label']}: {res['verdict']} "
           f"(leaves {', '.join(f'{k} {v}' for k, v in res['leaves'].items())}; volume "
-          f"{', '.join(f'{k} {100 * v:.4g} %' for k, v in vf.items())})")
+          f"{', '.join(f'{k} {100 * v:.4g} %' for k, v in vf.items())})"
+          + (f"; L_dot is {res['bound_to']}" if res["bound_to"] else ""))
     return 0
 
 
