@@ -4,16 +4,20 @@ Sampling and local search (:mod:`toolbox.analysis.verify`) are evidence; this mo
 proof or a refutation per box, never a guess.  The function certified is the *exact* SymPy
 L_dot of the derivation with the condition's gains, parameters and switches substituted as
 exact rationals (the binary value of each double the toolbox uses), so there is no rounding
-in the expression; every operation on it is evaluated in ball arithmetic (python-flint's
-``arb``: outward-rounded midpoint-radius intervals, rigorous sin/cos/tanh), so an upper bound
-is an upper bound of the real-number function.
+in the expression.  It is evaluated in interval arithmetic on pairs (lo, hi) of exact numbers,
+every operation rounded outwards through python-flint's ``arb`` (each endpoint computed as a
+rigorous ball and replaced by the ball's lower or upper end; sin and cos with their extrema
+inside the interval, tanh monotone), so an upper bound is an upper bound of the real-number
+function.  (Plain midpoint-radius balls were not enough: their 30-bit radii turn ``[0, w]`` into
+``[-1e-9 w, w]``, and a derivative that is exactly 0 on a face then has no sign.)
 
 Bounds on a box ``B`` (:meth:`Certifier.bound`):
 
-* the naive interval extension ``g(B)`` (even powers through |x|, so ``x^2 >= 0``);
+* the naive interval extension ``g(B)`` (even powers through |x|, so ``x^2 >= 0``; each
+  expression and derivative with its common factors taken out, ``sympy.factor_terms``);
 * monotonicity: the partial derivatives are enclosed over ``B`` (symbolic derivatives, the
-  same evaluator); a variable whose partial has one sign is fixed at the end where ``g`` is
-  largest (exact: the supremum over ``B`` is reached on that face).  This is what handles the
+  same evaluator); every variable whose partial has one sign on ``B`` is fixed at the end where
+  ``g`` is largest (exact: the supremum over ``B`` is reached on that face).  This handles the
   variables L_dot is affine in (the disturbance, phi_tilde, the reference accelerations) and
   the robust group ``e_i (taud_i - k_d,i sgn e_i)``, whose partial in ``e_i`` is ``taud_i -
   k_d,i - 2 k4_i e_i < 0`` for ``e_i >= 0`` when ``b_d < k_d,i`` -- the analytic bound of the
@@ -23,23 +27,29 @@ Bounds on a box ``B`` (:meth:`Certifier.bound`):
 The upper bound is the least of them.  ``e_i sgn(e_i)`` is rewritten ``|e_i|`` and each box
 lies in one closed orthant of the variables under ``|.|`` (boxes straddling 0 are split there
 first), where ``|e_i| = +-e_i`` and ``g`` is smooth, faces included (sgn(0) = 0 makes
-``e_i sgn(e_i)`` equal ``|e_i|`` at 0 too).
+``e_i sgn(e_i)`` equal ``|e_i|`` at 0 too).  A bare ``sgn`` left over is an interval function
+whose derivative is unbounded where its argument may be 0 (no monotonicity or mean value then).
 
 Semi-definite L_dot.  Where L_dot is only negative semi-definite (the derived law at d = 0: it
 vanishes on ``Z = {e1 = e4 = e5 = 0, sin e3 = 0}`` for every e2, phi_tilde) the claim certified
 is ``g = L_dot + alpha * S <= 0`` with ``S`` the sum of the squares the decomposition's terms
 are made of (``e1^2 + e4^2 + e5^2 + sin(e3)^2`` for the paper model) and a stated
-``alpha >= 0``; so ``L_dot <= -alpha S``, which is ``L_dot <= 0`` on ``Z`` and strictly negative
-off it.  Boxes touching ``Z`` are certified when monotonicity pins them onto ``Z``, where ``g``
-is an exact 0 in ball arithmetic (0 * anything is an exact 0); otherwise they stay undecided
-and are counted as such.
+``alpha >= 0`` (default 1/64); so ``L_dot <= -alpha S``, which is ``L_dot <= 0`` on ``Z`` and
+strictly negative off it.  Boxes touching ``Z`` are certified when monotonicity pins them onto
+``Z``, where ``g`` evaluates to an exact 0 (0 times anything is an exact 0); otherwise they stay
+undecided and are counted as such.  (Measured: the derived law at d = 0 on the default region
+is certified completely with 108 leaves, 212 boxes evaluated.)
 
 Outcomes per leaf box of the tree: ``certified`` (upper bound of g <= 0), ``positive`` (lower
-bound of L_dot > 0 on the whole box), ``refuted`` (a point of the box -- the centre, or the
-centre of the face monotonicity picked -- where the ball of L_dot lies above 0: a
-counterexample), ``undecided`` (when the box budget runs out).  The tree and each leaf's bound
-are the certificate (:func:`certificate_document`), which
-:mod:`toolbox.analysis.certificate_check` re-verifies with its own code.
+bound of L_dot > 0 on the whole box), ``refuted`` (a point of the box -- the centre of the face
+monotonicity picked, the centre, or a vertex reached by ascent along the signs of the gradient
+-- where the interval of L_dot lies above 0: a counterexample), ``undecided`` (when the box
+budget runs out).  Points given from outside (``seeds``: the region check's sampling / IPOPT
+worst point) are certified as counterexamples too (``CertifyResult.seeded``): they decide the
+thin layers (tanh, b_d > k_d) that the bisection does not reach within a small budget.  The
+tree, each leaf's bound and the seeded points are the certificate
+(:func:`certificate_document`), which :mod:`toolbox.analysis.certificate_check` re-verifies with
+its own code.
 """
 from __future__ import annotations
 
@@ -55,7 +65,7 @@ __all__ = ["CERT_FORMAT", "Certifier", "CertifyResult", "certificate_document", 
            "certify_condition", "fraction_text"]
 
 CERT_FORMAT = "nhbot-lyapunov-certificate/1"
-PREC = 64  # bits of the ball midpoints (radii are rigorous whatever the precision)
+PREC = 64  # bits of arb's midpoints (the enclosures are rigorous at any precision)
 
 
 def _flint():
@@ -74,11 +84,11 @@ def fraction_text(x: Fraction) -> str:
     return str(x.numerator) if x.denominator == 1 else f"{x.numerator}/{x.denominator}"
 
 
-# --------------------------------------------------------------------------- the ball evaluator
+# --------------------------------------------------------------------------- the interval evaluator
 
 
 class _Program:
-    """A SymPy expression list compiled into straight-line ball operations (shared nodes once)."""
+    """A SymPy expression list compiled into straight-line interval operations (shared nodes once)."""
 
     def __init__(self, exprs: Sequence, variables: Sequence):
         import sympy as sp  # noqa: PLC0415
