@@ -68,7 +68,12 @@ CERT_FORMAT = "nhbot-lyapunov-certificate/1"
 PREC = 64  # bits of arb's midpoints (the enclosures are rigorous at any precision)
 
 
+_FLINT: list = []
+
+
 def _flint():
+    if _FLINT:
+        return _FLINT[0]
     try:
         import flint  # noqa: PLC0415 - optional dependency (extra "certify")
     except ImportError as exc:  # pragma: no cover - depends on the installation
@@ -77,6 +82,7 @@ def _flint():
         raise UsageError("verify --certify needs python-flint (pip install 'nhbot[certify]' or "
                          "pip install python-flint)") from exc
     flint.ctx.prec = PREC
+    _FLINT.append(flint)
     return flint
 
 
@@ -167,7 +173,7 @@ class _Program:
 # arb's rigorous point evaluations (``.lower()``, ``.upper()`` of the resulting ball).
 
 def _arb():
-    return _flint().arb
+    return (_FLINT[0] if _FLINT else _flint()).arb
 
 
 def whole():
