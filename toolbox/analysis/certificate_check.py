@@ -471,7 +471,7 @@ def check_certificate(data_or_path, *, bind: bool = True) -> dict:
             raise CertificateError(f"L_dot of the certificate is not the derivation's L_dot of model "
                                    f"{source['model']!r} with the stated constants")
         bound_to = f"the derivation's L_dot of model {source['model']!r} with the stated constants"
-    ck.walk(data.get("tree"))
+    ck.walk(data.get("tree") or {})
     seeded = data.get("counterexamples", [])
     for k, cx in enumerate(seeded if isinstance(seeded, list) else [None]):
         ck.point(cx, f"counterexamples[{k}]")

@@ -292,7 +292,7 @@ def _idelta(a):
     return (z, z) if (a[0] > 0 or a[1] < 0) else whole()
 
 
-UNARY = {"pow": _ipow, "sin": _isin, "cos": _icos, "tanh": _itanh, "Abs": _iabs, "sign": _isign,
+UNARY: dict = {"pow": _ipow, "sin": _isin, "cos": _icos, "tanh": _itanh, "Abs": _iabs, "sign": _isign,
          "DiracDelta": _idelta}
 
 
@@ -537,7 +537,8 @@ class Certifier:
         for node in _leaves(root):
             if node.leaf is None:
                 node.leaf = {"status": "undecided"}
-        counts, volumes = {"certified": 0, "refuted": 0, "positive": 0, "undecided": 0}, {}
+        counts = {"certified": 0, "refuted": 0, "positive": 0, "undecided": 0}
+        volumes: dict = {}
         for leaf_node in _leaves(root):
             s = leaf_node.leaf["status"]
             counts[s] += 1
@@ -600,7 +601,8 @@ class Certifier:
                 return {"status": "refuted", "point": [fraction_text(t) for t in best_z],
                         "lower": _exact(best_low)}, None, 0.0
         # bisect: the largest mean-value contribution |G_i| w_i, else the widest scaled width
-        best, j = -1.0, None
+        best: tuple = (-1.0, 0.0)
+        j = None
         for i, gi in enumerate(b["grad"]):
             w = hi[i] - lo[i]
             if w == 0:
@@ -636,10 +638,10 @@ def _leaves(node: _Node):
 
 
 def _tree(node: _Node) -> dict:
-    if node.children:
+    if node.children and node.split is not None:
         return {"split": [node.split[0], fraction_text(node.split[1])],
                 "children": [_tree(node.children[0]), _tree(node.children[1])]}
-    return dict(node.leaf)
+    return dict(node.leaf or {"status": "undecided"})
 
 
 def certificate_document(result: CertifyResult) -> dict:
