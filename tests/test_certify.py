@@ -262,6 +262,10 @@ def test_cli_rejects_bad_budget_and_alpha(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "--budget" in err and "--alpha" in err
+    assert main(["verify", "--no-trajectories", "--ultimate", "--out", str(tmp_path / "o")]) == 2
+    assert "--ultimate needs --certify" in capsys.readouterr().err
+    assert main(["verify", "--check-certificate", str(tmp_path / "missing.json.gz")]) == 2
+    assert "cannot read the certificate" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------- ultimate bounds (section 2)
