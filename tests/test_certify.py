@@ -126,7 +126,8 @@ def _independent_ldot(setting, cond, point):
     return float(sp.N(exact, 30)), float(fns.at_point(zf, c)["L_dot"])
 
 
-@pytest.mark.parametrize("label, budget", [("printed law (38), d = 0", 20), ("derived law, d = 0.1", 400)])
+@pytest.mark.parametrize("label, budget", [pytest.param("printed law (38), d = 0", 20, marks=pytest.mark.slow),
+                                           ("derived law, d = 0.1", 400)])
 def test_refuted_conditions_give_counterexamples_with_positive_L_dot(setting, label, budget):
     fns, sc, base, conds = setting
     cond = conds[label]
