@@ -339,3 +339,20 @@ def test_certificate_is_bound_to_the_derivation(doc):
     with pytest.raises(CertificateError, match="not the derivation's L_dot"):
         check_certificate(bad)
     assert check_certificate(bad, bind=False)["verdict"] == "refuted"
+
+
+def test_tampered_monotonicity_step_is_rejected(doc):
+    bad = copy.deepcopy(doc)
+    stack, leaf = [bad["tree"]], None
+    while stack and leaf is None:
+        node = stack.pop()
+        if "split" in node:
+            stack += node["children"]
+        elif node["status"] == "certified" and any(i < 5 for i, _ in node.get("fix", [])):
+            leaf = node  # a step in an error coordinate (g depends on it: its partial is not 0)
+    assert leaf is not None
+    k = next(k for k, (i, _) in enumerate(leaf["fix"]) if i < 5)
+    i, side = leaf["fix"][k]
+    leaf["fix"][k] = [i, "lo" if side == "hi" else "hi"]
+    with pytest.raises(CertificateError, match="partial of g"):
+        check_certificate(bad)
