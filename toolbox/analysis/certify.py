@@ -792,7 +792,11 @@ def certify_run(run, *, budget: int = 2000, alpha: Fraction = Fraction(1, 64), p
         if cond.controller not in s.controllers:
             continue
         say(f"certificate: {cond.controller} / {cond.label}")
-        seeds = [list(c["argmax"]["point"].values()) for c in run.checks
+        # the worst point of the region check (sampling + IPOPT: its last bits depend on the BLAS kernel
+        # under IPOPT's linear solver), rounded to 6 significant digits before it is certified: the
+        # certificate (committed, compared byte for byte) must not depend on the CPU, and a rounded point
+        # is as good a counterexample (its L_dot > 0 is proven at the exact rational it is)
+        seeds = [[float(f"{x:.6g}") for x in c["argmax"]["point"].values()] for c in run.checks
                  if c["controller"] == cond.controller and c["condition"]["label"] == cond.label]
         res = certify_condition(fns, cond, run.region, gscen, budget=budget, alpha=alpha, seeds=seeds)
         summary = res.summary()
