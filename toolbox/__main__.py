@@ -28,6 +28,7 @@ COMMANDS = {
     "linearize": "toolbox.cli.linearize",
     "fmu": "toolbox.cli.fmu",
     "campaign": "toolbox.cli.campaign",
+    "tune": "toolbox.cli.tune",
 }
 
 
