@@ -273,7 +273,7 @@ def write_tuning(result, out, *, command: str = "") -> None:
         for label, data in result.tuned_scenarios.items():
             header = (f"Scenario {label} with the gains tuned by {result.spec.name!r} for {result.spec.controller} "
                       "(python -m toolbox tune).\n"
-                      f"Run: python -m toolbox simulate tuned/{file_stem(label)}.toml --controller "
+                      f"Run: python -m toolbox simulate --scenario tuned/{file_stem(label)}.toml --controller "
                       f"{result.spec.controller}")
             stage.write_text(f"tuned/{file_stem(label)}.toml", scenario_toml(data, header=header))
         stage.write_text("trace.csv", trace_csv(result))
