@@ -7,14 +7,15 @@
 # this checkout, so `import toolbox, derivation` works from any directory with .venv/bin/python.
 # Also: make test-fast (the fast tier: pytest -m "not slow", well under a minute with a warm
 # cache), make verify (Lyapunov verification into reports/lyapunov), make campaign (the robustness
-# campaigns into reports/campaign and reports/campaign-baselines), make lint (ruff + mypy, as
+# campaigns into reports/campaign and reports/campaign-baselines), make tune (the gain tunings into
+# reports/tuning), make lint (ruff + mypy, as
 # .ci/run does), make bench, make derivation, make clean-cache.
 PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: study test test-fast lint derivation bench verify clean-cache campaign check-reproducible
+.PHONY: study test test-fast lint derivation bench verify clean-cache campaign tune check-reproducible
 
 $(STAMP): pyproject.toml requirements.lock
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or run: make PYTHON=python3 ...)"; exit 2; }
@@ -44,6 +45,15 @@ CAMPAIGN_ARGS ?=
 campaign: $(STAMP)
 	$(PY) -m toolbox campaign campaigns/paper.toml --out reports/campaign --threads 2 $(CAMPAIGN_ARGS)
 	$(PY) -m toolbox campaign campaigns/baselines.toml --out reports/campaign-baselines --threads 2 $(CAMPAIGN_ARGS)
+
+# the committed gain tunings (issue 22): campaigns/tune-nn.toml (nn on the paper's robot over the paper
+# campaign's distribution) into reports/tuning/nn-paper and campaigns/tune-tool-point.toml (nn on the
+# user robot examples/robots/tool_point.py) into reports/tuning/nn-tool-point; TUNE_ARGS=--resume
+# continues a killed run from DIR/tune-state.json (not tracked)
+TUNE_ARGS ?=
+tune: $(STAMP)
+	$(PY) -m toolbox tune campaigns/tune-nn.toml --out reports/tuning/nn-paper --threads 2 $(TUNE_ARGS)
+	$(PY) -m toolbox tune campaigns/tune-tool-point.toml --model examples/robots/tool_point.py:robot --out reports/tuning/nn-tool-point --threads 2 $(TUNE_ARGS)
 
 # `make study` with NumPy's other SIMD dispatch path (the best x86-64 feature group this CPU has,
 # X86_V4 on AVX-512 machines, X86_V3 on AVX2 ones, disabled through NPY_DISABLE_CPU_FEATURES), then

@@ -194,6 +194,11 @@ def build_document(result, command: str) -> list:
             items.append(f"verify region check on {v['scenario']}: {v['verdict']} ({v['samples']} samples + "
                          f"local search, max L_dot {v['max_L_dot']:.3g}; the scenario's own gains: "
                          f"{v['paper_gains_verdict']})")
+        if any(v["paper_gains_verdict"] != "decrease-verified-on-region" for v in ch["checks"]["verify"]):
+            items.append("verify finds a counterexample at the scenario's own gains too (for a user model: the "
+                         "left-over term of L_dot of its geometry, see python -m toolbox verify --model): the "
+                         "decrease is not guaranteed for this model whatever the gains, and the tuned set is "
+                         "reported with that verdict, not as verified")
         if not ch["checks"]["verify"]:
             items.append(f"verify has no Lyapunov decomposition of {spec.controller!r} (region checks exist for "
                          "nn and nn-printed): only the sign conditions above are checked")
@@ -214,14 +219,12 @@ def build_document(result, command: str) -> list:
                          for i, r in zip(result.pareto, front)], source="pareto"))
     blocks.append(Heading(2, "Optimiser"))
     blocks.append(Image("figures/trace.png", "best feasible objective per generation (grey: each candidate)"))
-    rate = t.get("evaluations_per_min")
     blocks.append(Bullets([
         f"CMA-ES (pycma {result.info['cma']}), seed {spec.seed}, population {spec.population}, "
         f"{result.info['generations_run']} generations, sigma0 {spec.sigma0:g} in the [0, 1] coordinates of "
         "each range; every candidate on the same tuning samples (common random numbers)",
-        f"{len(result.trace)} candidates ({t['evaluations_run']} run here, {t['evaluations_reused']} replayed "
-        f"from the state file); {t['samples_per_evaluation']} runs per candidate"
-        + (f"; {rate:.1f} candidates per minute" if rate else ""),
+        f"{len(result.trace)} candidates, {t['samples_per_evaluation']} runs each (the wall times and the "
+        "candidates per minute are in provenance.json: they vary from run to run)",
         f"stop: {', '.join(f'{k}' for k in result.info['stop']) or 'generations done'}",
     ]))
     if command:
