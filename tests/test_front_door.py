@@ -30,6 +30,7 @@ PUBLIC = {
     "UsageError": "toolbox.errors",
     "resolve_model": "toolbox.model.loader",
     "run_campaign": "toolbox.studies.campaign",
+    "tune": "toolbox.studies.tuning",
     "make_controller": "toolbox.sim.stepwise",
     "make_controller_batch": "toolbox.sim.stepwise_batch",
 }

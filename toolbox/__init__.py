@@ -19,7 +19,8 @@ Everything a user needs for a simulation is one attribute away::
 * ``resolve_model(ref)``: a model reference (registry name, ``RobotModel``, ``module:function``,
   ``path/to/robot.py:function``) checked and made usable as ``plant_model=``/``controller_model=``
   (:mod:`toolbox.model.loader`); ``run_campaign(spec, ...)``: a robustness campaign
-  (:mod:`toolbox.studies.campaign`);
+  (:mod:`toolbox.studies.campaign`); ``tune(spec, ...)``: robust gain tuning over a campaign's samples
+  (CMA-ES, the proof's conditions kept, a held-out check; :mod:`toolbox.studies.tuning`);
 * ``make_controller(name, scenario=..., model=..., **options)``: any registered controller as a
   step-wise object for a plant of your own (``ctl.reset()``, ``tau = ctl.step(t, q, nu)``,
   ``ctl.state``, ``ctl.control_period``; :mod:`toolbox.sim.stepwise`), and
@@ -52,6 +53,7 @@ _EXPORTS: dict[str, str] = {
     "UsageError": "toolbox.errors",
     "resolve_model": "toolbox.model.loader",
     "run_campaign": "toolbox.studies.campaign",
+    "tune": "toolbox.studies.tuning",
     "make_controller": "toolbox.sim.stepwise",
     "make_controller_batch": "toolbox.sim.stepwise_batch",
 }

@@ -605,7 +605,8 @@ class Evaluator:
             parts = []
             for j, scn in enumerate(self.scenarios):
                 s = scn.with_overrides(dict(overrides[j])) if overrides[j] else scn
-                opts = {**self.spec.campaign.controller_options(j, controller), **dict((options or [{}] * 99)[j])}
+                extra = dict(options[j]) if options is not None else {}
+                opts = {**self.spec.campaign.controller_options(j, controller), **extra}
                 out = simulate_metrics(scenario=s, controller=controller, variations=self.variations(j, rows),
                                        threads=self.threads, **opts)
                 parts.append(out)
@@ -749,9 +750,11 @@ def _progress(total: int, quiet: bool):
 
 def tune(spec: TuneSpec | Mapping | str | os.PathLike, *, work_dir: str | os.PathLike | None = None,
          resume: bool = False, threads: int = 2, quiet: bool = True, max_checks: int = 5,
+         models: Mapping[str, Any] | None = None,
          verifier: Callable | None = None, _fail_after_generations: int | None = None) -> TuneResult:
     """Tune ``spec`` (a :class:`TuneSpec` or what :func:`load_tune_spec` takes); see the module doc.
 
+    ``models``: robot models when ``spec`` is not loaded yet (:func:`load_tune_spec`).
     ``work_dir``: where ``tune-state.json`` is written after each generation; ``resume``: replay
     it and continue.  ``max_checks``: the best feasible candidates tried against the proof's
     checks before giving up (then ``chosen`` is None).  ``verifier`` (tests): replaces
@@ -761,9 +764,11 @@ def tune(spec: TuneSpec | Mapping | str | os.PathLike, *, work_dir: str | os.Pat
 
     t0 = time.perf_counter()
     problems: list[str] = []
-    if not isinstance(spec, TuneSpec):
+    if isinstance(spec, TuneSpec) and models:
+        problems.append("models: a loaded TuneSpec has its models already (give them to load_tune_spec)")
+    elif not isinstance(spec, TuneSpec):
         try:
-            spec = load_tune_spec(spec)
+            spec = load_tune_spec(spec, models=models)
         except UsageError as exc:
             problems += exc.problems
     checks.integer("threads", threads, problems, minimum=1, maximum=256)
