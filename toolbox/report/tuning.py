@@ -185,9 +185,16 @@ def build_document(result, command: str) -> list:
     if result.chosen is not None:
         ch = result.chosen
         start = result.info["start"]
-        blocks.append(Table(["gain", "start (scenario's)", "tuned", "range", "scale"],
+        def at_bound(f) -> str:
+            u = f.coordinate(ch["gains"][f.name])
+            return "low" if u < 0.01 else ("high" if u > 0.99 else "")
+
+        blocks.append(Table(["gain", "start (scenario's)", "tuned", "range", "scale", "at a bound"],
                             [[f.name, format_value(start[f.name]), format_value(ch["gains"][f.name]),
-                              f"[{f.low:g}, {f.high:g}]", f.scale] for f in spec.free], source="gains"))
+                              f"[{f.low:g}, {f.high:g}]", f.scale, at_bound(f)] for f in spec.free], source="gains"))
+        if any(at_bound(f) for f in spec.free):
+            blocks.append(Para("A gain at a bound of its range (within 1 % of the search coordinate): the optimum "
+                               "may lie outside the range; widen it if the proof's conditions allow."))
         items = [f"Proof's conditions (positive gains, Gamma positive definite, k_d > b_d = {spec.b_d:g}, "
                  "v_r > 0): all hold" if not ch["checks"]["problems"] else "; ".join(ch["checks"]["problems"])]
         for v in ch["checks"]["verify"]:
