@@ -293,3 +293,33 @@ def test_user_robot(tmp_path):
     spec = T.load_tune_spec(raw, models={"plant_model": ref, "controller_model": ref})
     r = T.tune(spec, verifier=_ok_verifier)
     assert r.chosen is not None and r.comparisons[0]["objective"]["pairs"] == 6
+
+
+def test_hostile_spec_values_are_named_not_raised():
+    bad = _spec(free={"k1": 3, "K4": {"low": "a", "high": float("inf"), "scale": "cubic", "step": 1}},
+                samples=[1], constraints={"rms_wheel_torque": 5, "divergence_rate": 2.0,
+                                          "iae_position": {"statistic": "mode", "max": 1.0}},
+                compare={"designs": "paper", "controller": "nmpc"}, campaign=42)
+    with pytest.raises(UsageError) as exc:
+        T.load_tune_spec(bad)
+    text = str(exc.value)
+    for needle in ("free.k1 must be a table", "free.K4.low", "free.K4.high", "free.K4.scale",
+                   "unknown key free.K4.step", "[samples] must be a table", "constraints.rms_wheel_torque must be",
+                   "constraints.divergence_rate = 2.0", "constraints.iae_position.statistic",
+                   "compare.designs", "compare.controller", "campaign must be the path"):
+        assert needle in text, needle
+    with pytest.raises(UsageError, match="cannot read"):
+        T.load_tune_spec(str(ROOT / "no-such-spec.toml"))
+
+
+def test_cli_resume_of_a_finished_run_gives_the_same_files(run_cli, tmp_path):
+    spec = _write_spec(tmp_path, _spec(optimizer={**SMALL["optimizer"], "generations": 2}))
+    out = tmp_path / "out"
+    assert run_cli(["tune", spec, "--out", out, "--quiet"]).code == 0
+    first = {p: (out / p).read_bytes() for p in ("tuning.json", "trace.csv", "report.md", "tuned/line.toml")}
+    r = run_cli(["tune", spec, "--out", out, "--quiet", "--resume"])
+    assert r.code == 0, r.stderr
+    for p, data in first.items():
+        assert (out / p).read_bytes() == data, p
+    prov = json.loads((out / "provenance.json").read_text())
+    assert prov["timings_s"]["evaluations_run"] == 0 and prov["timings_s"]["evaluations_reused"] == 6
