@@ -270,7 +270,9 @@ def test_cli_tune_writes_report_and_a_tuned_scenario(run_cli, tmp_path):
 
 @pytest.mark.parametrize("controller, free", [
     ("computed-torque", {"k2": {"low": 0.5, "high": 10.0}, "K4": {"low": 3.0, "high": 60.0}}),
-    ("fierro-lewis", {"F": {"low": 1.0, "high": 50.0}, "kappa": {"low": 0.0, "high": 1.0, "scale": "linear"}}),
+    pytest.param("fierro-lewis", {"F": {"low": 1.0, "high": 50.0}, "kappa": {"low": 0.0, "high": 1.0,
+                                                                        "scale": "linear"}},
+                 marks=pytest.mark.slow),  # its step's first build: ~15 s
 ])
 def test_other_controllers(controller, free):
     r = T.tune(_spec(controller=controller, free=free, compare={"designs": ["paper", "lqr"], "bootstrap": 100}),
@@ -282,17 +284,31 @@ def test_other_controllers(controller, free):
 
 
 @pytest.mark.slow
-def test_user_robot(tmp_path):
-    """A user robot from examples/robots (models given as the command's --model gives them)."""
+@pytest.mark.parametrize("controller, free", [
+    ("computed-torque", {"k1": {"low": 0.3, "high": 5.0}}),
+    ("fierro-lewis", {"F": {"low": 1.0, "high": 50.0}}),
+    ("nn", {"k1": {"low": 0.3, "high": 5.0}, "kd": {"low": 1.0, "high": 5.0}}),
+])
+def test_user_robot(controller, free):
+    """A user robot from examples/robots (models given as the command's --model gives them). For nn
+    the real region check runs on the robot's own Lyapunov functions: the tool point's left-over
+    term fails the decrease at the scenario's own gains too, so the tuned set is reported with that
+    verdict (not as verified)."""
     route = ROOT / "examples" / "robots" / "tool_point_route.toml"
     ref = str(ROOT / "examples" / "robots" / "tool_point.py") + ":robot"
     raw = _spec(campaign={"scenario": str(route), "sample": {"method": "sobol", "seed": 2},
                           "vary": {"T": {"dist": "fixed", "value": 1.0},
                                    "params.J": {"dist": "uniform", "low": 0.08, "high": 0.12}}},
-                controller="computed-torque", free={"k1": {"low": 0.3, "high": 5.0}})
-    spec = T.load_tune_spec(raw, models={"plant_model": ref, "controller_model": ref})
-    r = T.tune(spec, verifier=_ok_verifier)
+                controller=controller, free=free)
+    r = T.tune(raw, models={"plant_model": ref, "controller_model": ref})
     assert r.chosen is not None and r.comparisons[0]["objective"]["pairs"] == 6
+    for f in r.spec.free:
+        assert f.low <= r.chosen["gains"][f.name] <= f.high
+    if controller == "nn":
+        (v,) = r.chosen["checks"]["verify"]
+        assert v["verdict"] == v["paper_gains_verdict"] == "counterexample-found"
+    else:
+        assert r.chosen["checks"]["verify"] == []
 
 
 def test_hostile_spec_values_are_named_not_raised():
