@@ -339,3 +339,19 @@ def test_cli_resume_of_a_finished_run_gives_the_same_files(run_cli, tmp_path):
         assert (out / p).read_bytes() == data, p
     prov = json.loads((out / "provenance.json").read_text())
     assert prov["timings_s"]["evaluations_run"] == 0 and prov["timings_s"]["evaluations_reused"] == 6
+
+
+def test_region_check_uses_the_scenarios_offset_d(tmp_path):
+    """The paper's robot with its pose point d = 0.1 m ahead of the axle: verify's region check of
+    the tuned gains runs at that d (left-over -2 k1 d e2: a counterexample, at the scenario's own
+    gains too), not at d = 0."""
+    text = (ROOT / "toolbox" / "scenarios" / "line.toml").read_text()
+    assert "d = 0.0" in text
+    (tmp_path / "line_d.toml").write_text(text.replace("d = 0.0", "d = 0.1", 1).replace('name = "line"',
+                                                                                     'name = "line-d"'))
+    raw = _spec(campaign={**CAMPAIGN, "scenario": str(tmp_path / "line_d.toml")},
+                optimizer={**SMALL["optimizer"], "generations": 1})
+    r = T.tune(raw)
+    (v,) = r.chosen["checks"]["verify"]
+    assert v["verdict"] == v["paper_gains_verdict"] == "counterexample-found"
+    assert v["max_L_dot"] > 0

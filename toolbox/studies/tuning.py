@@ -649,16 +649,19 @@ def _verify_controller(controller: str) -> bool:
 
 def region_verdict(spec: TuneSpec, scn, *, samples: int, threads: int = 2) -> dict:
     """The region check of ``verify`` (:func:`toolbox.analysis.verify.run_region_check`) for the
-    tuned controller with ``scn``'s gains: the derived law, sign robust term, the region of the
-    defaults with ``b_d`` of the spec and the gains' ``k_d``."""
+    tuned controller with ``scn``'s gains: the derived law, sign robust term, the scenario's ``d``
+    (a model with the paper's offset), the region of the defaults with ``b_d`` of the spec and the
+    gains' ``k_d``."""
     from toolbox.analysis.lyapunov import lyapunov_functions  # noqa: PLC0415
     from toolbox.analysis.region import Region  # noqa: PLC0415
-    from toolbox.analysis.verify import Condition, run_region_check  # noqa: PLC0415
+    from toolbox.analysis.verify import Condition, has_offset, run_region_check  # noqa: PLC0415
     from toolbox.sim.options import DEFAULTS  # noqa: PLC0415
 
     model = spec.campaign.options.get("controller_model", DEFAULTS["controller_model"])
     fns = lyapunov_functions(model)
-    cond = Condition("tuned gains", spec.controller)
+    # the scenario's own offset d for a model that has the paper's d (the check then sees the run's robot)
+    d = float(scn.params.d) if has_offset(fns) and scn.params is not None and scn.params.d is not None else 0.0
+    cond = Condition("tuned gains", spec.controller, d=d)
     region = Region(kd=tuple(scn.gains.kd), b_d=spec.b_d)
     r = run_region_check(fns, cond, region, scn, samples=samples, seed=0, starts=4, threads=threads)
     return {"verdict": r["verdict"], "max_L_dot": r["max_L_dot"], "violations": r["violations"],
