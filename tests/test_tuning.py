@@ -44,7 +44,7 @@ def _spec(**changes):
     return raw
 
 
-def _ok_verifier(spec, scn, *, samples, threads=2):
+def _ok_verifier(spec, scn, *, samples, threads=2, options=None):
     return {"verdict": "decrease-verified-on-region", "max_L_dot": -1.0, "violations": 0, "samples": samples,
             "region": {}, "backed_by": None}
 
@@ -148,7 +148,7 @@ def test_a_candidate_failing_the_checks_is_never_reported(tmp_path):
     feasible one with K4 <= 20, each better one is listed as refused, with the reason."""
     calls = []
 
-    def verifier(spec, scn, *, samples, threads=2):
+    def verifier(spec, scn, *, samples, threads=2, options=None):
         calls.append(float(scn.gains.K4[0]))
         bad = scn.gains.K4[0] > 20.0
         return {**_ok_verifier(spec, scn, samples=samples),
@@ -355,3 +355,21 @@ def test_region_check_uses_the_scenarios_offset_d(tmp_path):
     (v,) = r.chosen["checks"]["verify"]
     assert v["verdict"] == v["paper_gains_verdict"] == "counterexample-found"
     assert v["max_L_dot"] > 0
+
+
+def test_region_check_follows_the_runs_robust_term():
+    """With ``[options] robust = "tanh"`` the runs use the boundary layer: the region check of the
+    gains is the tanh one (a counterexample inside the layer, at the scenario's own gains too),
+    with a tuned epsilon; with ``robust = "none"`` nothing is claimed."""
+    free = {"k1": {"low": 0.3, "high": 5.0}, "epsilon": {"low": 0.01, "high": 0.2}}
+    raw = _spec(campaign={**CAMPAIGN, "options": {"robust": "tanh"}}, free=free,
+                optimizer={**SMALL["optimizer"], "generations": 1})
+    r = T.tune(raw)
+    (v,) = r.chosen["checks"]["verify"]
+    assert v["verdict"] == v["paper_gains_verdict"] == "counterexample-found"
+    assert v["max_L_dot"] > 0 and r.chosen["gains"]["epsilon"] <= 0.2
+    raw = _spec(campaign={**CAMPAIGN, "options": {"robust": "none"}}, optimizer={**SMALL["optimizer"],
+                                                                                   "generations": 1})
+    r = T.tune(raw)
+    (v,) = r.chosen["checks"]["verify"]
+    assert v["verdict"] == v["paper_gains_verdict"] == T.NOT_CHECKED

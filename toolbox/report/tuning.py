@@ -198,14 +198,18 @@ def build_document(result, command: str) -> list:
         items = [f"Proof's conditions (positive gains, Gamma positive definite, k_d > b_d = {spec.b_d:g}, "
                  "v_r > 0): all hold" if not ch["checks"]["problems"] else "; ".join(ch["checks"]["problems"])]
         for v in ch["checks"]["verify"]:
+            if v.get("note"):
+                items.append(f"verify region check on {v['scenario']}: {v['verdict']} ({v['note']})")
+                continue
             items.append(f"verify region check on {v['scenario']}: {v['verdict']} ({v['samples']} samples + "
                          f"local search, max L_dot {v['max_L_dot']:.3g}; the scenario's own gains: "
                          f"{v['paper_gains_verdict']})")
-        if any(v["paper_gains_verdict"] != "decrease-verified-on-region" for v in ch["checks"]["verify"]):
-            items.append("verify finds a counterexample at the scenario's own gains too (for a user model: the "
-                         "left-over term of L_dot of its geometry, see python -m toolbox verify --model): the "
-                         "decrease is not guaranteed for this model whatever the gains, and the tuned set is "
-                         "reported with that verdict, not as verified")
+        if any(v["paper_gains_verdict"] == "counterexample-found" for v in ch["checks"]["verify"]):
+            items.append("verify finds a counterexample at the scenario's own gains too (a user model: the "
+                         "left-over term of L_dot of its geometry, see python -m toolbox verify --model; the "
+                         "paper's robot with d != 0; the tanh boundary layer): the decrease is not guaranteed "
+                         "there whatever the gains, and the tuned set is reported with that verdict, not as "
+                         "verified")
         if not ch["checks"]["verify"]:
             items.append(f"verify has no Lyapunov decomposition of {spec.controller!r} (region checks exist for "
                          "nn and nn-printed): only the sign conditions above are checked")

@@ -74,6 +74,7 @@ STATE_FILE = "tune-state.json"
 STATE_FORMAT = "nhbot-tune-state/1"
 #: the fitness of an infeasible candidate: PENALTY * (1 + its total violation)
 PENALTY = 1e12
+NOT_CHECKED = "not-checked"  # the region check's verdict where the runs have no robust term
 DEFAULT_B_D = 0.8  # the region's default b_d (toolbox.analysis.region.Region)
 
 _TOP = {"name", "description", "controller", "campaign", "samples", "free", "objective", "constraints",
@@ -647,11 +648,13 @@ def _verify_controller(controller: str) -> bool:
     return controller in CONTROLLERS
 
 
-def region_verdict(spec: TuneSpec, scn, *, samples: int, threads: int = 2) -> dict:
+def region_verdict(spec: TuneSpec, scn, *, samples: int, threads: int = 2,
+                   options: Mapping[str, Any] | None = None) -> dict:
     """The region check of ``verify`` (:func:`toolbox.analysis.verify.run_region_check`) for the
-    tuned controller with ``scn``'s gains: the derived law, sign robust term, the scenario's ``d``
-    (a model with the paper's offset), the region of the defaults with ``b_d`` of the spec and the
-    gains' ``k_d``."""
+    tuned controller with ``scn``'s gains: the derived law, the runs' robust term (the campaign's
+    ``[options]`` with ``options``, e.g. a tuned ``epsilon``, over them: ``sign`` or ``tanh``; with
+    ``none`` there is nothing to check), the scenario's ``d`` (a model with the paper's offset), the
+    region of the defaults with ``b_d`` of the spec and the gains' ``k_d``."""
     from toolbox.analysis.lyapunov import lyapunov_functions  # noqa: PLC0415
     from toolbox.analysis.region import Region  # noqa: PLC0415
     from toolbox.analysis.verify import Condition, has_offset, run_region_check  # noqa: PLC0415
@@ -661,7 +664,12 @@ def region_verdict(spec: TuneSpec, scn, *, samples: int, threads: int = 2) -> di
     fns = lyapunov_functions(model)
     # the scenario's own offset d for a model that has the paper's d (the check then sees the run's robot)
     d = float(scn.params.d) if has_offset(fns) and scn.params is not None and scn.params.d is not None else 0.0
-    cond = Condition("tuned gains", spec.controller, d=d)
+    opts = {**DEFAULTS, **dict(spec.campaign.options), **dict(options or {})}
+    if opts["robust"] not in ("sign", "tanh"):
+        return {"verdict": NOT_CHECKED, "max_L_dot": math.nan, "violations": 0, "samples": 0, "region": None,
+                "backed_by": None, "note": f"robust = {opts['robust']!r}: the proof's robust group is absent, the "
+                                          "decrease is not claimed"}
+    cond = Condition("tuned gains", spec.controller, d=d, robust=opts["robust"], epsilon=float(opts["epsilon"]))
     region = Region(kd=tuple(scn.gains.kd), b_d=spec.b_d)
     r = run_region_check(fns, cond, region, scn, samples=samples, seed=0, starts=4, threads=threads)
     return {"verdict": r["verdict"], "max_L_dot": r["max_L_dot"], "violations": r["violations"],
@@ -680,7 +688,7 @@ def check_candidate(spec: TuneSpec, evaluator: Evaluator, values: Mapping[str, f
     verifier = verifier or region_verdict
     problems, per = [], []
     for j, scn in enumerate(evaluator.scenarios):
-        over, _ = candidate_overrides(scn, spec.free, values)
+        over, opts = candidate_overrides(scn, spec.free, values)
         tuned = scn.with_overrides(over)
         with np.errstate(all="ignore"):
             v_r, _ = operating_point(tuned)
@@ -688,7 +696,7 @@ def check_candidate(spec: TuneSpec, evaluator: Evaluator, values: Mapping[str, f
         problems += [f"{label}: {p}" for p in proof_problems(spec.controller, gains_of(scn, over), b_d=spec.b_d,
                                                               v_r=float(v_r))]
         if _verify_controller(spec.controller):
-            res = verifier(spec, tuned, samples=spec.verify_samples, threads=threads)
+            res = verifier(spec, tuned, samples=spec.verify_samples, threads=threads, options=opts)
             per.append({"scenario": label, **res, "paper_gains_verdict": baseline_verdicts[j]})
             if baseline_verdicts[j] == VERDICT_OK and res["verdict"] != VERDICT_OK:
                 problems.append(f"{label}: verify's region check gives {res['verdict']} (max L_dot "
@@ -831,7 +839,8 @@ def tune(spec: TuneSpec | Mapping | str | os.PathLike, *, work_dir: str | os.Pat
     baseline_verdicts: list[str | None] = []
     if _verify_controller(spec.controller):
         for scn in ev.scenarios:
-            baseline_verdicts.append(verifier_fn(spec, scn, samples=spec.verify_samples, threads=threads)["verdict"])
+            baseline_verdicts.append(verifier_fn(spec, scn, samples=spec.verify_samples, threads=threads,
+                                                 options={})["verdict"])
     else:
         baseline_verdicts = [None] * len(ev.scenarios)
     feasible = sorted((i for i, r in enumerate(trace) if r["feasible"]), key=lambda i: (trace[i]["fitness"], i))
