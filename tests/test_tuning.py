@@ -188,6 +188,14 @@ def test_resume_is_bit_identical_and_runs_determinism(tmp_path):
     assert resumed.chosen["gains"] == full.chosen["gains"]
     for k in full.heldout["tuned"]:
         np.testing.assert_array_equal(resumed.heldout["tuned"][k], full.heldout["tuned"][k])
+    # a damaged state is refused, not read
+    good = (work / T.STATE_FILE).read_text()
+    damaged = json.loads(good)
+    damaged["generations"][0]["records"][0]["fitness"] = "low"
+    (work / T.STATE_FILE).write_text(json.dumps(damaged))
+    with pytest.raises(UsageError, match="not a complete tuning state"):
+        T.tune(spec, work_dir=work, resume=True, verifier=_ok_verifier)
+    (work / T.STATE_FILE).write_text(good)
     # another spec refuses the state
     other = T.load_tune_spec(_spec(optimizer={**SMALL["optimizer"], "seed": 4}))
     with pytest.raises(UsageError, match="belongs to another tuning spec"):

@@ -34,7 +34,9 @@ directory: the candidates asked and their fitness, plain JSON, no pickle) is wri
 atomically.  ``resume=True`` replays it: a new optimiser with the same seed is asked again
 (each replayed population is compared with the stored one, bit for bit) and told the stored
 fitness, so that the continuation is the uninterrupted run's, bit for bit.  The numbers of
-the global NumPy generator that pycma uses are saved and restored around each evaluation.
+the global NumPy generator that pycma uses are saved and restored around each evaluation.  A state
+of another spec, another pycma, another version of the toolbox's source
+(:func:`toolbox.studies.chunks.source_digest`) or a damaged one is refused.
 """
 from __future__ import annotations
 
@@ -746,10 +748,31 @@ def _load_state(path: Path, spec: TuneSpec) -> list[dict]:
     if state.get("digest") != spec.digest:
         raise UsageError(f"--resume: {str(path)!r} belongs to another tuning spec (or another cma version); "
                          "run without --resume to start again")
+    if state.get("source") != _source_digest():
+        raise UsageError(f"--resume: {str(path)!r} was computed by another version of the toolbox's source "
+                         "(a resumed search would mix the results of two versions); run without --resume")
     gens = state.get("generations")
-    if not isinstance(gens, list):
-        raise UsageError(f"--resume: {str(path)!r} has no generations list")
+    names = {f.name for f in spec.free}
+
+    def good(g) -> bool:
+        if not (isinstance(g, dict) and isinstance(g.get("X"), list) and isinstance(g.get("records"), list)
+                and len(g["X"]) == len(g["records"]) == spec.population):
+            return False
+        return all(isinstance(r, dict) and isinstance(r.get("fitness"), float) and math.isfinite(r["fitness"])
+                   and isinstance(r.get("gains"), dict) and set(r["gains"]) == names
+                   and all(k in r for k in ("objective", "effort", "feasible", "constraints", "divergence_rate"))
+                   for r in g["records"])
+
+    if not isinstance(gens, list) or not all(good(g) for g in gens) or len(gens) > spec.generations:
+        raise UsageError(f"--resume: {str(path)!r} is not a complete tuning state of this spec (damaged or "
+                         "edited); run without --resume")
     return gens
+
+
+def _source_digest() -> str:
+    from toolbox.studies.chunks import source_digest  # noqa: PLC0415
+
+    return source_digest()
 
 
 def _progress(total: int, quiet: bool):
@@ -826,7 +849,8 @@ def tune(spec: TuneSpec | Mapping | str | os.PathLike, *, work_dir: str | os.Pat
             if state_path is not None and g >= len(stored):
                 state_path.parent.mkdir(parents=True, exist_ok=True)
                 atomic_write_text(state_path, json.dumps({"format": STATE_FORMAT, "digest": spec.digest,
-                                                          "generations": gens}, allow_nan=True))
+                                                          "source": _source_digest(), "generations": gens},
+                                                         allow_nan=True))
             g += 1
             if _fail_after_generations is not None and g >= _fail_after_generations and g > len(stored):
                 raise RuntimeError(f"injected failure after {g} generations")
