@@ -810,6 +810,7 @@ def tune(spec: TuneSpec | Mapping | str | os.PathLike, *, work_dir: str | os.Pat
         problems.append("resume needs the work directory (--out DIR) of the earlier run")
     if problems:
         raise UsageError(problems)
+    assert isinstance(spec, TuneSpec)  # loaded above (for the type checker)
     ev = Evaluator(spec, threads=threads)
     free = spec.free
     base = base_gains(ev.scenarios[0], free, spec.controller, spec.campaign.options)
@@ -868,7 +869,9 @@ def tune(spec: TuneSpec | Mapping | str | os.PathLike, *, work_dir: str | os.Pat
     else:
         baseline_verdicts = [None] * len(ev.scenarios)
     feasible = sorted((i for i, r in enumerate(trace) if r["feasible"]), key=lambda i: (trace[i]["fitness"], i))
-    chosen, rejected, seen = None, [], set()
+    chosen: dict | None = None
+    rejected: list[dict] = []
+    seen: set[tuple] = set()
     for i in feasible:
         key = tuple(sorted(trace[i]["gains"].items()))
         if key in seen:
