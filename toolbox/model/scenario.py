@@ -51,6 +51,8 @@ TOML layout (all tables required unless marked optional)::
     [noise]     std_pose = 0, std_velocity = 0, seed = 0   # optional
     [fierro_lewis]  n_h, F, G, kappa_e, K_Z, Z_B, kappa, W0, V0_scale, V0_seed  # optional (fierro-lewis)
     [nmpc]      N, control_period, substeps, q_position, ..., solver, max_iter  # optional (toolbox.model.nmpc_settings)
+    [contact]   mu, substeps, solref, solimp, casters, motor_torque_limit, ...  # optional (plant "mujoco";
+                toolbox.model.contact_settings)
 """
 from __future__ import annotations
 
@@ -67,6 +69,7 @@ from toolbox.core import checks, jsonio
 from toolbox.core.checks import MAX_NESTING, nesting_depth, show
 from toolbox.errors import UsageError
 from toolbox.model import fierro_lewis as FLS
+from toolbox.model import contact_settings as CTS
 from toolbox.model import nmpc_settings as NMS
 from toolbox.model.references import Reference, ReferenceSpecError, Waypoints, reference_from_spec
 
@@ -231,7 +234,8 @@ class Noise:
 # --------------------------------------------------------------------------- validation helpers
 
 _TOP_REQUIRED = ("T", "dt", "reference", "initial", "params", "gains")
-_TOP_OPTIONAL = ("name", "description", "torque_limit", "friction", "payload", "noise", "fierro_lewis", "nmpc")
+_TOP_OPTIONAL = ("name", "description", "torque_limit", "friction", "payload", "noise", "fierro_lewis", "nmpc",
+                 "contact")
 _TABLES = {
     "initial": (("x", "y", "theta"), ("v", "omega")),
     "params": (("m", "I", "R", "r"), ("d",)),
@@ -241,9 +245,10 @@ _TABLES = {
     "noise": ((), ("std_pose", "std_velocity", "seed")),
     "fierro_lewis": ((), FLS.KEYS),  # the fierro-lewis controller's settings (toolbox.model.fierro_lewis)
     "nmpc": ((), NMS.NMPC_KEYS),  # the NMPC controllers' settings (toolbox.model.nmpc_settings)
+    "contact": ((), CTS.CONTACT_KEYS),  # the MuJoCo contact plant's settings (toolbox.model.contact_settings)
 }
 _STEP_KEYS = ("time", "value")
-_OPTIONAL_TABLES = ("friction", "payload", "noise", "fierro_lewis", "nmpc")
+_OPTIONAL_TABLES = ("friction", "payload", "noise", "fierro_lewis", "nmpc", "contact")
 
 
 def _is_number(value: Any) -> bool:
@@ -492,6 +497,9 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
     # the NMPC controllers' settings (absent: toolbox.model.nmpc_settings.NMPCSettings defaults)
     nm_tbl = sub("nmpc")
     nmpc = NMS.parse_nmpc_table(nm_tbl, c.problems) if nm_tbl is not None else None
+    # the MuJoCo contact plant's settings (absent: toolbox.model.contact_settings.ContactSettings defaults)
+    ct_tbl = sub("contact")
+    contact = CTS.parse_contact_table(ct_tbl, c.problems) if ct_tbl is not None else None
 
     if c.problems:
         return None, c.problems
@@ -499,7 +507,7 @@ def _parse(data: Any, source: str | None = None) -> tuple[dict | None, list[str]
         name=name, description=description, reference_spec=copy.deepcopy(dict(ref_spec)),
         initial=initial, T=T, dt=dt, params=params, gains=gains, friction=friction,
         payload=payload, noise=noise, torque_limit=torque_limit, extra_params=extra_params,
-        fierro_lewis=fierro_lewis, nmpc=nmpc,
+        fierro_lewis=fierro_lewis, nmpc=nmpc, contact=contact,
     )
     return {"fields": fields, "notes": tuple(notes), "reference": reference}, []
 
@@ -534,6 +542,8 @@ class Scenario:
     fierro_lewis: FLS.FierroLewisSettings | None = None
     #: ``[nmpc]``: settings of the NMPC controllers (None: their defaults)
     nmpc: NMS.NMPCSettings | None = None
+    #: ``[contact]``: settings of the MuJoCo contact plant (None: their defaults)
+    contact: CTS.ContactSettings | None = None
     notes: tuple[str, ...] = field(default=(), compare=False)
     source: str | None = field(default=None, compare=False)
     reference: Reference = field(init=False, repr=False, compare=False)
@@ -628,6 +638,8 @@ class Scenario:
             d["fierro_lewis"] = self.fierro_lewis.to_table()
         if self.nmpc is not None:  # only when given, as [fierro_lewis]
             d["nmpc"] = self.nmpc.to_table()
+        if self.contact is not None:  # only when given
+            d["contact"] = self.contact.to_table()
         return d
 
     def to_dict(self, *, derived: bool = False) -> dict:

@@ -101,6 +101,30 @@ DESCRIPTIONS: dict[str, tuple[str, str, str, str]] = {
     "nmpc.tol": ("number > 0", "", "1e-6", "NLP tolerance"),
     "nmpc.torque_bound": ("number > 0", "N m", "5", "|wheel torque| bound of the OCP when there is no "
                                                     "torque_limit (else the limit is the bound)"),
+    "contact": ("table", "", "defaults below", "settings of the MuJoCo contact plant (`plant = \"mujoco\"`; read by it "
+                                               "only; toolbox.model.contact_settings)"),
+    "contact.mu": ("number >= 0", "", "1", "sliding friction coefficient wheel/floor"),
+    "contact.substeps": ("integer 1..1000", "", "2", "MuJoCo steps per scenario step (MuJoCo's timestep = dt / substeps)"),
+    "contact.solref": ("2 numbers > 0", "s, -", "[0.004, 1]", "MuJoCo contact solref: time constant (>= 2 MuJoCo "
+                                                             "steps), damping ratio"),
+    "contact.solimp": ("3 numbers", "-, -, m", "[0.95, 0.99, 0.001]", "MuJoCo contact solimp: 0 < dmin <= dmax < 1, "
+                                                                      "width > 0"),
+    "contact.cone": ("string", "", '"elliptic"', "MuJoCo friction cone: elliptic | pyramidal"),
+    "contact.wheel_mass": ("number > 0", "kg", "0.2", "mass of each wheel, taken from the chassis (the robot's "
+                                                      "totals stay the model's)"),
+    "contact.wheel_inertia": ("number > 0", "kg m^2", "1.25e-3", "spin inertia of each wheel where the model has none "
+                                                              "(`paper`, `com`)"),
+    "contact.casters": ("list of [x, y]", "m", "[[R, 0], [-R, 0]]", "caster sphere centres in the robot frame from "
+                                                                     "the axle midpoint (frictionless); [] = default"),
+    "contact.caster_radius": ("number > 0", "m", "0.02", "caster sphere radius"),
+    "contact.caster_gap": ("number >= 0", "m", "0.001", "height of the casters above the floor at rest"),
+    "contact.motor_torque_limit": ("number >= 0", "N m", "0 (none)", "the motors' torque bound (actuator ctrlrange)"),
+    "contact.motor_speed_limit": ("number >= 0", "rad/s", "0 (none)", "a motor gives no torque in the direction of "
+                                                                       "rotation beyond this wheel speed"),
+    "contact.slip_threshold": ("number > 0", "m/s", "0.01", "a wheel slips while its contact point slides faster"),
+    "contact.runaway_speed": ("number >= 0", "rad/s", "0 (auto)", "a faster wheel ends the run (\"wheel runaway\"); "
+                                                                  "0: 10 x the reference's largest wheel speed"),
+    "contact.mu_step": ("{time, value}", "s, -", "none", "the floor's mu becomes `value` from `time` on"),
     # reference types
     "reference.type": ("string", "", "", "line | circle | ellipse | figure_eight | waypoints"),
     "reference[line].start": ("[x, y]", "m", "", "start point"),

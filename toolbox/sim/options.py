@@ -57,7 +57,8 @@ MAX_RECORD_EVERY = 10**9
 #: Physical parameters that the scenario files do not give (see the module docstring).
 PARAMETER_DEFAULTS = MappingProxyType(dict(F.EXTRA_PARAM_DEFAULTS))
 
-_USER_PLANTS = tuple(k for k in PLANT_KINDS if k != "kinematic")  # 'kinematic' follows from the controller
+#: 'kinematic' follows from the controller; 'mujoco': the contact-physics plant (toolbox.sim.mujoco_plant)
+_USER_PLANTS = (*(k for k in PLANT_KINDS if k != "kinematic"), "mujoco")
 
 
 def _frozen_params(name: str, value: Any, problems: list[str]) -> Mapping[str, float] | None:
@@ -101,7 +102,8 @@ class SimOptions:
     ``robust``, ``epsilon``                   robust term of the ``nn`` laws: sign | tanh | none, boundary layer
     ``gamma``, ``W0``                         learning gains / initial weights (None: the scenario's)
     ``control_period``                        None: continuous control; else a zero-order hold [s]
-    ``plant``                                 ``'reduced'`` or ``'full'`` equations
+    ``plant``                                 ``'reduced'`` or ``'full'`` equations, or ``'mujoco'`` (contact
+                                              physics, :mod:`toolbox.sim.mujoco_plant`)
     ``overrides``                             scenario overrides (``{"gains.k1": 2.0}``)
     ``plant_params`` / ``controller_params``  true / nominal physical parameters that differ from the scenario's
     ``lyapunov``                              which of ``L``, ``L_dot`` to record

@@ -716,6 +716,8 @@ def simulate(*, scenario, controller: str, plant_model: str = DEFAULTS["plant_mo
     kwargs = {**given, **unknown}
     problems: list[str] = []
     sim = SimOptions.collect(problems, options, **kwargs)
+    if sim is not None and sim.plant == "mujoco" and not problems:  # contact physics (toolbox.sim.mujoco_plant)
+        return _simulate_mujoco(scenario, controller, sim, cache)
     eng = _engine(problems, sim.engine) if sim is not None else None
     prep = _prepare_options(scenario, controller, sim, cache, problems, _given_overrides(sim, options, kwargs))
     if problems:
@@ -725,6 +727,19 @@ def simulate(*, scenario, controller: str, plant_model: str = DEFAULTS["plant_mo
 
         return run_nmpc(prep, cache)
     return _run([prep], cache, engine=eng)[0]
+
+
+def _simulate_mujoco(scenario, controller, sim: SimOptions, cache, overrides=None) -> SimulationResult:
+    """``plant='mujoco'``: the step-wise controller around MuJoCo (imported only here)."""
+    from toolbox.sim.mujoco_plant import simulate_mujoco
+
+    kw = {k: v for k, v in sim.to_dict().items() if v is not None and k not in ("engine", "memory_limit", "plant")}
+    kw["plant_model"], kw["controller_model"] = sim.plant_model, sim.controller_model
+    if overrides is not None:
+        kw["overrides"] = overrides
+    if sim.lyapunov is None:
+        kw.pop("lyapunov", None)
+    return simulate_mujoco(scenario=scenario, controller=controller, cache=cache, **kw)
 
 
 def _is_default(name: str, value: Any) -> bool:
@@ -747,6 +762,10 @@ def simulate_batch(*, scenario, controller: str, variations: Sequence[Mapping[st
     scenario copy with its overrides (~0.3 ms) and its constants."""
     problems: list[str] = []
     sim = SimOptions.collect(problems, options, **kwargs)
+    if sim is not None and sim.plant == "mujoco" and not problems and isinstance(variations, Sequence) \
+            and not isinstance(variations, (str, bytes)) and variations and all(isinstance(v, Mapping) for v in variations):
+        base_over = dict(sim.overrides)  # MuJoCo: one run after the other
+        return [_simulate_mujoco(scenario, controller, sim, cache, {**base_over, **dict(v)}) for v in variations]
     eng = _engine(problems, sim.engine) if sim is not None else None
     if not isinstance(variations, Sequence) or isinstance(variations, (str, bytes)) or not variations:
         problems.append("variations must be a non-empty list of override mappings "
