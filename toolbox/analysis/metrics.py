@@ -343,6 +343,14 @@ def compute_metrics(result: SimulationResult, *, backend: str = "auto") -> dict:
     """All metrics, keyed by :data:`METRIC_NAMES` (JSON-able: floats or None, bool, list):
     the values of the functions above, with the divergence check and the position error
     computed once for all of them.  ``backend``: one of :data:`BACKENDS` (module doc)."""
+    from toolbox.analysis.contact_metrics import contact_metrics, has_contact_signals
+
+    if has_contact_signals(result):  # a contact-physics run (plant 'mujoco'): its slip metrics beside
+        return {**_compute_metrics(result, backend), **contact_metrics(result)}
+    return _compute_metrics(result, backend)
+
+
+def _compute_metrics(result: SimulationResult, backend: str) -> dict:
     kernel = _kernel(backend)
     if kernel is not None and result.success and result.diverged_at is None:
         # the simulator's results: the block's finiteness and the metrics in one pass

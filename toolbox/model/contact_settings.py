@@ -10,14 +10,15 @@ Keys (all optional; the defaults are the dataclass defaults below, each a ``# ch
     [contact]
     mu = 1.0                  # sliding friction coefficient wheel/floor
     substeps = 2              # MuJoCo steps per scenario step dt (MuJoCo's timestep = dt / substeps)
-    solref = [0.004, 1.0]     # MuJoCo contact solref: time constant [s] (>= 2 MuJoCo steps), damping ratio
+    solref = [0.001, 1.0]     # MuJoCo contact solref: time constant [s] (>= 2 MuJoCo steps), damping ratio
+                              # (default: [4 dt / substeps, 1])
     solimp = [0.95, 0.99, 0.001]  # MuJoCo contact solimp: dmin, dmax, width [m]
     cone = "elliptic"         # MuJoCo friction cone: "elliptic" | "pyramidal"
     wheel_mass = 0.2          # kg per wheel, taken from the chassis (the totals stay the model's)
     wheel_inertia = 1.25e-3   # kg m^2 spin inertia of a wheel where the model has none (paper, com)
     casters = [[0.5, 0.0], [-0.5, 0.0]]  # caster sphere centres (robot frame, m, from the axle midpoint)
     caster_radius = 0.02      # m
-    caster_gap = 0.001        # m between a caster and the floor with the robot at rest
+    caster_gap = 0.0          # m between a caster and the floor with the robot at rest
     motor_torque_limit = 0    # N m, the motors' torque bound (0: none; the controller saturates at torque_limit)
     motor_speed_limit = 0     # rad/s, wheel speed beyond which a motor gives no torque in the
                               # direction of rotation (0: none)
@@ -49,13 +50,19 @@ class ContactSettings:
     mu: float = 1.0
     # choice: 2 MuJoCo steps per dt = 1e-3 s (5e-4 s): the contact time constant below is then 8 steps
     substeps: int = 2
-    # choice: 4 ms contact time constant, critically damped: stiffer than MuJoCo's 20 ms default
-    # (sinks 2e-5 m under the robot's weight instead of 4e-4 m), still >= 2 MuJoCo steps
-    solref: tuple[float, float] = (0.004, 1.0)
+    # choice: None = [4 h, 1] (h = MuJoCo's timestep), critically damped.  The soft friction's creep
+    # (the contact points slide ~ time constant x traction / mass) is what separates MuJoCo from the
+    # no-slip plant at high mu: measured over 10 s on the circle against paper-wheels (same torques),
+    # 19 mm at 4 ms, 8.1 mm at 2 ms (= 4 h at dt = 1e-3, substeps 2), 2.8 mm at 1 ms, 1.4 mm at 0.5 ms:
+    # linear in the time constant, so in h.  2 h (MuJoCo's stiffest) chatters: the wheels lose the
+    # floor for single steps at mu = 1 and bounce off it while slipping at mu = 0.05
+    solref: tuple[float, float] | None = None
     # choice: MuJoCo's default impedance shape with dmin raised to 0.95 (less creep under friction)
     solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
     # choice: the elliptic cone, the physical Coulomb cone (pyramidal approximates it)
     cone: str = "elliptic"
+    # choice: 0 (MuJoCo's default): measured below
+    noslip_iterations: int = 0
     # choice: 2 % of the paper's 10 kg per wheel
     wheel_mass: float = 0.2
     # choice: the toolbox's default I_w of paper-wheels (1.25e-3 kg m^2) for the models without wheel
@@ -65,8 +72,10 @@ class ContactSettings:
     # choice: a front and a rear caster on the centre line, R from the axle; empty: the default
     casters: tuple[tuple[float, float], ...] = ()
     caster_radius: float = 0.02
-    # choice: 1 mm: the casters catch the chassis' pitch but carry no load at rest
-    caster_gap: float = 0.001
+    # choice: 0, touching the floor, through contacts 100 x softer than the wheels' (toolbox.sim.mujoco_plant.
+    # CASTER_SOFTNESS): ~1 % of the weight at rest; with a gap, the chassis pitches under the motors'
+    # reaction torque until a caster lands, and the landing unloads both wheels for a few steps
+    caster_gap: float = 0.0
     motor_torque_limit: float = 0.0
     motor_speed_limit: float = 0.0
     # choice: 1 cm/s, 10x the creep MuJoCo's soft friction shows at mu = 1 while rolling
@@ -79,7 +88,8 @@ class ContactSettings:
         if problems:
             raise UsageError(problems)
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
-        put("solref", tuple(float(v) for v in self.solref))
+        if self.solref is not None:
+            put("solref", tuple(float(v) for v in self.solref))
         put("solimp", tuple(float(v) for v in self.solimp))
         put("casters", tuple((float(a), float(b)) for a, b in self.casters))
         if self.mu_step is not None:
@@ -90,6 +100,8 @@ class ContactSettings:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         for k in ("solref", "solimp"):
             d[k] = list(d[k]) if isinstance(d[k], (list, tuple)) else d[k]
+        if d["solref"] is None:
+            del d["solref"]
         if isinstance(d["casters"], (list, tuple)):
             d["casters"] = [list(c) if isinstance(c, (list, tuple)) else c for c in d["casters"]]
         if d["mu_step"] is None:
@@ -126,6 +138,9 @@ def _problems(values: Mapping[str, Any], where: str) -> list[str]:
     for name in ("caster_gap", "motor_torque_limit", "motor_speed_limit", "runaway_speed"):
         number(name, ">=0")
     number("slip_threshold", ">0")
+    ns = values.get("noslip_iterations")
+    if isinstance(ns, bool) or not isinstance(ns, int) or not 0 <= ns <= 1000:
+        p.append(f"{pre}noslip_iterations must be an integer in [0, 1000], got {checks.show(ns)}")
     sub = values.get("substeps")
     if isinstance(sub, bool) or not isinstance(sub, int) or not 1 <= sub <= 1000:
         p.append(f"{pre}substeps must be an integer in [1, 1000], got {checks.show(sub)}")
@@ -140,7 +155,8 @@ def _problems(values: Mapping[str, Any], where: str) -> list[str]:
 
     RULES = {"solref": "time constant > 0, damping ratio > 0",
              "solimp": "0 < dmin <= dmax < 1, width > 0"}
-    vector("solref", 2, lambda x: x > 0)
+    if values.get("solref") is not None:
+        vector("solref", 2, lambda x: x > 0)
     si = vector("solimp", 3, lambda x: x > 0)
     if si is not None and not (si[0] <= si[1] < 1):
         p.append(f"{pre}solimp must be {RULES['solimp']}, got {checks.show(values.get('solimp'))}")
@@ -168,6 +184,8 @@ def parse_contact_table(table: Mapping[str, Any], problems: list[str]) -> Contac
     scenario's key check); every bad value goes to ``problems`` (None then)."""
     defaults = {f.name: getattr(ContactSettings(), f.name) for f in fields(ContactSettings)}
     values = {**defaults, **{k: v for k, v in table.items() if k in CONTACT_KEYS}}
+    if isinstance(values.get("solref"), list):
+        values["solref"] = tuple(values["solref"])
     mine = _problems(values, "contact")
     if mine:
         problems.extend(mine)

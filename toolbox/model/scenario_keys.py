@@ -105,11 +105,12 @@ DESCRIPTIONS: dict[str, tuple[str, str, str, str]] = {
                                                "only; toolbox.model.contact_settings)"),
     "contact.mu": ("number >= 0", "", "1", "sliding friction coefficient wheel/floor"),
     "contact.substeps": ("integer 1..1000", "", "2", "MuJoCo steps per scenario step (MuJoCo's timestep = dt / substeps)"),
-    "contact.solref": ("2 numbers > 0", "s, -", "[0.004, 1]", "MuJoCo contact solref: time constant (>= 2 MuJoCo "
+    "contact.solref": ("2 numbers > 0", "s, -", "[4 dt / substeps, 1]", "MuJoCo contact solref: time constant (>= 2 MuJoCo "
                                                              "steps), damping ratio"),
     "contact.solimp": ("3 numbers", "-, -, m", "[0.95, 0.99, 0.001]", "MuJoCo contact solimp: 0 < dmin <= dmax < 1, "
                                                                       "width > 0"),
     "contact.cone": ("string", "", '"elliptic"', "MuJoCo friction cone: elliptic | pyramidal"),
+    "contact.noslip_iterations": ("integer 0..1000", "", "0", "MuJoCo's noslip solver iterations"),
     "contact.wheel_mass": ("number > 0", "kg", "0.2", "mass of each wheel, taken from the chassis (the robot's "
                                                       "totals stay the model's)"),
     "contact.wheel_inertia": ("number > 0", "kg m^2", "1.25e-3", "spin inertia of each wheel where the model has none "
@@ -117,7 +118,7 @@ DESCRIPTIONS: dict[str, tuple[str, str, str, str]] = {
     "contact.casters": ("list of [x, y]", "m", "[[R, 0], [-R, 0]]", "caster sphere centres in the robot frame from "
                                                                      "the axle midpoint (frictionless); [] = default"),
     "contact.caster_radius": ("number > 0", "m", "0.02", "caster sphere radius"),
-    "contact.caster_gap": ("number >= 0", "m", "0.001", "height of the casters above the floor at rest"),
+    "contact.caster_gap": ("number >= 0", "m", "0", "height of the casters above the floor at rest"),
     "contact.motor_torque_limit": ("number >= 0", "N m", "0 (none)", "the motors' torque bound (actuator ctrlrange)"),
     "contact.motor_speed_limit": ("number >= 0", "rad/s", "0 (none)", "a motor gives no torque in the direction of "
                                                                        "rotation beyond this wheel speed"),

@@ -73,6 +73,11 @@ MAX_TILT = math.radians(30.0)
 AIRBORNE_TIME = 0.1
 #: roll and pitch inertia of the chassis as a fraction of its yaw inertia (a choice)
 TILT_INERTIA = 0.6
+#: the casters' contact time constant as a multiple of the wheels': CASTER_SOFTNESS^2 times softer, so
+#: that casters touching the floor carry ~1 % of the weight at rest (the wheels the rest) yet hold the
+#: chassis level under the motors' reaction torque without impacts (a caster above the floor, caught
+#: by the chassis' pitch, unloads both wheels for a few steps when it lands)
+CASTER_SOFTNESS = 10.0
 #: a state entry beyond this is a divergence (as the toolbox's simulator)
 STATE_LIMIT = 1e6
 
@@ -256,14 +261,16 @@ def _mjcf(lay: _Layout, contact: ContactSettings, dt: float) -> str:
     z0 = lay.z0
     Ic = lay.chassis_inertia
     tilt = TILT_INERTIA * Ic
-    sr = " ".join(_f(v) for v in contact.solref)
+    sr = " ".join(_f(v) for v in (contact.solref or (4.0 * h, 1.0)))
     si = " ".join(_f(v) for v in contact.solimp)
+    tc, zeta = contact.solref or (4.0 * h, 1.0)
+    src = f"{_f(CASTER_SOFTNESS * tc)} {_f(zeta)}"
     mu = contact.mu
     out = [
         '<mujoco model="nhbot">',
         '  <compiler angle="radian" inertiafromgeom="false"/>',
         f'  <option timestep="{_f(h)}" gravity="0 0 {_f(-GRAVITY)}" integrator="implicitfast" '
-        f'cone="{contact.cone}"/>',
+        f'cone="{contact.cone}" noslip_iterations="{contact.noslip_iterations}"/>',
         '  <worldbody>',
         '    <geom name="floor" type="plane" size="0 0 1" contype="0" conaffinity="0"/>',
         f'    <body name="chassis" pos="0 0 {_f(z0)}">',
@@ -289,7 +296,7 @@ def _mjcf(lay: _Layout, contact: ContactSettings, dt: float) -> str:
         out.append(f'    <pair geom1="floor" geom2="tyre_{w.name}" condim="3" friction="{_f(mu)} {_f(mu)} 0 0 0" '
                    f'solref="{sr}" solimp="{si}"/>')
     for i in range(len(lay.casters)):
-        out.append(f'    <pair geom1="floor" geom2="caster{i}" condim="1" solref="{sr}" solimp="{si}"/>')
+        out.append(f'    <pair geom1="floor" geom2="caster{i}" condim="1" solref="{src}" solimp="{si}"/>')
     out += ['  </contact>', '  <actuator>']
     lim = contact.motor_torque_limit
     for w in lay.geometry.wheels:
@@ -338,7 +345,9 @@ class MujocoPlant:
                            for w in wheels]
         self._hinge_qpos = [int(self.m.jnt_qposadr[mj.mj_name2id(self.m, mj.mjtObj.mjOBJ_JOINT, f"hinge_{w.name}")])
                             for w in wheels]
-        self._wheel_pairs = list(range(len(wheels)))  # the <pair>s in the order written
+        # the wheels' <pair>s (MuJoCo orders the pairs by their geoms, not as written)
+        self._wheel_pairs = [i for i in range(self.m.npair)
+                             if {int(self.m.pair_geom1[i]), int(self.m.pair_geom2[i])} & set(self._tyres)]
         self._radius = np.array([w.radius for w in wheels])
         self._sign = np.array([w.sign for w in wheels])
         self._theta = 0.0

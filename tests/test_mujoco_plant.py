@@ -1,0 +1,156 @@
+"""The MuJoCo contact plant (toolbox.sim.mujoco_plant): the real ``mujoco`` package stepping the
+generated MJCF, checked against the model's own numbers and against the no-slip plants."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import mujoco
+import numpy as np
+import pytest
+
+import toolbox
+from toolbox.analysis.metrics import compute_metrics
+from toolbox.errors import UsageError
+from toolbox.model.contact_settings import ContactSettings
+from toolbox.model.scenario import load_scenario
+from toolbox.sim.mujoco_plant import MujocoPlant, mjcf_from_model, simulate_mujoco
+
+
+
+def _totals(xml: str):
+    """Mass, mass centre (x, y) and yaw inertia about it, summed from MuJoCo's own compiled bodies."""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    masses = m.body_mass[1:]
+    pos = d.xipos[1:, :2]
+    M = masses.sum()
+    G = (masses[:, None] * pos).sum(axis=0) / M
+    Izz = []
+    for b in range(1, m.nbody):  # principal inertia rotated to the world: R diag R'
+        R = d.ximat[b].reshape(3, 3)
+        Izz.append((R @ np.diag(m.body_inertia[b]) @ R.T)[2, 2])
+    IG = float(np.sum(Izz) + np.sum(masses * ((pos - G) ** 2).sum(axis=1)))
+    return float(M), G, IG
+
+
+@pytest.mark.parametrize("model, d", [("paper", 0.1), ("com", 0.1), ("paper-wheels", 0.0)])
+def test_mjcf_totals_are_the_models(model, d):
+    # paper: mass centre on the axle, a distance d behind the pose point; I about the pose point,
+    # so about the mass centre I - m d^2.  com: the mass centre at the pose point, I about it.
+    m, I = 10.0, 5.0
+    xml = mjcf_from_model(model, {"m": m, "I": I, "R": 0.5, "r": 0.05, "d": d, "I_w": 1.25e-3})
+    M, G, IG = _totals(xml)
+    gx, IGm = (-d, I - m * d**2) if model != "com" else (0.0, I)
+    assert M == pytest.approx(m, rel=1e-12)
+    assert G == pytest.approx([gx, 0.0], abs=1e-12)
+    assert IG == pytest.approx(IGm, rel=1e-9)
+    mm = mujoco.MjModel.from_xml_string(xml)
+    assert mm.nu == 2 and mm.npair == 4  # two motors; two wheel and two caster contact pairs
+
+
+def test_open_loop_10s_against_paper_wheels():
+    # the same piecewise-constant torques (recorded from a no-slip closed-loop run) replayed open loop
+    # into MuJoCo at mu = 1.  Measured max position difference over 10 s: 8.4 mm at the default
+    # contact time constant 4 h (h = dt / 2 = 5e-4 s), 4.2 mm at substeps = 4 (h = 2.5e-4 s): MuJoCo's
+    # soft-friction creep, linear in the contact time constant (19 mm at 4 ms, 2.9 mm at 1 ms with
+    # h = 5e-4 s), so linear in the MuJoCo step at the default solref = 4 h.
+    scn = load_scenario("circle").with_overrides({"T": 10.0})
+    ref = toolbox.simulate(scenario=scn, controller="nn", plant_model="paper-wheels",
+                           controller_model="paper-wheels", control_period=0.01)
+    values = {"m": 10.0, "I": 5.0, "R": 0.5, "r": 0.05, "d": 0.0, "I_w": 1.25e-3}
+    plant = MujocoPlant("paper-wheels", values, ContactSettings(mu=1.0), dt=scn.dt)
+    plant.reset(ref.q[0], ref.nu[0])
+    Q = [plant.measure()[0]]
+    for k in range(scn.n_steps):
+        plant.step(ref.tau[k], scn.dt)
+        Q.append(plant.measure()[0])
+    Q = np.array(Q)
+    err = np.hypot(*(Q[:, :2] - ref.q[:, :2]).T)
+    assert err.max() < 0.012
+    assert np.abs(Q[:, 2] - ref.q[:, 2]).max() < 1e-3
+    assert err.max() > 1e-4  # and not the no-slip plant itself
+
+
+_TORQUE_CONTROLLERS = ["nn", "nn-printed", "nn-literal", "fierro-lewis", "computed-torque", "computed-torque-oracle",
+                       "kinematic", "lqr-kinematic"]
+
+
+@pytest.mark.parametrize("controller", _TORQUE_CONTROLLERS
+                         + [pytest.param(c, marks=pytest.mark.slow) for c in ("nmpc", "nmpc-rti", "nmpc-oracle")])
+def test_closed_loop_high_mu_matches_no_slip(controller):
+    # mu = 1, the circle over 1 s, paper-wheels, the same control period: measured 0.6-0.7 mm apart
+    # for the laws at 0.01 s (nn, computed-torque), 2.2 mm for nmpc-rti at its 0.05 s period (its
+    # torques reach the 5 N m bound, more creep); tolerance 2 mm (NMPC: 5 mm) on the position, 5 % on the IAE
+    kw = dict(scenario="circle", controller=controller, plant_model="paper-wheels", controller_model="paper-wheels",
+              overrides={"T": 1.0})
+    if not controller.startswith("nmpc"):
+        kw["control_period"] = 0.01
+    mj = toolbox.simulate(plant="mujoco", **kw)
+    ns = toolbox.simulate(**kw)
+    assert mj.success, mj.message
+    assert np.abs(mj.q[:, :2] - ns.q[:, :2]).max() < (5e-3 if controller.startswith("nmpc") else 2e-3)
+    m_mj, m_ns = compute_metrics(mj), compute_metrics(ns)
+    assert m_mj["iae_position"] == pytest.approx(m_ns["iae_position"], rel=0.05)
+    assert m_mj["divergence_reason"] is None
+    if controller.startswith("nmpc"):  # its first plans ask for the 5 N m bound: 100 N > mu N = 49 N per wheel;
+        assert 0 < m_mj["slip_time"] < 0.15  # measured 0.08 s, at the start (a wheel also loses the floor briefly)
+    else:
+        assert m_mj["slip_time"] == 0.0
+        assert m_mj["min_normal_force"] > 40.0  # both wheels carry their load all along (49 N each at rest)
+
+
+def test_low_mu_slips_and_very_low_mu_runs_away():
+    slip = simulate_mujoco(scenario="circle", controller="nn", overrides={"T": 1.0, "contact.mu": 0.3})
+    m = compute_metrics(slip)
+    assert slip.success and m["slip_time"] > 0.01 and m["peak_slip_speed"] > 0.05
+    high = compute_metrics(simulate_mujoco(scenario="circle", controller="nn", overrides={"T": 1.0}))
+    assert high["slip_time"] == 0.0
+    away = simulate_mujoco(scenario="circle", controller="nn", overrides={"T": 1.0, "contact.mu": 0.05})
+    ma = compute_metrics(away)
+    assert not away.success and ma["diverged"] and ma["divergence_reason"] == "wheel runaway"
+    assert "wheel runaway" in away.message and ma["peak_wheel_speed"] > 400
+
+
+def test_events_reach_mujoco():
+    # the payload change (m 10 -> 20 at 0.25 s) and the Coulomb friction (39): a heavier robot under
+    # the same torques accelerates less, and friction slows it (both against MuJoCo without them)
+    base = {"T": 0.5, "contact.mu": 1.0}
+    kw = dict(scenario="circle", controller="kinematic", control_period=0.01)
+    plain = simulate_mujoco(overrides=base, **kw)
+    heavy = simulate_mujoco(overrides={**base, "payload.time": 0.25, "payload.m": 20.0, "payload.I": 10.0}, **kw)
+    fric = simulate_mujoco(overrides={**base, "friction.f1": 2.0, "friction.f2": 0.0}, **kw)
+    assert np.array_equal(plain.q[:250], heavy.q[:250])
+    assert not np.allclose(plain.q[-1], heavy.q[-1])
+    assert fric.nu[100, 0] < plain.nu[100, 0] - 1e-3
+
+
+def test_mu_step_changes_the_floor():
+    r = simulate_mujoco(scenario="circle", controller="nn",
+                        overrides={"T": 0.6, "contact.mu_step": {"time": 0.3, "value": 0.02}})
+    slipping = r.extras["slipping"].max(axis=1)
+    assert slipping[:300].max() == 0.0 and slipping[301:].mean() > 0.5
+
+
+def test_bad_contact_keys_name_each():
+    with pytest.raises(UsageError) as exc:
+        toolbox.simulate(scenario="circle", controller="nn", plant="mujoco",
+                         overrides={"T": 0.1, "contact.mu": -1, "contact.solref": [1], "contact.cone": "square",
+                                    "contact.substeps": 0, "contact.what": 1})
+    text = "\n".join(exc.value.problems)
+    for key in ("contact.mu", "contact.solref", "contact.cone", "contact.substeps", "contact.what"):
+        assert key in text
+
+
+def test_velocity_controller_is_refused():
+    with pytest.raises(UsageError, match="wheel torques"):
+        toolbox.simulate(scenario="circle", controller="ideal-kinematic", plant="mujoco", overrides={"T": 0.1})
+
+
+def test_cli_plant_mujoco():
+    out = subprocess.run([sys.executable, "-m", "toolbox", "simulate", "--scenario", "circle", "--controller", "nn",
+                          "--set", "plant=mujoco", "--set", "T=0.2", "--set", "contact.mu=0.5"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert '"slip_time"' in out.stdout and '"peak_wheel_speed"' in out.stdout
