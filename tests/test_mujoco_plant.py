@@ -154,3 +154,14 @@ def test_cli_plant_mujoco():
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert '"slip_time"' in out.stdout and '"peak_wheel_speed"' in out.stdout
+
+
+def test_bench_entry_splits_the_run():
+    from toolbox.report.bench import mujoco_lines
+    from toolbox.studies.mujoco_bench import mujoco_cost
+
+    doc = mujoco_cost("circle", repeats=1, horizon=0.2)
+    assert doc["success"] and doc["mujoco_steps"] == 400 and doc["mujoco_timestep"] == pytest.approx(5e-4)
+    parts = doc["controller_seconds"] + doc["plant_seconds"] + doc["other_seconds"]
+    assert 0 < parts <= doc["wall_seconds"] and doc["mujoco_step_seconds"] > 0 and doc["engine_seconds"] > 0
+    assert "MuJoCo" in mujoco_lines(doc)[0] and "not measured" in mujoco_lines({"error": "x"})[0]

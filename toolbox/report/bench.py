@@ -127,6 +127,22 @@ def stepwise_lines(s: dict | None) -> list[str]:
     return out
 
 
+def mujoco_lines(s: dict | None) -> list[str]:
+    """A 20 s closed loop around the MuJoCo contact plant (:mod:`toolbox.studies.mujoco_bench`)."""
+    if not s:
+        return []
+    if "error" in s:
+        return [f"* MuJoCo plant not measured: {s['error']}"]
+    return [f"* `simulate(plant=\"mujoco\")`, `{s['controller']}` on `{s['scenario']}` over {s['horizon']:g} s "
+            f"({s['mujoco_steps']} MuJoCo {s['mujoco_version']} steps of {s['mujoco_timestep']:g} s): "
+            f"{_fmt_s(s['wall_seconds'])} per run ({s['realtime_factor']:.3g}x real time), of which the controller's "
+            f"`ctl.step` {_fmt_s(s['controller_seconds'])} ({_fmt_s(s['controller_step_seconds'])} per call), the "
+            f"plant's steps {_fmt_s(s['plant_seconds'])} and the measurements and contact signals "
+            f"{_fmt_s(s['other_seconds'])}; MuJoCo's own `mj_step` in a bare loop {_fmt_s(s['mujoco_step_seconds'])} "
+            f"per step, {_fmt_s(s['mujoco_bare_seconds'])} for the run's steps (the anchor); the project's engine "
+            f"on the same run (no-slip plant) {_fmt_s(s['engine_seconds'])}."]
+
+
 def render_markdown(doc: dict, cost: dict | None = None) -> str:
     """``bench.md`` (with the compute-cost section when ``cost``, the ``compute-cost.json`` document, is given)."""
     m = doc["machine"]
@@ -169,6 +185,7 @@ def render_markdown(doc: dict, cost: dict | None = None) -> str:
             f"{doc['speedup_call_only']['vs_python_control']:.3g}x vs python-control."]
     out += metrics_lines(doc.get("metrics"))
     out += stepwise_lines(doc.get("stepwise"))
+    out += mujoco_lines(doc.get("mujoco"))
     p = doc.get("profile") or {}
     if "error" in p:
         out.append(f"* profile not available: {p['error']}")

@@ -351,6 +351,7 @@ class MujocoPlant:
         self._radius = np.array([w.radius for w in wheels])
         self._sign = np.array([w.sign for w in wheels])
         self._theta = 0.0
+        self._elliptic = self.contact.cone == "elliptic"
         self._vel6 = np.zeros(6)
         self._force6 = np.zeros(6)
 
@@ -430,16 +431,17 @@ class MujocoPlant:
         n = max(1, round(dt / self.timestep))
         mj, m, d = self._mj, self.m, self.d
         lim = self.contact.motor_speed_limit
+        u = np.asarray(tau, dtype=float) * self._sign
+        d.ctrl[:] = u
+        step, friction = mj.mj_step, self.friction is not None
         for _ in range(n):
-            u = np.asarray(tau, dtype=float) * self._sign
             if lim > 0:
                 speed = d.qvel[self._hinge_dof]
-                u = np.where((np.abs(speed) >= lim) & (u * speed > 0), 0.0, u)
-            d.ctrl[:] = u
-            if self.friction is not None:
+                d.ctrl[:] = np.where((np.abs(speed) >= lim) & (u * speed > 0), 0.0, u)
+            if friction:
                 self._apply_friction()
-            mj.mj_step(m, d)
-            self._track_heading()
+            step(m, d)
+        self._track_heading()
 
     def _apply_friction(self) -> None:
         d = self.d
@@ -447,13 +449,17 @@ class MujocoPlant:
         f1, f2 = self.friction.f1 + fo, self.friction.f2 + fo
         th = self._heading()
         c, s = math.cos(th), math.sin(th)
-        v = c * d.qvel[0] + s * d.qvel[1]
+        qv = d.qvel
+        v = float(c * qv[0] + s * qv[1])
         w = self._omega()
-        F = -f1 * np.sign(v) * np.array([c, s, 0.0])
-        arm = d.xpos[self._chassis] - d.xipos[self._chassis]  # pose point relative to the chassis' mass centre
-        T = np.cross(arm, F) + np.array([0.0, 0.0, -f2 * np.sign(w)])
-        d.xfrc_applied[self._chassis, :3] = F
-        d.xfrc_applied[self._chassis, 3:] = T
+        sv = (v > 0) - (v < 0)
+        sw = (w > 0) - (w < 0)
+        fx, fy = -f1 * sv * c, -f1 * sv * s
+        b = self._chassis
+        p, g = d.xpos[b], d.xipos[b]
+        ax, ay, az = p[0] - g[0], p[1] - g[1], p[2] - g[2]  # the pose point from the chassis' mass centre
+        # force at the pose point = force at the mass centre + (arm x F); plus the torque -f2 sgn omega
+        d.xfrc_applied[b] = (fx, fy, 0.0, -az * fy, az * fx, ax * fy - ay * fx - f2 * sw)
 
     def _heading(self) -> float:
         qw, qx, qy, qz = self.d.qpos[3:7]
@@ -464,8 +470,8 @@ class MujocoPlant:
         self._theta += (yaw - self._theta + math.pi) % (2.0 * math.pi) - math.pi
 
     def _omega(self) -> float:
-        R = self.d.xmat[self._chassis].reshape(3, 3)
-        return float(R[2] @ self.d.qvel[3:6])
+        R, w = self.d.xmat[self._chassis], self.d.qvel
+        return float(R[6] * w[3] + R[7] * w[4] + R[8] * w[5])
 
     def measure(self) -> tuple[np.ndarray, np.ndarray]:
         """``(q, nu)``: the pose ``[x, y, theta]`` of the pose point (theta continuous) and ``[v, omega]``."""
@@ -481,20 +487,24 @@ class MujocoPlant:
         """``slip_speed``, ``normal_force``, ``wheel_speed`` (one entry per wheel) and ``tilt`` (rad)."""
         mj, m, d = self._mj, self.m, self.d
         slip = np.zeros(len(self._tyres))
+        vel, body = self._vel6, mj.mjtObj.mjOBJ_BODY
         for i, b in enumerate(self._wheel_bodies):
-            mj.mj_objectVelocity(m, d, mj.mjtObj.mjOBJ_BODY, b, self._vel6, 0)
-            ang, lin = self._vel6[:3], self._vel6[3:]
-            vc = lin + np.cross(ang, (0.0, 0.0, -self._radius[i]))
-            slip[i] = math.hypot(vc[0], vc[1])
+            mj.mj_objectVelocity(m, d, body, b, vel, 0)
+            r = -self._radius[i]  # the material point below the centre: v + omega x (0, 0, -r)
+            slip[i] = math.hypot(vel[3] + vel[1] * r, vel[4] - vel[0] * r)
         normal = np.zeros(len(self._tyres))
-        for j in range(d.ncon):
-            con = d.contact[j]
+        n = d.ncon
+        if n:
+            con = d.contact
+            g1, g2, adr, dim = con.geom1, con.geom2, con.efc_address, con.dim
+            f = d.efc_force
+            elliptic = self._elliptic
             for i, g in enumerate(self._tyres):
-                if con.geom1 == g or con.geom2 == g:
-                    mj.mj_contactForce(m, d, j, self._force6)
-                    normal[i] += self._force6[0]
-        R = d.xmat[self._chassis]
-        tilt = math.acos(max(-1.0, min(1.0, float(R[8]))))
+                for j in np.flatnonzero((g1 == g) | (g2 == g)):
+                    a = int(adr[j])
+                    # the normal force: the first row of an elliptic cone, the sum of a pyramid's edges
+                    normal[i] += f[a] if elliptic or dim[j] == 1 else float(np.sum(f[a:a + 2 * (int(dim[j]) - 1)]))
+        tilt = math.acos(max(-1.0, min(1.0, float(d.xmat[self._chassis, 8]))))
         return {"slip_speed": slip, "normal_force": normal, "wheel_speed": self.wheel_speeds(), "tilt": tilt}
 
 
@@ -579,7 +589,9 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
     reason, k_div = None, None
     airborne = 0.0
     tau = np.zeros(2)
-    wall = time.perf_counter()
+    clock = time.perf_counter
+    t_ctl = t_plant = 0.0
+    wall = clock()
 
     def record(k):
         q, nu = plant.measure()
@@ -604,12 +616,16 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
         if k_mu is not None and k == k_mu:
             plant.set_mu(contact.mu_step[1])
         if k % H == 0:
+            c0 = clock()
             tau = ctl.step(t[k], q, nu)
+            t_ctl += clock() - c0
             VC[k] = ctl.state.vc
         TAU[k] = tau
+        c0 = clock()
         plant.step(tau, dt)
+        t_plant += clock() - c0
         q, nu, s = record(k + 1)
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(nu)) and np.all(np.abs(plant.d.qpos) < STATE_LIMIT)):
+        if not float(np.max(np.abs(plant.d.qpos))) < STATE_LIMIT or not math.isfinite(q[2] + nu[0] + nu[1]):
             reason = "non-finite state"
         elif np.max(np.abs(s["wheel_speed"])) > runaway:
             reason = "wheel runaway"
@@ -622,7 +638,7 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
             break
     if N and np.isnan(VC[0]).all():
         VC[0] = VC[min(1, N)]
-    wall = time.perf_counter() - wall
+    wall = clock() - wall
     if k_div is not None:
         for a in (Q, NU, Wr, VC, SLIP, NF, WS):
             a[k_div:] = np.nan
@@ -643,6 +659,7 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
     settings["engine"] = "mujoco"
     settings["contact"] = {**contact.to_table(), "mujoco_timestep": plant.timestep, "runaway_speed_used": runaway,
                            "divergence_reason": reason, "wall_time": wall, "mujoco_version": plant._mj.__version__,
+                           "controller_time": t_ctl, "plant_time": t_plant,
                            "mujoco_steps": (k_div if k_div is not None else N) * round(dt / plant.timestep)}
     diverged_at = None if k_div is None else float(t[k_div])
     message = "ok" if reason is None else f"{reason} at t = {diverged_at:.6g} s (step {k_div})"

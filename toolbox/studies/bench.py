@@ -603,6 +603,15 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
     except Exception as exc:  # noqa: BLE001 - optional like the profile: the bench reports why it is missing
         stepwise = {"error": f"{type(exc).__name__}: {exc}"}
 
+    # -- a 20 s closed loop around the MuJoCo contact plant (toolbox.studies.mujoco_bench)
+    _progress("mujoco: a 20 s closed loop around the contact plant", progress)
+    try:
+        from toolbox.studies.mujoco_bench import mujoco_cost
+
+        mujoco_doc = mujoco_cost(scn, repeats=min(settings.repeats, 3))
+    except Exception as exc:  # noqa: BLE001 - optional like the profile: the bench reports why it is missing
+        mujoco_doc = {"error": f"{type(exc).__name__}: {exc}"}
+
     # -- the campaign engine beside the C batch and a Numba loop (toolbox.studies.campaign_bench)
     campaign: dict[str, Any] = {}
     if settings.campaign and model_kwargs(settings):
@@ -699,6 +708,7 @@ def run_bench(settings: BenchSettings | None = None, *, progress: bool = False) 
         "profile": profile,
         "metrics": metrics,
         "stepwise": stepwise,
+        "mujoco": mujoco_doc,
         "campaign": campaign,
         "settings": asdict(settings),
         "machine": _machine(load_before),
