@@ -30,21 +30,22 @@ def mujoco_cost(scenario, *, controller: str = "nn", repeats: int = 3, horizon: 
     """The document of the module docstring (times in seconds, medians over ``repeats``)."""
     import mujoco
 
-    import toolbox
+    from toolbox.model.scenario import load_scenario
     from toolbox.sim.mujoco_plant import MujocoPlant, _values
+    from toolbox.sim.simulate import simulate
 
     over = {"T": horizon}
     runs = []
     res = None
     for _ in range(max(1, repeats)):
         t0 = time.perf_counter()
-        res = toolbox.simulate(scenario=scenario, controller=controller, plant="mujoco", overrides=over)
+        res = simulate(scenario=scenario, controller=controller, plant="mujoco", overrides=over)
         runs.append((time.perf_counter() - t0, res.settings["contact"]))
     wall = statistics.median(r[0] for r in runs)
     mid = sorted(runs, key=lambda r: r[0])[len(runs) // 2][1]
     steps = int(mid["mujoco_steps"])
     # MuJoCo's own rate on the same model: a bare mj_step loop from the run's initial state
-    scn = toolbox.load_scenario(scenario) if isinstance(scenario, str) else scenario
+    scn = load_scenario(scenario) if isinstance(scenario, str) else scenario
     scn = scn.with_overrides(over)
     plant = MujocoPlant("paper", _values("paper", scn), scn.contact, dt=scn.dt)
     plant.reset((scn.initial.x, scn.initial.y, scn.initial.theta), (scn.initial.v, scn.initial.omega))
@@ -60,7 +61,7 @@ def mujoco_cost(scenario, *, controller: str = "nn", repeats: int = 3, horizon: 
     eng = []
     for _ in range(max(1, repeats)):
         t0 = time.perf_counter()
-        toolbox.simulate(scenario=scenario, controller=controller, overrides=over, control_period=scn.dt)
+        simulate(scenario=scenario, controller=controller, overrides=over, control_period=scn.dt)
         eng.append(time.perf_counter() - t0)
     mj_step = statistics.median(bare)
     ctl_s, plant_s = float(mid["controller_time"]), float(mid["plant_time"])
