@@ -165,3 +165,32 @@ def test_bench_entry_splits_the_run():
     parts = doc["controller_seconds"] + doc["plant_seconds"] + doc["other_seconds"]
     assert 0 < parts <= doc["wall_seconds"] and doc["mujoco_step_seconds"] > 0 and doc["engine_seconds"] > 0
     assert "MuJoCo" in mujoco_lines(doc)[0] and "not measured" in mujoco_lines({"error": "x"})[0]
+
+
+def test_no_slip_study_predicts_where_slipping_starts(tmp_path):
+    # the no-slip run's traction demand (largest |tau| / r over the weight share m g / 2) is the mu it
+    # needs: above it MuJoCo does not slip, well below it it does (and the margin exceeds 1)
+    from toolbox.studies.no_slip import no_slip_study
+
+    doc = no_slip_study(["circle"], ["nn"], [1.0, 0.2], T=1.0)
+    (row,) = doc["rows"]
+    demand = row["no_slip"]["traction_demand"]
+    assert 0.2 < demand < 1.0  # independent: 0.36 from the torques of the no-slip run on this circle
+    high, low = row["contact"]["1"], row["contact"]["0.2"]
+    assert high["slip_time"] == 0.0 and high["no_slip_holds"] and high["traction_margin"] < 1.0
+    assert low["slip_time"] > 0.0 and low["traction_margin"] > 1.0
+    assert "circle" in doc["headlines"] and "`nn`" in doc["headlines"]["circle"]
+
+
+def test_study_cli_plant_mujoco(tmp_path):
+    out = tmp_path / "ns"
+    run = subprocess.run([sys.executable, "-m", "toolbox", "study", "--plant", "mujoco", "--mu", "1", "--quick",
+                          "--scenario", "circle", "--controller", "kinematic", "--out", str(out), "--quiet"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["no-slip.json", "no-slip.md"]
+    assert "| circle | kinematic | no-slip |" in (out / "no-slip.md").read_text()
+    bad = subprocess.run([sys.executable, "-m", "toolbox", "study", "--plant", "mujoco", "--mu", "1,x",
+                          "--controller", "ideal-kinematic", "--out", str(tmp_path / "b")],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "'x' is not a number" in bad.stderr and "wheel torques" in bad.stderr

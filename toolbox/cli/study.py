@@ -64,6 +64,11 @@ def configure(parser) -> None:
     parser.add_argument("--no-figure-cache", action="store_true",
                         help="draw every figure (default: reuse figures whose inputs are unchanged, .cache/figures)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--plant", choices=("mujoco",), default=None,
+                        help="'mujoco': instead of the study, the no-slip plant beside the MuJoCo contact plant at the "
+                             "friction coefficients --mu (no-slip.md, no-slip.json; toolbox.cli.no_slip)")
+    parser.add_argument("--mu", metavar="LIST", default=None,
+                        help="with --plant mujoco: friction coefficients, comma-separated (default: 1,0.3,0.1)")
 
 
 def _command(args) -> str:
@@ -118,6 +123,18 @@ def run(args) -> int:
     from toolbox.studies.study import run_study, study_plan
 
     checks = Checks()
+    if getattr(args, "plant", None) == "mujoco":  # the no-slip assumption (toolbox.cli.no_slip)
+        from toolbox.cli import no_slip
+        from toolbox.cli.models import resolve_one
+
+        scenarios, controllers = selection(args.scenario), selection(args.controller)
+        checks.names("--scenario", scenarios, kind="scenario")
+        checks.names("--controller", controllers, kind="controller")
+        model = resolve_one("--model", args.model, checks.problems) if args.model is not None else None
+        return no_slip.run(args, checks, [s for s in scenarios or () if s], [c for c in controllers or () if c],
+                           model)
+    if getattr(args, "mu", None) is not None:
+        checks.add("--mu needs --plant mujoco")
     outputs = report_outputs(args.out)
     checks.output(outputs)
     checks.integer("--workers", args.workers, low=1, high=MAX_WORKERS)
