@@ -194,3 +194,27 @@ def test_study_cli_plant_mujoco(tmp_path):
                           "--controller", "ideal-kinematic", "--out", str(tmp_path / "b")],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "'x' is not a number" in bad.stderr and "wheel torques" in bad.stderr
+
+
+def test_learning_guards():
+    # mu = 0.1 on the circle: nn's torques need more than the floor gives (it leaves the floor at 1.1 s
+    # without a torque limit); with the limit 0.2 N m the run stays bounded and
+    # anti_windup: every command saturated -> the weights never move from W0 = 0
+    # weight_bound: |W| stays on the ball (without it |W| reaches ~5 over 6.28 s)
+    kw = dict(scenario="circle", controller="nn", plant_model="paper-wheels", controller_model="paper-wheels",
+              control_period=0.01, overrides={"T": 2.0, "contact.mu": 0.1}, torque_limit=0.2)
+    free = simulate_mujoco(**kw)
+    aw = simulate_mujoco(anti_windup=True, **kw)
+    wb = simulate_mujoco(weight_bound=0.5, **kw)
+    assert free.success and aw.success and wb.success
+    assert np.abs(free.W).max() > 0.5
+    assert np.all(aw.W == 0.0) and aw.settings["contact"]["frozen_steps"] == 200
+    # the projection acts at the control instants; between them the held rate may carry |W| past the
+    # bound by one period's change before the next step scales it back (measured 2.6 %)
+    assert np.linalg.norm(wb.W, axis=1).max() <= 0.5 * 1.05 and wb.settings["contact"]["projected_steps"] > 0
+    assert np.linalg.norm(free.W, axis=1).max() > 1.0
+    with pytest.raises(UsageError) as exc:
+        simulate_mujoco(scenario="circle", controller="kinematic", anti_windup=True, weight_bound=-1.0,
+                        overrides={"T": 0.1})
+    text = "\n".join(exc.value.problems)
+    assert "weight_bound" in text and "no weights" in text and "needs a torque limit" in text

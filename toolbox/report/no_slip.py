@@ -25,8 +25,9 @@ def render_markdown(doc: dict) -> str:
            + (f", T = {doc['T']:g} s" if doc["T"] else "") + f"; friction coefficients mu = {', '.join(mus)}. "
            f"The no-slip result *holds* at a mu when the contact run does not diverge and its IAE is "
            f"within {doc['iae_tolerance']:.0%} of the no-slip plant's. `traction demand`: the no-slip run's largest "
-           "|tau| / r over a wheel's weight share (the mu it needs); `margin`: the contact run's largest "
-           "|tau| / r / (mu N) with the measured normal force N.", ""]
+           "horizontal wheel force (traction |tau| / r with half the centripetal force m v omega) over a wheel's "
+           "weight share m g / 2, i.e. the mu it needs; `margin`: the contact run's largest such force over mu N "
+           "with the measured normal force N.", ""]
     for s, h in doc["headlines"].items():
         out.append(f"* **{s}**: {h}")
     out += ["", "| scenario | controller | plant | IAE [m s] | rank | diverged | slip time [s] | peak wheel speed "

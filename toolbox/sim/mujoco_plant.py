@@ -50,6 +50,7 @@ works on the result as on any other.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -522,14 +523,23 @@ def _runaway_speed(scn, geo: RobotGeometry, contact: ContactSettings) -> float:
 
 
 def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", controller_model: Any = "paper",
-                    cache=None, record_every: int = 1, **options: Any):
+                    cache=None, record_every: int = 1, anti_windup: bool = False, weight_bound: float | None = None,
+                    **options: Any):
     """The closed loop of ``controller`` around the MuJoCo plant of ``plant_model`` on ``scenario``
     (see the module docstring): a :class:`~toolbox.sim.result.SimulationResult` with the extras
     ``slip_speed``, ``normal_force``, ``wheel_speed``, ``slipping`` and ``settings["contact"]``
     (the settings used, the divergence reason, the MuJoCo timestep, the wall time).
     ``options``: those of :func:`toolbox.sim.stepwise.make_controller` (``control_period``,
     ``robust``, ``gamma``, ``W0``, ``overrides``, ``plant_params``, ``controller_params``,
-    ``torque_limit``, ...)."""
+    ``torque_limit``, ...).
+
+    Two guards of the learning laws against slipping wheels (controller options of this loop;
+    both act on the step-wise controller's state between steps, :meth:`StepwiseController.reset`):
+    ``anti_windup``: learning frozen while the command is saturated (a wheel torque at the
+    torque limit: the weight rate of that step is set to 0, so the weights hold until the
+    command leaves the limit); ``weight_bound``: the projection of ``W`` onto the ball ``|W| <=
+    weight_bound`` at each control step (the weights are scaled back onto it and the outward part of
+    the rate is removed; between steps the held rate may carry them past it by one period's change)."""
     from toolbox.model import loader
     from toolbox.sim.result import SimulationResult
     from toolbox.sim.stepwise import OPTIONS, make_controller
@@ -545,6 +555,10 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
     if options.get("plant", "mujoco") != "mujoco":
         problems.append(f"simulate_mujoco runs plant 'mujoco', got plant={options['plant']!r}")
     every = checks.integer("record_every", record_every, problems, minimum=1)
+    if not isinstance(anti_windup, bool):
+        problems.append(f"anti_windup must be true or false, got {checks.show(anti_windup)}")
+    if weight_bound is not None:
+        weight_bound = checks.finite_positive("weight_bound", weight_bound, problems)
     pm = loader.model_handle("plant_model", plant_model, problems)
     cm = loader.model_handle("controller_model", controller_model, problems)
     kw = {k: v for k, v in options.items() if k in OPTIONS and k != "plant_model" and v is not None}
@@ -557,6 +571,14 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
     if ctl is not None and ctl.output != "torque":
         problems.append(f"controller {controller!r} commands velocities; the mujoco plant is driven by wheel torques "
                         "(use a torque controller)")
+    if ctl is not None and (anti_windup or weight_bound is not None) and ctl.n_weights == 0:
+        problems.append(f"anti_windup / weight_bound: controller {controller!r} has no weights to guard")
+    tlim = None
+    if ctl is not None:
+        tlim = options.get("torque_limit") or ctl.scenario.torque_limit
+        if anti_windup and tlim is None:
+            problems.append("anti_windup needs a torque limit (torque_limit, or the scenario's): learning is frozen "
+                            "while the command sits at it")
     if problems:
         raise UsageError(list(dict.fromkeys(problems)))
     scn = ctl.scenario
@@ -587,6 +609,8 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
     k_mu = scn.step_index(min(contact.mu_step[0], scn.t_final)) if contact.mu_step is not None else None
     ctl.reset()
     reason, k_div = None, None
+    guard = anti_windup or weight_bound is not None
+    frozen_steps = projected_steps = 0
     airborne = 0.0
     tau = np.zeros(2)
     clock = time.perf_counter
@@ -618,6 +642,27 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
         if k % H == 0:
             c0 = clock()
             tau = ctl.step(t[k], q, nu)
+            if guard:
+                st = ctl.state
+                W, Wd = np.array(st.W), np.array(st.Wdot)
+                changed = False
+                if anti_windup and np.max(np.abs(tau)) >= tlim * (1.0 - 1e-12):
+                    Wd[:] = 0.0
+                    changed = True
+                    frozen_steps += 1
+                if weight_bound is not None:
+                    nrm = float(np.linalg.norm(W))
+                    if nrm > weight_bound:
+                        W *= weight_bound / nrm
+                        changed = True
+                        projected_steps += 1
+                    if nrm >= weight_bound * (1.0 - 1e-12):
+                        out = float(W @ Wd)
+                        if out > 0:
+                            Wd -= out / float(W @ W) * W
+                            changed = True
+                if changed:
+                    ctl.reset(dataclasses.replace(st, W=W, Wdot=Wd))
             t_ctl += clock() - c0
             VC[k] = ctl.state.vc
         TAU[k] = tau
@@ -660,6 +705,8 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
     settings["contact"] = {**contact.to_table(), "mujoco_timestep": plant.timestep, "runaway_speed_used": runaway,
                            "divergence_reason": reason, "wall_time": wall, "mujoco_version": plant._mj.__version__,
                            "controller_time": t_ctl, "plant_time": t_plant,
+                           "anti_windup": anti_windup, "weight_bound": weight_bound,
+                           "frozen_steps": frozen_steps, "projected_steps": projected_steps,
                            "mujoco_steps": (k_div if k_div is not None else N) * round(dt / plant.timestep)}
     diverged_at = None if k_div is None else float(t[k_div])
     message = "ok" if reason is None else f"{reason} at t = {diverged_at:.6g} s (step {k_div})"

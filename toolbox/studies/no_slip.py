@@ -8,13 +8,15 @@ model and control period) and records
 ``iae``, ``diverged``, ``reason``      the tracking IAE, whether (and why: ``wheel runaway``, ``left the floor``)
                                        the run ended early
 ``slip_time``, ``peak_wheel_speed``    from :mod:`toolbox.analysis.contact_metrics`
-``traction_demand``                    the no-slip run's largest ratio of a wheel's commanded traction
-                                       ``|tau_i| / r`` to its share of the weight ``m g / 2``: the friction
-                                       coefficient the no-slip run needs (where the mass centre is on the
-                                       axle, as in the scenarios, the wheels carry the weight)
-``traction_margin``                    per MuJoCo run: the largest ``|tau_i| / r / (mu N_i)`` along the run, with
-                                       the measured normal force ``N_i`` (> 1: a wheel asks for more than the
-                                       floor gives)
+``traction_demand``                    the no-slip run's largest ratio of the horizontal force a wheel's
+                                       contact must carry -- its traction ``|tau_i| / r`` and half the
+                                       centripetal force ``m v omega``, combined -- to its share of the weight
+                                       ``m g / 2``: the friction coefficient the no-slip run needs (the mass
+                                       centre on the axle, as in the scenarios: the wheels carry the weight
+                                       and the lateral force equally)
+``traction_margin``                    per MuJoCo run: the same force over ``mu N_i`` with the measured normal
+                                       force ``N_i``, its largest value along the run (> 1: a wheel asks for
+                                       more than the floor gives)
 ``rank``                               the controllers' order by IAE (diverged runs last) per scenario and plant
 
 The headline per scenario says at which ``mu`` the no-slip result holds for each controller (no
@@ -44,23 +46,31 @@ def _ranks(iae: dict[str, float | None]) -> dict[str, int]:
     return {c: i + 1 for i, c in enumerate(order)}
 
 
+def _wheel_forces(res, scn) -> np.ndarray:
+    """``(N, 2)`` the horizontal force each wheel's contact must carry: the traction ``|tau_i| / r``
+    and half the centripetal force ``m v omega`` (the lateral constraint force with the mass centre
+    on the axle), combined as ``hypot``."""
+    tau = np.asarray(res.tau, dtype=float)
+    nu = np.asarray(res.nu, dtype=float)[: tau.shape[0]]
+    lateral = 0.5 * scn.params.m * np.abs(nu[:, 0] * nu[:, 1])
+    return np.hypot(np.abs(tau) / scn.params.r, lateral[:, None])
+
+
 def _traction_demand(res, scn) -> float | None:
-    tau = np.asarray(res.tau, dtype=float)
-    if not tau.size or not np.isfinite(tau).all():
-        tau = tau[np.isfinite(tau).all(axis=1)] if tau.size else tau
-    if not tau.size:
+    F = _wheel_forces(res, scn)
+    F = F[np.isfinite(F).all(axis=1)]
+    if not F.size:
         return None
-    share = scn.params.m * GRAVITY / 2.0
-    return float(np.max(np.abs(tau)) / scn.params.r / share)
+    return float(np.max(F) / (scn.params.m * GRAVITY / 2.0))
 
 
-def _traction_margin(res, mu: float, r: float) -> float | None:
-    tau = np.asarray(res.tau, dtype=float)
-    nf = np.asarray(res.extras["normal_force"], dtype=float)[: tau.shape[0]]
-    ok = np.isfinite(tau).all(axis=1) & np.isfinite(nf).all(axis=1) & (nf > 0).all(axis=1)
+def _traction_margin(res, mu: float, scn) -> float | None:
+    F = _wheel_forces(res, scn)
+    nf = np.asarray(res.extras["normal_force"], dtype=float)[: F.shape[0]]
+    ok = np.isfinite(F).all(axis=1) & np.isfinite(nf).all(axis=1) & (nf > 0).all(axis=1)
     if not ok.any() or mu <= 0:
         return None if mu > 0 else math.inf
-    return float(np.max(np.abs(tau[ok]) / r / (mu * nf[ok])))
+    return float(np.max(F[ok] / (mu * nf[ok])))
 
 
 def no_slip_study(scenarios: Sequence[str], controllers: Sequence[str], mus: Sequence[float] = DEFAULT_MUS, *,
@@ -110,7 +120,7 @@ def no_slip_study(scenarios: Sequence[str], controllers: Sequence[str], mus: Seq
                 row["contact"][f"{mu:g}"] = {
                     "iae": iae, "diverged": m["diverged"], "reason": m["divergence_reason"],
                     "slip_time": m["slip_time"], "peak_wheel_speed": m["peak_wheel_speed"],
-                    "traction_margin": _traction_margin(res, mu, scn.params.r), "no_slip_holds": bool(holds)}
+                    "traction_margin": _traction_margin(res, mu, scn.with_overrides(over)), "no_slip_holds": bool(holds)}
             rows.append(row)
     # ranks per scenario: the no-slip plant, and each mu
     for sname in scenarios:
