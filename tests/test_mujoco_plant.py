@@ -218,3 +218,40 @@ def test_learning_guards():
                         overrides={"T": 0.1})
     text = "\n".join(exc.value.problems)
     assert "weight_bound" in text and "no weights" in text and "needs a torque limit" in text
+
+
+PIONEER = "examples/robots/pioneer.py:robot"
+TOOL_POINT = "examples/robots/tool_point.py:robot"
+
+
+def test_user_model_totals_pioneer():
+    # the Pioneer-like example: chassis m_b at (a, 0), two wheel bodies m_w at (0, -+R) with the
+    # diametral inertia I_d and spin inertia I_s, a caster point mass m_c at (-l_c, 0)
+    from toolbox.model.loader import resolve_model
+
+    v = {"m_b": 9.0, "I_b": 0.15, "a": 0.05, "m_w": 0.5, "I_s": 2.4e-3, "I_d": 1.3e-3, "m_c": 0.3, "l_c": 0.2,
+         "R": 0.165, "r": 0.0975}
+    handle = resolve_model(PIONEER)
+    xml = mjcf_from_model(handle, v, ContactSettings(wheel_mass=0.5))
+    M, G, IG = _totals(xml)
+    m_tot = v["m_b"] + 2 * v["m_w"] + v["m_c"]
+    gx = (v["m_b"] * v["a"] - v["m_c"] * v["l_c"]) / m_tot
+    I_exp = (v["I_b"] + v["m_b"] * (v["a"] - gx) ** 2 + 2 * (v["I_d"] + v["m_w"] * (v["R"] ** 2 + gx**2))
+             + v["m_c"] * (v["l_c"] + gx) ** 2)
+    assert M == pytest.approx(m_tot, rel=1e-12) and G == pytest.approx([gx, 0.0], abs=1e-12)
+    assert IG == pytest.approx(I_exp, rel=1e-9)
+    m = mujoco.MjModel.from_xml_string(xml)
+    wheel = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "wheel_right")
+    assert m.body_inertia[wheel][1] == pytest.approx(v["I_s"], rel=1e-12)  # the spin axis is the hinge (y)
+
+
+@pytest.mark.parametrize("model, scenario, over", [
+    (PIONEER, "line", {"T": 1.0, "friction.step.time": 0.5}),
+    (TOOL_POINT, "examples/robots/tool_point_route.toml", {"T": 1.0})])
+def test_user_models_closed_loop_high_mu(model, scenario, over):
+    # measured 0.4 mm (pioneer: Torque inputs on the wheels' spin angles, its I_s) and 0.5 mm
+    # (tool point: Force inputs, the default wheel inertia 1 % of the mass) from the no-slip plant
+    kw = dict(scenario=scenario, controller="nn", plant_model=model, controller_model=model, control_period=0.01,
+              overrides=over)
+    mj, ns = toolbox.simulate(plant="mujoco", **kw), toolbox.simulate(**kw)
+    assert mj.success and np.abs(mj.q[:, :2] - ns.q[:, :2]).max() < 2e-3

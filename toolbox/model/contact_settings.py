@@ -15,7 +15,8 @@ Keys (all optional; the defaults are the dataclass defaults below, each a ``# ch
     solimp = [0.95, 0.99, 0.001]  # MuJoCo contact solimp: dmin, dmax, width [m]
     cone = "elliptic"         # MuJoCo friction cone: "elliptic" | "pyramidal"
     wheel_mass = 0.2          # kg per wheel, taken from the chassis (the totals stay the model's)
-    wheel_inertia = 1.25e-3   # kg m^2 spin inertia of a wheel where the model has none (paper, com)
+    wheel_inertia = 1.25e-4   # kg m^2 spin inertia of a wheel where the model has none (paper, com;
+                              # default: 0.005 m r^2, 1 % of the mass in forward motion)
     casters = [[0.5, 0.0], [-0.5, 0.0]]  # caster sphere centres (robot frame, m, from the axle midpoint)
     caster_radius = 0.02      # m
     caster_gap = 0.0          # m between a caster and the floor with the robot at rest
@@ -65,10 +66,11 @@ class ContactSettings:
     noslip_iterations: int = 0
     # choice: 2 % of the paper's 10 kg per wheel
     wheel_mass: float = 0.2
-    # choice: the toolbox's default I_w of paper-wheels (1.25e-3 kg m^2) for the models without wheel
-    # inertia: a wheel with (almost) none spins up without bound the moment it slips (1e-5 reaches
-    # 500 rad/s within 0.04 s at mu = 0.3 on the circle), which no motor and wheel do
-    wheel_inertia: float = 1.25e-3
+    # choice: None = 0.005 m r^2 for the models without wheel inertia (paper, com, a Force-input user
+    # model): the two wheels' spin then add 2 I_w / r^2 = 1 % to the robot's mass in forward motion
+    # (the no-slip model has none).  Much less makes a slipping wheel spin up without bound (1e-5 on the
+    # paper robot reaches 500 rad/s within 0.04 s at mu = 0.3 on the circle); paper-wheels has its I_w
+    wheel_inertia: float | None = None
     # choice: a front and a rear caster on the centre line, R from the axle; empty: the default
     casters: tuple[tuple[float, float], ...] = ()
     caster_radius: float = 0.02
@@ -100,8 +102,9 @@ class ContactSettings:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         for k in ("solref", "solimp"):
             d[k] = list(d[k]) if isinstance(d[k], (list, tuple)) else d[k]
-        if d["solref"] is None:
-            del d["solref"]
+        for k in ("solref", "wheel_inertia"):
+            if d[k] is None:
+                del d[k]
         if isinstance(d["casters"], (list, tuple)):
             d["casters"] = [list(c) if isinstance(c, (list, tuple)) else c for c in d["casters"]]
         if d["mu_step"] is None:
@@ -133,8 +136,10 @@ def _problems(values: Mapping[str, Any], where: str) -> list[str]:
             p.append(f"{pre}{name} must be a finite number {shown}, got {checks.show(values.get(name))}")
 
     number("mu", ">=0")
-    for name in ("wheel_mass", "wheel_inertia", "caster_radius"):
+    for name in ("wheel_mass", "caster_radius"):
         number(name, ">0")
+    if values.get("wheel_inertia") is not None:
+        number("wheel_inertia", ">0")
     for name in ("caster_gap", "motor_torque_limit", "motor_speed_limit", "runaway_speed"):
         number(name, ">=0")
     number("slip_threshold", ">0")

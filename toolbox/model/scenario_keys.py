@@ -113,7 +113,7 @@ DESCRIPTIONS: dict[str, tuple[str, str, str, str]] = {
     "contact.noslip_iterations": ("integer 0..1000", "", "0", "MuJoCo's noslip solver iterations"),
     "contact.wheel_mass": ("number > 0", "kg", "0.2", "mass of each wheel, taken from the chassis (the robot's "
                                                       "totals stay the model's)"),
-    "contact.wheel_inertia": ("number > 0", "kg m^2", "1.25e-3", "spin inertia of each wheel where the model has none "
+    "contact.wheel_inertia": ("number > 0", "kg m^2", "0.005 m r^2", "spin inertia of each wheel where the model has none "
                                                               "(`paper`, `com`)"),
     "contact.casters": ("list of [x, y]", "m", "[[R, 0], [-R, 0]]", "caster sphere centres in the robot frame from "
                                                                      "the axle midpoint (frictionless); [] = default"),

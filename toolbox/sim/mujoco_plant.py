@@ -79,6 +79,9 @@ TILT_INERTIA = 0.6
 #: chassis level under the motors' reaction torque without impacts (a caster above the floor, caught
 #: by the chassis' pitch, unloads both wheels for a few steps when it lands)
 CASTER_SOFTNESS = 10.0
+#: a wheel's spin inertia where the model has none and contact.wheel_inertia is not given: two wheels
+#: add this fraction of the robot's mass in forward motion (2 I_w / r^2 = fraction m)
+WHEEL_INERTIA_FRACTION = 0.01
 #: a state entry beyond this is a divergence (as the toolbox's simulator)
 STATE_LIMIT = 1e6
 
@@ -224,7 +227,9 @@ def _layout(geo: RobotGeometry, contact: ContactSettings) -> _Layout:
         problems.append(f"contact.wheel_mass = {mw!r}: {n} wheels weigh more than the robot ({geo.mass:g} kg)")
         mc = geo.mass
         mw = 0.0
-    spin = tuple(w.spin_inertia if w.spin_inertia is not None else contact.wheel_inertia for w in geo.wheels)
+    spin = tuple(w.spin_inertia if w.spin_inertia is not None else
+                 contact.wheel_inertia if contact.wheel_inertia is not None else
+                 WHEEL_INERTIA_FRACTION / 2 * geo.mass * w.radius**2 for w in geo.wheels)
     yaw = tuple(TILT_INERTIA * s for s in spin)  # a disc: diametral = spin / 2; 0.6 keeps the triangle rule
     cx = (geo.mass * geo.gx - mw * sum(w.x for w in geo.wheels)) / mc
     cy = (geo.mass * geo.gy - mw * sum(w.y for w in geo.wheels)) / mc
