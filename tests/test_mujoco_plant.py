@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -255,3 +256,19 @@ def test_user_models_closed_loop_high_mu(model, scenario, over):
               overrides=over)
     mj, ns = toolbox.simulate(plant="mujoco", **kw), toolbox.simulate(**kw)
     assert mj.success and np.abs(mj.q[:, :2] - ns.q[:, :2]).max() < 2e-3
+
+
+def test_campaign_on_the_mujoco_plant(tmp_path):
+    base = (Path(toolbox.__file__).parent / "scenarios" / "circle.toml").read_text()
+    (tmp_path / "c.toml").write_text(base.replace("T = 6.28", "T = 0.5", 1))
+    (tmp_path / "spec.toml").write_text(
+        'name = "mu"\ndescription = "mu varied"\ncontrollers = ["nn"]\nscenario = "c.toml"\n'
+        '[sample]\nmethod = "sobol"\nseed = 1\nruns = 2\nchunk = 2\n'
+        '[options]\nplant = "mujoco"\ncontrol_period = 0.01\n'
+        '[vary."contact.mu"]\ndist = "uniform"\nlow = 0.5\nhigh = 1.0\n')
+    run = subprocess.run([sys.executable, "-m", "toolbox", "campaign", str(tmp_path / "spec.toml"), "--out",
+                          str(tmp_path / "out"), "--keep-worst", "0", "--quiet"], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, run.stderr
+    rows = (tmp_path / "out" / "campaign.csv").read_text().splitlines()
+    assert len(rows) == 3 and all(",ok" in r for r in rows[1:])

@@ -113,6 +113,9 @@ def simulate_metrics(*, scenario, controller: str, variations: Sequence[Mapping[
         raise UsageError(problems)
     engine = options.pop("metrics_engine", None)
     progress = options.pop("progress", None)
+    if options.get("plant") == "mujoco":  # contact physics (toolbox.sim.mujoco_plant): one MuJoCo run at a time
+        return _mujoco_metrics(scenario=scenario, controller=controller, variations=variations, threads=threads,
+                               progress=progress, **options)
     if _engine_of(controller) == "solver":  # NMPC: no compiled law to put in the lanes
         return _per_run_metrics(scenario=scenario, controller=controller, variations=variations,
                                 threads=threads, progress=progress, **options)
@@ -154,6 +157,23 @@ def _per_run_metrics(*, scenario, controller, variations, threads, progress=None
                                   **options)
         _store(out, i, compute_metrics(res))
         del res
+        if progress is not None:
+            progress(1)
+    return out
+
+
+def _mujoco_metrics(*, scenario, controller, variations, threads, progress=None, **options) -> dict[str, np.ndarray]:
+    """``plant = "mujoco"``: every variation run on its own through
+    :func:`~toolbox.sim.simulate.simulate_batch` (which runs the MuJoCo loop) and measured by
+    ``compute_metrics``; ``progress(1)`` after each run."""
+    from toolbox.analysis.metrics import compute_metrics
+    from toolbox.sim import simulate as S
+
+    out = _empty(len(variations))
+    for i, var in enumerate(variations):
+        (res,) = S.simulate_batch(scenario=scenario, controller=controller, variations=[var], threads=threads,
+                                  **options)
+        _store(out, i, compute_metrics(res))
         if progress is not None:
             progress(1)
     return out
