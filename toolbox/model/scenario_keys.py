@@ -224,7 +224,35 @@ def reference_markdown() -> str:
             (row.required, row.type, row.unit, row.default or "-", row.meaning)) + " |")
     lines += ["", "`reference[TYPE].KEY`: the keys of the reference table when `type = \"TYPE\"`; which of",
               "them are required is stated in the meaning (e.g. `speed` or `duration`).", ""]
+    lines += CONTACT_SECTION
     return "\n".join(lines)
+
+
+#: the prose of the ``[contact]`` table (the MuJoCo contact plant, toolbox.sim.mujoco_plant)
+CONTACT_SECTION = [
+    "## The contact plant: `[contact]`",
+    "",
+    "`simulate(..., plant=\"mujoco\")` (`--set plant=mujoco`; also `study --plant mujoco --mu 1,0.3,0.1`",
+    "and a campaign's `[options] plant = \"mujoco\"`) runs the robot model in MuJoCo: a free chassis,",
+    "sphere wheels of radius `r` on hinges with torque motors, frictionless casters, floor contact",
+    "with Coulomb friction `contact.mu`.  Nothing enforces rolling without slip but friction.  The",
+    "other plants ignore `[contact]`.  The table's keys (all optional) are listed above; notes:",
+    "",
+    "* the chassis' mass, mass centre and yaw inertia are set so that chassis + wheels have the",
+    "  model's totals (`contact.wheel_mass` is taken from the chassis); a wheel's spin inertia is the",
+    "  model's (`paper-wheels`: `I_w`), else `contact.wheel_inertia` (default 0.005 m r^2);",
+    "* `contact.solref` defaults to 4 MuJoCo steps: the soft friction's creep, what separates MuJoCo",
+    "  from the no-slip plant at high mu, is linear in it (measured over 10 s on the circle against",
+    "  `paper-wheels` with the same torques: 8.4 mm at `substeps = 2`, 4.2 mm at 4); 2 steps chatter;",
+    "* the scenario's events act on the MuJoCo model: the payload change sets the chassis' mass and",
+    "  inertia, the Coulomb friction (39) with its step is a force and a torque on the chassis, and",
+    "  `contact.mu_step` changes the floor's friction coefficient;",
+    "* a run ends early with a reason: `wheel runaway` (a wheel faster than `contact.runaway_speed`),",
+    "  `left the floor` (the chassis tilted by more than 30 degrees, or no wheel on the floor for",
+    "  0.1 s), `non-finite state`; `compute_metrics` adds `slip_time`, `slip_fraction`,",
+    "  `peak_slip_speed`, `peak_wheel_speed`, `min_normal_force`, `divergence_reason`.",
+    "",
+]
 
 
 def template_toml(name: str = "line") -> str:

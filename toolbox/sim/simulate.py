@@ -688,7 +688,9 @@ def simulate(*, scenario, controller: str, plant_model: str = DEFAULTS["plant_mo
     a :class:`~toolbox.errors.UsageError` naming the valid ones: ``plant_model`` / ``controller_model`` (``'paper'``, ``'com'``,
     ``'paper-wheels'``, or any model reference of :mod:`toolbox.model.loader`: a RobotModel,
     ``'module:function'``, ``'path/to/robot.py:function'``), ``plant`` (``'reduced'`` | ``'full'``; ignored for
-    ``ideal-kinematic``, whose robot is kinematic), ``robust``, ``epsilon`` (the robust
+    ``ideal-kinematic``, whose robot is kinematic; ``'mujoco'``: contact physics in MuJoCo, the
+    step-wise controller closed around it, :mod:`toolbox.sim.mujoco_plant`, settings in the
+    scenario's ``[contact]`` table; ``engine`` and ``memory_limit`` do not apply), ``robust``, ``epsilon`` (the robust
     term of the ``nn`` laws), ``gamma``, ``W0`` (default: the scenario's; a uniform
     vector is broadcast to the controller model's weight count), ``control_period``
     (``None``: continuous control, evaluated at every RK4 stage; else a zero-order hold
