@@ -272,3 +272,11 @@ def test_campaign_on_the_mujoco_plant(tmp_path):
     assert run.returncode == 0, run.stderr
     rows = (tmp_path / "out" / "campaign.csv").read_text().splitlines()
     assert len(rows) == 3 and all(",ok" in r for r in rows[1:])
+
+
+def test_measurement_noise_reaches_the_controller():
+    kw = dict(scenario="circle", controller="kinematic", control_period=0.01)
+    plain = simulate_mujoco(overrides={"T": 0.2}, **kw)
+    noisy = simulate_mujoco(overrides={"T": 0.2, "noise.std_pose": 0.01, "noise.seed": 3}, **kw)
+    again = simulate_mujoco(overrides={"T": 0.2, "noise.std_pose": 0.01, "noise.seed": 3}, **kw)
+    assert not np.allclose(plain.tau, noisy.tau) and np.array_equal(noisy.tau, again.tau)

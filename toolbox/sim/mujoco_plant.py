@@ -28,6 +28,9 @@ supported class, evaluated at the scenario's parameters):
 * every contact is an explicit ``<pair>`` with the floor: wheels with ``mu`` and the scenario's
   ``solref`` / ``solimp``, casters with ``condim = 1`` (normal force only).
 
+Measurement noise (``[noise]``): Gaussian, added to the pose and speeds the controller is given at
+each control step (seeded by ``noise.seed``; not the no-slip simulator's sequence).
+
 Events: the payload change sets the chassis' mass, mass centre and inertia from the new ``m``
 and ``I`` at its time; the Coulomb friction (39) of ``[friction]`` (with its step) acts as in the
 toolbox's plants, a force ``-(f1 + f(t)) sgn v`` along the heading at the pose point and a torque
@@ -615,6 +618,8 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
     ctl.reset()
     reason, k_div = None, None
     guard = anti_windup or weight_bound is not None
+    noise = scn.noise if scn.noise is not None and (scn.noise.std_pose > 0 or scn.noise.std_velocity > 0) else None
+    rng = np.random.default_rng(noise.seed) if noise is not None else None
     frozen_steps = projected_steps = 0
     airborne = 0.0
     tau = np.zeros(2)
@@ -646,7 +651,11 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
             plant.set_mu(contact.mu_step[1])
         if k % H == 0:
             c0 = clock()
-            tau = ctl.step(t[k], q, nu)
+            if noise is not None:  # the scenario's measurement noise on what the controller sees
+                tau = ctl.step(t[k], q + noise.std_pose * rng.standard_normal(3),
+                               nu + noise.std_velocity * rng.standard_normal(2))
+            else:
+                tau = ctl.step(t[k], q, nu)
             if guard:
                 st = ctl.state
                 W, Wd = np.array(st.W), np.array(st.Wdot)
