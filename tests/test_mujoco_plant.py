@@ -183,6 +183,7 @@ def test_no_slip_study_predicts_where_slipping_starts(tmp_path):
     assert "circle" in doc["headlines"] and "`nn`" in doc["headlines"]["circle"]
 
 
+@pytest.mark.slow  # a subprocess that loads the toolbox and runs the command (~7-12 s)
 def test_study_cli_plant_mujoco(tmp_path):
     out = tmp_path / "ns"
     run = subprocess.run([sys.executable, "-m", "toolbox", "study", "--plant", "mujoco", "--mu", "1", "--quick",
@@ -258,6 +259,7 @@ def test_user_models_closed_loop_high_mu(model, scenario, over):
     assert mj.success and np.abs(mj.q[:, :2] - ns.q[:, :2]).max() < 2e-3
 
 
+@pytest.mark.slow  # a subprocess that loads the toolbox and runs the command (~7-12 s)
 def test_campaign_on_the_mujoco_plant(tmp_path):
     base = (Path(toolbox.__file__).parent / "scenarios" / "circle.toml").read_text()
     (tmp_path / "c.toml").write_text(base.replace("T = 6.28", "T = 0.5", 1))

@@ -359,6 +359,7 @@ class MujocoPlant:
                              if {int(self.m.pair_geom1[i]), int(self.m.pair_geom2[i])} & set(self._tyres)]
         self._radius = np.array([w.radius for w in wheels])
         self._sign = np.array([w.sign for w in wheels])
+        self._tyre_index = {int(g): i for i, g in enumerate(self._tyres)}
         self._theta = 0.0
         self._elliptic = self.contact.cone == "elliptic"
         self._vel6 = np.zeros(6)
@@ -505,14 +506,17 @@ class MujocoPlant:
         n = d.ncon
         if n:
             con = d.contact
-            g1, g2, adr, dim = con.geom1, con.geom2, con.efc_address, con.dim
+            pairs, adr, dim = con.geom.tolist(), con.efc_address.tolist(), con.dim.tolist()
             f = d.efc_force
-            elliptic = self._elliptic
-            for i, g in enumerate(self._tyres):
-                for j in np.flatnonzero((g1 == g) | (g2 == g)):
-                    a = int(adr[j])
-                    # the normal force: the first row of an elliptic cone, the sum of a pyramid's edges
-                    normal[i] += f[a] if elliptic or dim[j] == 1 else float(np.sum(f[a:a + 2 * (int(dim[j]) - 1)]))
+            elliptic, tyre = self._elliptic, self._tyre_index
+            for j in range(n):
+                g1, g2 = pairs[j]
+                i = tyre.get(g1, tyre.get(g2))
+                if i is None:
+                    continue
+                a = adr[j]
+                # the normal force: the first row of an elliptic cone, the sum of a pyramid's edges
+                normal[i] += f[a] if elliptic or dim[j] == 1 else float(np.sum(f[a:a + 2 * (dim[j] - 1)]))
         tilt = math.acos(max(-1.0, min(1.0, float(d.xmat[self._chassis, 8]))))
         return {"slip_speed": slip, "normal_force": normal, "wheel_speed": self.wheel_speeds(), "tilt": tilt}
 
@@ -627,12 +631,14 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
     t_ctl = t_plant = 0.0
     wall = clock()
 
+    state = [ctl.state]  # the controller's state changes only in ctl.step (and the guards' reset)
+
     def record(k):
         q, nu = plant.measure()
         Q[k], NU[k] = q, nu
         s = plant.signals()
         SLIP[k], NF[k], WS[k] = s["slip_speed"], s["normal_force"], s["wheel_speed"]
-        st = ctl.state
+        st = state[0]
         if nw:
             if st.t is None:
                 Wr[k] = ctl.settings.W0
@@ -677,8 +683,9 @@ def simulate_mujoco(*, scenario, controller: str, plant_model: Any = "paper", co
                             changed = True
                 if changed:
                     ctl.reset(dataclasses.replace(st, W=W, Wdot=Wd))
+            state[0] = ctl.state
             t_ctl += clock() - c0
-            VC[k] = ctl.state.vc
+            VC[k] = state[0].vc
         TAU[k] = tau
         c0 = clock()
         plant.step(tau, dt)
