@@ -282,3 +282,10 @@ def test_measurement_noise_reaches_the_controller():
     noisy = simulate_mujoco(overrides={"T": 0.2, "noise.std_pose": 0.01, "noise.seed": 3}, **kw)
     again = simulate_mujoco(overrides={"T": 0.2, "noise.std_pose": 0.01, "noise.seed": 3}, **kw)
     assert not np.allclose(plain.tau, noisy.tau) and np.array_equal(noisy.tau, again.tau)
+
+
+def test_mujoco_is_imported_only_by_the_mujoco_route():
+    code = ("import sys, toolbox, toolbox.sim.simulate, toolbox.sim.mujoco_plant, toolbox.analysis.metrics; "
+            "print('mujoco' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
