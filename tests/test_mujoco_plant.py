@@ -127,6 +127,16 @@ def test_events_reach_mujoco():
     assert fric.nu[100, 0] < plain.nu[100, 0] - 1e-3
 
 
+def test_payload_drop_against_the_no_slip_plant():
+    # the ellipse's payload drop (10 -> 7.5 kg) moved to 0.5 s: MuJoCo at mu = 1 stays with the no-slip
+    # plant across it (measured 0.3 mm over 1 s; the drop must not move the robot)
+    kw = dict(scenario="ellipse", controller="nn", plant_model="paper-wheels", controller_model="paper-wheels",
+              control_period=0.01, overrides={"T": 1.0, "payload.time": 0.5})
+    mj, ns = toolbox.simulate(plant="mujoco", **kw), toolbox.simulate(**kw)
+    assert mj.success and np.abs(mj.q[:, :2] - ns.q[:, :2]).max() < 2e-3
+    assert compute_metrics(mj)["slip_time"] == 0.0
+
+
 def test_mu_step_changes_the_floor():
     r = simulate_mujoco(scenario="circle", controller="nn",
                         overrides={"T": 0.6, "contact.mu_step": {"time": 0.3, "value": 0.02}})

@@ -380,7 +380,9 @@ class MujocoPlant:
         self.m.body_mass[b] = lay.chassis_mass
         self.m.body_ipos[b, :2] = lay.chassis_com
         self.m.body_inertia[b] = (TILT_INERTIA * lay.chassis_inertia,) * 2 + (lay.chassis_inertia,)
-        self._mj.mj_setConst(self.m, self.d)
+        # the model's derived constants (subtree masses, the solver's inverse weights) for the new mass;
+        # mj_setConst works on a data at qpos0, so not on the run's own
+        self._mj.mj_setConst(self.m, self._mj.MjData(self.m))
 
     def set_friction_offset(self, f: float) -> None:
         """The Coulomb friction's step ``f(t)`` (eq. 39)."""
@@ -398,8 +400,8 @@ class MujocoPlant:
         geo = self._lay.geometry
         ax = sum(wh.x for wh in geo.wheels) / len(geo.wheels)
         ay = sum(wh.y for wh in geo.wheels) / len(geo.wheels)
-        # the axle midpoint moves along the heading at v_A; the pose point at v_A h + omega z x (P - A)
-        # (the pose point's forward speed is v: v_A = v + omega * (0 - ay) ... v = h . v_P = v_A - omega * (-ay))
+        # rolling without slip: the axle midpoint A moves along the heading at v_A, a point P at
+        # v_A h + omega z x (P - A), so the pose point's forward speed is v = v_A + omega ay
         vA = v - w * ay
         c, s = math.cos(th), math.sin(th)
         vx_b, vy_b = vA - w * (0.0 - ay), w * (0.0 - ax)  # robot frame velocity of the pose point
