@@ -101,6 +101,31 @@ DESCRIPTIONS: dict[str, tuple[str, str, str, str]] = {
     "nmpc.tol": ("number > 0", "", "1e-6", "NLP tolerance"),
     "nmpc.torque_bound": ("number > 0", "N m", "5", "|wheel torque| bound of the OCP when there is no "
                                                     "torque_limit (else the limit is the bound)"),
+    "contact": ("table", "", "defaults below", "settings of the MuJoCo contact plant (`plant = \"mujoco\"`; read by it "
+                                               "only; toolbox.model.contact_settings)"),
+    "contact.mu": ("number >= 0", "", "1", "sliding friction coefficient wheel/floor"),
+    "contact.substeps": ("integer 1..1000", "", "2", "MuJoCo steps per scenario step (MuJoCo's timestep = dt / substeps)"),
+    "contact.solref": ("2 numbers > 0", "s, -", "[4 dt / substeps, 1]", "MuJoCo contact solref: time constant (>= 2 MuJoCo "
+                                                             "steps), damping ratio"),
+    "contact.solimp": ("3 numbers", "-, -, m", "[0.95, 0.99, 0.001]", "MuJoCo contact solimp: 0 < dmin <= dmax < 1, "
+                                                                      "width > 0"),
+    "contact.cone": ("string", "", '"elliptic"', "MuJoCo friction cone: elliptic | pyramidal"),
+    "contact.noslip_iterations": ("integer 0..1000", "", "0", "MuJoCo's noslip solver iterations"),
+    "contact.wheel_mass": ("number > 0", "kg", "0.2", "mass of each wheel, taken from the chassis (the robot's "
+                                                      "totals stay the model's)"),
+    "contact.wheel_inertia": ("number > 0", "kg m^2", "0.005 m r^2", "spin inertia of each wheel where the model has none "
+                                                              "(`paper`, `com`)"),
+    "contact.casters": ("list of [x, y]", "m", "[[R, 0], [-R, 0]]", "caster sphere centres in the robot frame from "
+                                                                     "the axle midpoint (frictionless); [] = default"),
+    "contact.caster_radius": ("number > 0", "m", "0.02", "caster sphere radius"),
+    "contact.caster_gap": ("number >= 0", "m", "0", "height of the casters above the floor at rest"),
+    "contact.motor_torque_limit": ("number >= 0", "N m", "0 (none)", "the motors' torque bound (actuator ctrlrange)"),
+    "contact.motor_speed_limit": ("number >= 0", "rad/s", "0 (none)", "a motor gives no torque in the direction of "
+                                                                       "rotation beyond this wheel speed"),
+    "contact.slip_threshold": ("number > 0", "m/s", "0.01", "a wheel slips while its contact point slides faster"),
+    "contact.runaway_speed": ("number >= 0", "rad/s", "0 (auto)", "a faster wheel ends the run (\"wheel runaway\"); "
+                                                                  "0: 10 x the reference's largest wheel speed"),
+    "contact.mu_step": ("{time, value}", "s, -", "none", "the floor's mu becomes `value` from `time` on"),
     # reference types
     "reference.type": ("string", "", "", "line | circle | ellipse | figure_eight | waypoints"),
     "reference[line].start": ("[x, y]", "m", "", "start point"),
@@ -204,6 +229,7 @@ def reference_markdown() -> str:
     lines += ["", "`reference[TYPE].KEY`: the keys of the reference table when `type = \"TYPE\"`; which of",
               "them are required is stated in the meaning (e.g. `speed` or `duration`).", ""]
     lines += PLAUSIBILITY_SECTION
+    lines += CONTACT_SECTION
     return "\n".join(lines)
 
 
@@ -257,6 +283,33 @@ PLAUSIBILITY_SECTION = [
     "Not counted: the robust term's slope k_d/ε (an option), friction and torque limits (they slow",
     "the loop).  The committed scenarios sit at dt·λ ≤ 0.005 (line, circle, ellipse; `study --quick`",
     "at dt = 0.01: ≤ 0.05), the committed campaigns' samples likewise.",
+    "",
+]
+
+
+#: the prose of the ``[contact]`` table (the MuJoCo contact plant, toolbox.sim.mujoco_plant)
+CONTACT_SECTION = [
+    "## The contact plant: `[contact]`",
+    "",
+    "`simulate(..., plant=\"mujoco\")` (`--set plant=mujoco`; also `study --plant mujoco --mu 1,0.3,0.1`",
+    "and a campaign's `[options] plant = \"mujoco\"`) runs the robot model in MuJoCo: a free chassis,",
+    "sphere wheels of radius `r` on hinges with torque motors, frictionless casters, floor contact",
+    "with Coulomb friction `contact.mu`.  Nothing enforces rolling without slip but friction.  The",
+    "other plants ignore `[contact]`.  The table's keys (all optional) are listed above; notes:",
+    "",
+    "* the chassis' mass, mass centre and yaw inertia are set so that chassis + wheels have the",
+    "  model's totals (`contact.wheel_mass` is taken from the chassis); a wheel's spin inertia is the",
+    "  model's (`paper-wheels`: `I_w`), else `contact.wheel_inertia` (default 0.005 m r^2);",
+    "* `contact.solref` defaults to 4 MuJoCo steps: the soft friction's creep, what separates MuJoCo",
+    "  from the no-slip plant at high mu, is linear in it (measured over 10 s on the circle against",
+    "  `paper-wheels` with the same torques: 8.4 mm at `substeps = 2`, 4.2 mm at 4); 2 steps chatter;",
+    "* the scenario's events act on the MuJoCo model: the payload change sets the chassis' mass and",
+    "  inertia, the Coulomb friction (39) with its step is a force and a torque on the chassis, and",
+    "  `contact.mu_step` changes the floor's friction coefficient;",
+    "* a run ends early with a reason: `wheel runaway` (a wheel faster than `contact.runaway_speed`),",
+    "  `left the floor` (the chassis tilted by more than 30 degrees, or no wheel on the floor for",
+    "  0.1 s), `non-finite state`; `compute_metrics` adds `slip_time`, `slip_fraction`,",
+    "  `peak_slip_speed`, `peak_wheel_speed`, `min_normal_force`, `divergence_reason`.",
     "",
 ]
 
