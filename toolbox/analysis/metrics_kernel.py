@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from toolbox.codegen.verified import Store, mark_loaded
+from toolbox.codegen.verified import CacheDirectoryError, Store, mark_loaded
 
 # toolbox.codegen.cache (content_hash, the compiler check, the cache directory, CompileError) imports
 # CasADi: it is imported where the kernel is first looked up, so that importing the metrics (and the
@@ -280,6 +280,10 @@ def _get(directory: Path, can_compile: bool) -> MetricsKernel | None:
         tmp = store.temp_file(".so")
     except OSError as exc:  # the cache cannot be written: the NumPy path, said once
         _notice(f"notice: metrics kernel not cached ({exc}); trajectory metrics use NumPy")
+        return None
+    except CacheDirectoryError as exc:  # an unusable NHBOT_CACHE (a file, a dangling link): the metrics
+        # have their NumPy definition, so they do not fail over it (the simulator names it as an error)
+        _notice(f"notice: metrics kernel not cached ({'; '.join(exc.problems)}); trajectory metrics use NumPy")
         return None
     with store.temp_dir() as build:
         src = Path(build) / "nhbot_metrics_kernel.c"
