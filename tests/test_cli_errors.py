@@ -247,8 +247,10 @@ def test_verify_with_a_scenario_file_writes_its_figures(tmp_path, capsys):
     code, _, err = run(["verify", "--no-region", "--controller", "nn", "--scenario", toml, "--quiet", "--out", out],
                        capsys)
     assert code == 0, err
-    assert (out / "L_my_line.png").is_file()
-    assert "![L_my_line.png](L_my_line.png)" in (out / "verify.md").read_text()
+    # a name from a file is data (toolbox.core.names.file_stem): a slug, plus a digest when it was not safe
+    (png,) = out.glob("L_my_line*.png")
+    assert png.name != "L_my_line.png" and " " not in png.name
+    assert f"![{png.name}]({png.name})" in (out / "verify.md").read_text()
 
 
 # --------------------------------------------------------------------------- report inputs are arguments
