@@ -584,7 +584,7 @@ def test_quick_study_twice_gives_byte_identical_deterministic_files(tmp_path, ru
         _inputs_beside(root)
         res = run_cli_subprocess(["study", "--quick", "--out", "paper-study", "--quiet"], cwd=root,
                                  env={"NHBOT_FIGURE_CACHE": str(tmp_path / f"figure-cache-{k}")}, timeout=600)
-        assert res.code == 0, res.err
+        assert res.code == 0, res.stderr
         outs.append(root / "paper-study")
     a, b = (_tree_bytes(o, (*DETERMINISTIC_FILES, "figures")) for o in outs)
     if source_hash() != before:  # someone edited the sources between the runs (a shared working tree):
@@ -627,9 +627,9 @@ def test_verify_and_linearize_twice_give_byte_identical_files(tmp_path, run_cli_
         root.mkdir()
         res = run_cli_subprocess(["verify", "--samples", "3000", "--starts", "1", "--out", "lyapunov", "--quiet"],
                                  cwd=root, timeout=600)
-        assert res.code == 0, res.err
+        assert res.code == 0, res.stderr
         res = run_cli_subprocess(["linearize", "--out", "control", "--gains-study"], cwd=root, timeout=600)
-        assert res.code == 0, res.err
+        assert res.code == 0, res.stderr
         trees.append({**{f"lyapunov/{n}": v for n, v in _tree_bytes(root / "lyapunov").items()
                          if n != "provenance.json"},
                       **{f"control/{n}": v for n, v in _tree_bytes(root / "control").items()}})
