@@ -813,6 +813,14 @@ def _simulate_mujoco(scenario, controller, sim: SimOptions, cache, overrides=Non
 
     kw = {k: v for k, v in sim.to_dict().items() if v is not None and k not in ("engine", "memory_limit", "plant")}
     kw["plant_model"], kw["controller_model"] = sim.plant_model, sim.controller_model
+    # the learning-law remedies (toolbox.sim.antiwindup) live in the simulator's compiled step; around
+    # MuJoCo the step-wise controller's loop has its own guard: learning frozen while saturated
+    if kw.pop("freeze_when_saturated", False):
+        kw["anti_windup"] = True
+    if kw.pop("projection_bound", None) is not None:
+        raise UsageError("projection_bound does not apply to the mujoco plant (the projection is compiled into the "
+                         "simulator's step); toolbox.sim.mujoco_plant.simulate_mujoco(..., weight_bound=) projects W "
+                         "onto |W| <= weight_bound between control steps")
     if overrides is not None:
         kw["overrides"] = overrides
     if sim.lyapunov is None:
