@@ -220,3 +220,106 @@ def test_without_a_lane_form_the_scalar_variant_is_built(tmp_cache, monkeypatch)
     want = simulate_metrics(scenario="circle", controller="kinematic", variations=[{}, {"initial.x": 0.2}],
                             overrides={"T": 0.5}, metrics_engine="reference")
     np.testing.assert_allclose(got["iae_position"], want["iae_position"], rtol=1e-12)
+
+
+def _toy():
+    """``f(x, c, u)`` with run-constant (of ``c``), step-constant (of ``c`` and ``u``) and varying parts."""
+    x, c, u = ca.SX.sym("x", 2), ca.SX.sym("c", 2), ca.SX.sym("u", 1)
+    m = c[0] + u[0] * (c[1] - c[0])  # step-constant: divides three values
+    g = ca.sin(2 * c[1]) / c[0]  # run-constant
+    out = ca.vertcat(x[0] / c[0] + g * x[1], x[0] / m, x[1] / m, (x[0] * x[1]) / m, x[1] / (x[0] + 3),
+                     c[1] / c[0], x[1] / 3.0)
+    return ca.Function("toy", [x, c, u], [out, c * 2])
+
+
+def test_levels_find_the_run_and_step_constant_values():
+    from toolbox.sim.lanes import emit_lane_kernel, levels, program
+
+    fn = _toy()
+    prog = program(fn)
+    lev = levels(prog, run_inputs=(1,), step_inputs=(2,))
+    by_op: dict[str, set] = {}
+    for ins in prog:
+        if ins.op != "OP_OUTPUT":
+            by_op.setdefault(ins.op, set()).add(lev[ins.var])
+    assert by_op["OP_SIN"] == {0}  # sin(2 c1): a function of the run's constants only
+    assert by_op["OP_TWICE"] == {0}
+    assert by_op["OP_INPUT"] == {0, 1, 2}
+    divs = sorted(lev[ins.args[1]] for ins in prog if ins.op == "OP_DIV")
+    # denominators: c0 (x0/c0, sin/c0, c1/c0), m (three times), x0 + 3 (varying), the constant 3.0
+    assert divs == [0, 0, 0, 0, 1, 1, 1, 2]
+    k = emit_lane_kernel(fn, "toy_lanes", run_inputs=(1,), step_inputs=(2,), skip_outputs=(1,))
+    # in the step: x0/c0 and x1/3 by hoisted reciprocals, the three by m by one reciprocal per step;
+    # sin(2 c1)/c0 and c1/c0 are run-constant (the prologue's, exact divisions); x1/(x0 + 3) stays
+    assert k.reciprocals == 5
+    assert k.counts["OP_DIV"] == 2 and "OP_SIN" not in k.counts and k.counts_before["OP_SIN"] == 1
+    assert k.hoisted == 5  # g, c1 - c0 (in m), 1/c0, 1/3, c1/c0 (an output)
+    exact = emit_lane_kernel(fn, "toy_exact", run_inputs=(1,), step_inputs=(2,), skip_outputs=(1,),
+                             reciprocals=False)
+    assert exact.reciprocals == 0 and exact.counts["OP_DIV"] == 6
+
+
+def _kernel_harness(fn, tmp: Path) -> ctypes.CDLL:
+    """``run_<v>(x[4 x 2], c[4 x 2], u[4], out[4 x 7])`` for v = plain (emit_lane_function), exact and
+    recip (emit_lane_kernel without and with reciprocals)."""
+    from toolbox.sim.lanes import emit_lane_kernel
+
+    parts = ["#include <math.h>", LANE_PRELUDE, "#pragma GCC push_options", '#pragma GCC target("avx2")',
+             emit_lane_function(fn, "plain", skip_outputs=(1,))]
+    for name, rec in (("exact", False), ("recip", True)):
+        parts.append(emit_lane_kernel(fn, name, run_inputs=(1,), step_inputs=(2,), skip_outputs=(1,),
+                                      reciprocals=rec).source)
+    for name in ("plain", "exact", "recip"):
+        call = "plain(arg, res);" if name == "plain" else \
+            f"v4d h[{name.upper()}_HOISTED]; {name}_prologue(arg, h); {name}(arg, res, h);"
+        parts.append(f"""void run_{name}(const double *x, const double *c, const double *u, double *out) {{
+  v4d a0[2], a1[2], a2[1], r0[7];
+  for (int l = 0; l < 4; ++l) {{
+    for (int i = 0; i < 2; ++i) {{ a0[i][l] = x[l * 2 + i]; a1[i][l] = c[l * 2 + i]; }}
+    a2[0][l] = u[l];
+  }}
+  const v4d *arg[3] = {{a0, a1, a2}}; v4d *res[2] = {{r0, 0}};
+  {call}
+  for (int i = 0; i < 7; ++i) for (int l = 0; l < 4; ++l) out[l * 7 + i] = r0[i][l];
+}}""")
+    parts.append("#pragma GCC pop_options")
+    (tmp / "k.c").write_text("\n".join(parts))
+    so = tmp / "k.so"
+    subprocess.run(["gcc", *LANE_CFLAGS, str(tmp / "k.c"), "-o", str(so), "-lmvec", "-lm"], check=True)
+    lib = ctypes.CDLL(str(so))
+    for name in ("plain", "exact", "recip"):
+        getattr(lib, f"run_{name}").argtypes = [ctypes.c_void_p] * 4
+    return lib
+
+
+@needs_gcc
+@needs_avx2
+def test_hoisted_kernel_is_bit_identical_and_reciprocals_within_two_ulp(tmp_path):
+    fn = _toy()
+    lib = _kernel_harness(fn, tmp_path)
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for _ in range(50):
+        x = rng.normal(scale=2, size=(4, 2))
+        c = rng.uniform(0.3, 3, size=(4, 2)) * rng.choice([-1, 1], size=(4, 2))
+        u = rng.choice([0.0, 1.0, 0.37], size=4)
+        outs = {}
+        for name in ("plain", "exact", "recip"):
+            out = np.empty((4, 7))
+            getattr(lib, f"run_{name}")(np.ascontiguousarray(x).ctypes.data, np.ascontiguousarray(c).ctypes.data,
+                                        np.ascontiguousarray(u).ctypes.data, out.ctypes.data)
+            outs[name] = out
+        want = np.array([np.asarray(fn(x[l], c[l], u[l])[0]).ravel() for l in range(4)])  # CasADi's own evaluation
+        assert np.array_equal(outs["exact"], outs["plain"])  # hoisting moves work, changes no bit
+        # the lane form computes f (sin: libmvec against libm, a few ulp, amplified by cancellations)
+        np.testing.assert_allclose(outs["plain"], want, rtol=1e-12, atol=1e-13)
+        # a * (1/d) against a / d: two roundings instead of one (outputs 1, 2, 3, 6 are one quotient)
+        q = [1, 2, 3, 6]
+        ulp = np.abs(outs["recip"][:, q] - outs["exact"][:, q]) / np.spacing(np.abs(outs["exact"][:, q]))
+        worst = max(worst, float(ulp.max()))
+        # output 0, x0/c0 + g x1: that ulp relative to its terms; 4, 5 are divisions kept
+        terms = np.abs(x[:, 0] / c[:, 0]) + np.abs(outs["exact"][:, 0] - x[:, 0] / c[:, 0])
+        assert np.all(np.abs(outs["recip"][:, 0] - outs["exact"][:, 0]) <= 4 * np.spacing(terms))
+        assert np.array_equal(outs["recip"][:, 4:6], outs["exact"][:, 4:6])
+    assert worst <= 2.0
+    assert worst > 0  # the reciprocal route does move last bits (the test sees the difference)

@@ -267,7 +267,8 @@ class LoopLibrary:
 # --------------------------------------------------------------------------- streaming metrics
 
 #: The campaign driver: 4 runs per AVX2 register (the lane step ``nh_lane_step`` emitted by
-#: :mod:`toolbox.sim.lanes`), metrics accumulated per run while it integrates, no trajectory.
+#: :func:`toolbox.sim.lanes.emit_lane_kernel`, its run-constant work done once per group of 4 runs
+#: by ``nh_lane_step_prologue``), metrics accumulated per run while it integrates, no trajectory.
 #: Without AVX2 at run time (or compiled with ``-DNH_NO_LANES``) each lane runs the
 #: CasADi-generated scalar step ``STEP`` (bit-identical to :data:`DRIVER_SOURCE`'s runs).
 #: Contract (``nhbot_metrics``)::
@@ -371,6 +372,9 @@ static void *nh_work(void *p) {
   v4 *mem = aligned_alloc(32, 32 * (2 * nx + nc + nu + ny + 1));
   if (!arg || !res || !iw || !w || !buf || !mem) { j->status = 2; goto done; }
   v4 *x = mem, *xn = x + nx, *c = xn + nx, *u = c + nc, *y = u + nu;
+#ifndef NH_NO_LANES
+  v4 hoist[NH_LANE_STEP_HOISTED];  /* the run-constant values of the lane step (its prologue) */
+#endif
   const double big = DBL_MAX, lim = 1e6, scale = 0x1p-600;
   for (;;) {
     long g = __atomic_fetch_add(j->next_group, 1, __ATOMIC_RELAXED);
@@ -385,6 +389,12 @@ static void *nh_work(void *p) {
       for (long i = 0; i < nc; ++i) c[i][l] = j->C[r * nc + i];
       kp[l] = (double)j->EV[3 * r]; kf[l] = (double)j->EV[3 * r + 1]; kev[l] = (double)j->EV[3 * r + 2];
     }
+#ifndef NH_NO_LANES
+    if (j->lanes == NL) {
+      const v4 *a[3] = {x, c, u};
+      nh_lane_step_prologue(a, hoist);
+    }
+#endif
     v4 zero = {0, 0, 0, 0};
     v4 iae = zero, iae_c = zero, ss = zero, ss_c = zero, ss2 = zero, ss2_c = zero, var = zero, var_c = zero;
     v4 emax = zero - __builtin_inf(), e_prev = zero, e_fin = zero, tp0 = zero, tp1 = zero;
@@ -400,7 +410,7 @@ static void *nh_work(void *p) {
       if (j->lanes == NL) {
         const v4 *a[3] = {x, c, u};
         v4 *o[3] = {xn, NULL, y};
-        nh_lane_step(a, o);
+        nh_lane_step(a, o, hoist);
       } else
 #endif
       if (nh_scalar_lanes(j, x, c, u, xn, y, arg, res, iw, w, buf)) { j->status = 1; goto done; }
@@ -495,14 +505,18 @@ _METRICS_COLUMNS = 8
 
 
 def compile_metrics_library(step: ca.Function, so_path: Path, *, compiler: str = "gcc",
-                            step_cflags: tuple[str, ...] = ("-O2", "-fPIC"), lanes: bool = True) -> Path:
+                            step_cflags: tuple[str, ...] = ("-O2", "-fPIC"), lanes: bool = True,
+                            kernel: dict | None = None) -> Path:
     """Compile ``step`` (CasADi's C, with ``step_cflags``: the scalar engine's flags, so the
     scalar fallback is bit-identical to it), its lane form (:mod:`toolbox.sim.lanes`) and
     :data:`METRICS_DRIVER_SOURCE` (with :data:`~toolbox.sim.lanes.LANE_CFLAGS` and
     ``-fno-math-errno``, which lets the driver's ``sqrt`` vectorise; it changes no value)
     into ``so_path`` (linked ``-lmvec -lm``).  ``lanes=False`` builds the scalar-only
-    variant (``-DNH_NO_LANES``, no libmvec).  Atomic like :func:`compile_loop_library`."""
-    from toolbox.sim.lanes import LANE_CFLAGS, LANE_PRELUDE, emit_lane_function
+    variant (``-DNH_NO_LANES``, no libmvec).  ``kernel``: the options of
+    :func:`~toolbox.sim.lanes.emit_lane_kernel` (default
+    :data:`~toolbox.sim.lanes.CAMPAIGN_KERNEL`; the bench builds variants).  Atomic like
+    :func:`compile_loop_library`."""
+    from toolbox.sim.lanes import CAMPAIGN_KERNEL, LANE_CFLAGS, LANE_PRELUDE, emit_lane_kernel
 
     so_path = Path(so_path)
     so_path.parent.mkdir(parents=True, exist_ok=True)
@@ -514,7 +528,8 @@ def compile_metrics_library(step: ca.Function, so_path: Path, *, compiler: str =
         header = ["#include <math.h>", LANE_PRELUDE]
         if lanes:
             header += ["#ifndef NH_NO_LANES", "#pragma GCC push_options", '#pragma GCC target("avx2")',
-                       emit_lane_function(step, "nh_lane_step", skip_outputs=(1,)), "#pragma GCC pop_options",
+                       emit_lane_kernel(step, "nh_lane_step", **(kernel or CAMPAIGN_KERNEL)).source,
+                       "#pragma GCC pop_options",
                        "#endif"]
         (Path(tmp) / "nhbot_lanes.h").write_text("\n".join(header) + "\n")
         driver = Path(tmp) / "nhbot_metrics.c"

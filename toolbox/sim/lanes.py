@@ -20,6 +20,18 @@ Operations without a vector form are evaluated lane by lane with the scalar libm
 function; an op code not known here raises :class:`LaneError` (the caller then uses
 the scalar engine), never a silent wrong result.
 
+:func:`emit_lane_kernel` (what the campaign driver uses, :data:`CAMPAIGN_KERNEL`) splits the
+step into a per-run prologue and the step by a dependency analysis on the instruction list
+(:func:`levels`: a value is run-constant when all its operands are, starting from the
+parameters/gains input): the run-constant work is done once per run, and a division by a
+run-constant (or by a step-constant that divides several values, such as the mass after the
+payload drop) becomes a multiplication by its reciprocal, computed once.  Hoisting alone
+changes no bit; the reciprocals move results in the last bits (``a * (1 / d)`` is within
+~1.5 ulp of ``a / d``): the step of the paper's ``nn`` loop goes from 42 divisions to 3.
+sin and cos of one argument stay two libmvec calls: libmvec's ``_ZGVdN4vvv_sincos`` was
+measured slower here (it scatters through a vector of pointers) and differs from them in the
+last bits.
+
 The lane code is compiled under ``#pragma GCC target("avx2")`` only: no ``-march=native``
 and no FMA (``-ffp-contract=off``), because FMA contraction changes the last bits of
 ``a * b + c`` and makes results depend on the machine (:data:`LANE_CFLAGS`).  Whether
@@ -37,15 +49,21 @@ relative.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["LANES", "LANE_CFLAGS", "LANE_PRELUDE", "LaneError", "emit_lane_function", "emitter_digest"]
+__all__ = ["CAMPAIGN_KERNEL", "LANES", "LANE_CFLAGS", "LANE_PRELUDE", "Instr", "LaneError", "LaneKernel", "emit_lane_function",
+           "emit_lane_kernel", "emitter_digest", "levels", "program"]
 
 LANES = 4
 #: flags of the lane library (the avx2 target is set by a pragma around the lane code only)
 LANE_CFLAGS: tuple[str, ...] = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
+#: how the campaign driver (:data:`toolbox.sim.cloop.METRICS_DRIVER_SOURCE`) emits the closed-loop
+#: step ``(x, c, u) -> (x_next, c_next, y)`` (:func:`emit_lane_kernel`): ``c`` (parameters, gains)
+#: is constant over a run, ``u`` (the stream row) over a step, ``c_next`` is not written
+CAMPAIGN_KERNEL = {"run_inputs": (1,), "step_inputs": (2,), "skip_outputs": (1,), "reciprocals": True}
 
 
 class LaneError(ValueError):
@@ -110,10 +128,7 @@ def _op_names() -> dict[int, str]:
     return {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_") and isinstance(getattr(ca, n), int)}
 
 
-def emit_lane_function(fn: ca.Function, name: str, *, skip_outputs: tuple[int, ...] = ()) -> str:
-    """C source of ``static void name(const v4d *const *arg, v4d *const *res)`` computing
-    ``fn`` for 4 runs (module docstring); needs :data:`LANE_PRELUDE` before it.  Only
-    dense vector inputs/outputs are supported (as the step has)."""
+def _check(fn: ca.Function) -> None:
     if not fn.is_a("SXFunction"):
         raise LaneError(f"{fn.name()}: the lane emitter needs an SX function")
     for i in range(fn.n_in()):
@@ -122,36 +137,210 @@ def emit_lane_function(fn: ca.Function, name: str, *, skip_outputs: tuple[int, .
     for i in range(fn.n_out()):
         if not fn.sparsity_out(i).is_dense():
             raise LaneError(f"{fn.name()}: output {fn.name_out(i)} is not dense")
+
+
+@dataclass(frozen=True)
+class Instr:
+    """One instruction of the list in SSA form: ``var = op(args)`` (``var`` is ``t<k>``);
+    ``OP_INPUT``: ``args = (input, entry)``; ``OP_OUTPUT``: ``args = (var,)``, ``out = (output,
+    entry)``; ``OP_CONST``: ``value``."""
+
+    k: int
+    op: str
+    var: str
+    args: tuple
+    out: tuple = ()
+    value: float = 0.0
+
+
+def program(fn: ca.Function) -> list[Instr]:
+    """The instruction list of ``fn`` with the work-vector slots renamed to one variable per
+    instruction (CasADi reuses slots; here every value has its own name)."""
+    _check(fn)
     ops = _op_names()
-    lines = [f"static void {name}(const v4d *const *arg, v4d *const *res) {{"]
     cur: dict[int, str] = {}
+    prog: list[Instr] = []
     unknown: set[str] = set()
     for k in range(fn.n_instructions()):
         op = ops.get(fn.instruction_id(k), f"op {fn.instruction_id(k)}")
         ins, outs = fn.instruction_input(k), fn.instruction_output(k)
         if op == "OP_OUTPUT":
-            if outs[0] not in skip_outputs:
-                lines.append(f"  res[{outs[0]}][{outs[1]}] = {cur[ins[0]]};")
+            prog.append(Instr(k, op, "", (cur[ins[0]],), (outs[0], outs[1])))
             continue
         var = f"t{k}"
         if op == "OP_INPUT":
-            expr = f"arg[{ins[0]}][{ins[1]}]"
+            prog.append(Instr(k, op, var, (ins[0], ins[1])))
         elif op == "OP_CONST":
-            expr = f"NH_SPLAT({float(fn.instruction_constant(k))!r})"
-            expr = expr.replace("inf", "__builtin_inf()").replace("nan", "__builtin_nan(\"\")")
+            prog.append(Instr(k, op, var, (), value=float(fn.instruction_constant(k))))
         elif op in _UNARY:
-            expr = _UNARY[op].format(cur[ins[0]])
+            prog.append(Instr(k, op, var, (cur[ins[0]],)))
         elif op in _BINARY:
-            expr = _BINARY[op].format(cur[ins[0]], cur[ins[1]])
+            prog.append(Instr(k, op, var, (cur[ins[0]], cur[ins[1]])))
         else:
             unknown.add(op)
             continue
-        lines.append(f"  const v4d {var} = {expr};")
         cur[outs[0]] = var
     if unknown:
         raise LaneError(f"{fn.name()}: the lane emitter does not know {', '.join(sorted(unknown))}")
+    return prog
+
+
+def levels(prog: list[Instr], run_inputs: tuple[int, ...], step_inputs: tuple[int, ...] = ()) -> dict[str, int]:
+    """The variability of every value: 0 *run-constant* (a constant, an entry of an input in
+    ``run_inputs``, or an op all of whose operands are run-constant), 1 *step-constant* (a
+    function of run-constants and of the inputs in ``step_inputs`` only: the same in every
+    stage of one step), 2 otherwise (it depends on the other inputs: the state)."""
+    lev: dict[str, int] = {}
+    for ins in prog:
+        if ins.op == "OP_OUTPUT":
+            continue
+        if ins.op == "OP_CONST":
+            lev[ins.var] = 0
+        elif ins.op == "OP_INPUT":
+            lev[ins.var] = 0 if ins.args[0] in run_inputs else 1 if ins.args[0] in step_inputs else 2
+        else:
+            lev[ins.var] = max(lev[a] for a in ins.args)
+    return lev
+
+
+def _const_expr(value: float) -> str:
+    expr = f"NH_SPLAT({value!r})"
+    return expr.replace("inf", "__builtin_inf()").replace("nan", "__builtin_nan(\"\")")
+
+
+def _expr(ins: Instr, name) -> str:
+    if ins.op == "OP_INPUT":
+        return f"arg[{ins.args[0]}][{ins.args[1]}]"
+    if ins.op == "OP_CONST":
+        return _const_expr(ins.value)
+    table = _UNARY if ins.op in _UNARY else _BINARY
+    return table[ins.op].format(*(name(a) for a in ins.args))
+
+
+def emit_lane_function(fn: ca.Function, name: str, *, skip_outputs: tuple[int, ...] = ()) -> str:
+    """C source of ``static void name(const v4d *const *arg, v4d *const *res)`` computing
+    ``fn`` for 4 runs (module docstring); needs :data:`LANE_PRELUDE` before it.  Only
+    dense vector inputs/outputs are supported (as the step has)."""
+    lines = [f"static void {name}(const v4d *const *arg, v4d *const *res) {{"]
+    for ins in program(fn):
+        if ins.op == "OP_OUTPUT":
+            if ins.out[0] not in skip_outputs:
+                lines.append(f"  res[{ins.out[0]}][{ins.out[1]}] = {ins.args[0]};")
+        else:
+            lines.append(f"  const v4d {ins.var} = {_expr(ins, str)};")
     lines.append("}")
     return "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True)
+class LaneKernel:
+    """The lane form of a step split into a per-run prologue and the step (:func:`emit_lane_kernel`).
+
+    ``source``: C of ``static void <name>_prologue(const v4d *const *arg, v4d *h)`` (the
+    run-constant values the step needs, from the run inputs only, into ``h[0:hoisted]``) and
+    ``static void <name>(const v4d *const *arg, v4d *const *res, const v4d *h)``, and
+    ``#define <NAME>_HOISTED hoisted`` (at least 1, the size of ``h``).  ``counts``: the
+    step's operations per call (op name -> count; ``OP_INPUT``/``OP_CONST`` not counted),
+    ``counts_before``: the same of the instruction list as CasADi gives it (every op in the
+    step).  ``reciprocals``: divisions turned into multiplications by a reciprocal."""
+
+    source: str
+    hoisted: int
+    counts: dict[str, int]
+    counts_before: dict[str, int]
+    reciprocals: int
+
+
+def emit_lane_kernel(fn: ca.Function, name: str, *, run_inputs: tuple[int, ...], step_inputs: tuple[int, ...] = (),
+                     skip_outputs: tuple[int, ...] = (), reciprocals: bool = True) -> LaneKernel:
+    """The lane form of ``fn`` with its run-constant work hoisted into a prologue (run once per
+    group of 4 runs) by a dependency analysis on the instruction list (:func:`levels`):
+
+    * every run-constant value (0) used by the step is computed in the prologue and read from
+      ``h``; this changes no bit (the same operations on the same operands, done once);
+    * ``reciprocals=True``: a division ``a / d`` by a run-constant ``d`` becomes ``a * (1 / d)``
+      with ``1 / d`` in the prologue, and by a step-constant ``d`` (1) that divides at least two
+      values, ``a * r`` with ``r = 1 / d`` computed once in the step.  ``a * (1 / d)`` is not
+      ``a / d`` in the last bits (<= 1.5 ulp apart, two roundings instead of one); the same
+      IEEE results otherwise for every finite ``d`` of normal size, zeros, infinities and NaN.
+
+    Outputs in ``skip_outputs`` are not written (``res[i]`` may be NULL)."""
+    prog = program(fn)
+    lev = levels(prog, run_inputs, step_inputs)
+    uses: dict[str, int] = {}
+    for ins in prog:
+        if ins.op == "OP_DIV":
+            uses[ins.args[1]] = uses.get(ins.args[1], 0) + 1
+    recip = {d for d, n in uses.items() if reciprocals and (lev[d] == 0 or (lev[d] == 1 and n >= 2))}
+    # the run-constant values the step reads (operands of a varying op, or an output)
+    needed: list[str] = []
+    seen: set[str] = set()
+
+    def need(v: str) -> None:
+        if v not in seen:
+            seen.add(v)
+            needed.append(v)
+
+    for ins in prog:
+        if ins.op == "OP_OUTPUT":
+            if ins.out[0] not in skip_outputs and lev[ins.args[0]] == 0:
+                need(ins.args[0])
+        elif ins.op not in ("OP_INPUT", "OP_CONST") and lev[ins.var] > 0:
+            for j, a in enumerate(ins.args):
+                if lev[a] == 0:
+                    need("r_" + a if ins.op == "OP_DIV" and j == 1 and a in recip else a)
+    defs = {ins.var: ins for ins in prog if ins.op != "OP_OUTPUT"}
+    # a hoisted input or constant is read in place (a load or an immediate, like h[i])
+    slot = {v: i for i, v in enumerate(v for v in needed
+                                       if v.startswith("r_") or defs[v].op not in ("OP_INPUT", "OP_CONST"))}
+    pro = [f"static void {name}_prologue(const v4d *const *arg, v4d *h) {{"]
+    pro += [f"  const v4d {ins.var} = {_const_expr(ins.value)};" for ins in prog if ins.op == "OP_CONST"]
+    for ins in prog:
+        if ins.op != "OP_OUTPUT" and lev[ins.var] == 0:
+            if ins.op != "OP_CONST":
+                pro.append(f"  const v4d {ins.var} = {_expr(ins, str)};")
+            if ins.var in recip:
+                pro.append(f"  const v4d r_{ins.var} = 1. / {ins.var};")
+    pro += [f"  h[{i}] = {v};" for v, i in slot.items()]
+    pro += ["  (void)arg; (void)h;", "}"]
+
+    def ref(v: str) -> str:
+        if v in slot:
+            return f"h[{slot[v]}]"
+        return v
+
+    step = [f"static void {name}(const v4d *const *arg, v4d *const *res, const v4d *h) {{"]
+    counts: dict[str, int] = {}
+    before: dict[str, int] = {}
+    made: set[str] = set()
+    for ins in prog:
+        if ins.op == "OP_OUTPUT":
+            if ins.out[0] not in skip_outputs:
+                step.append(f"  res[{ins.out[0]}][{ins.out[1]}] = {ref(ins.args[0])};")
+            continue
+        if ins.op not in ("OP_INPUT", "OP_CONST"):
+            before[ins.op] = before.get(ins.op, 0) + 1
+        if lev[ins.var] == 0:
+            if ins.op == "OP_CONST" or (ins.op == "OP_INPUT" and ins.var in seen):
+                step.append(f"  const v4d {ins.var} = {_expr(ins, str)};")
+            continue
+        if ins.op == "OP_DIV" and ins.args[1] in recip:
+            d = ins.args[1]
+            if lev[d] == 1 and d not in made:
+                made.add(d)
+                step.append(f"  const v4d r_{d} = 1. / {d};")
+                counts["OP_DIV"] = counts.get("OP_DIV", 0) + 1
+            step.append(f"  const v4d {ins.var} = ({ref(ins.args[0])} * {ref('r_' + d)});")
+            counts["OP_MUL"] = counts.get("OP_MUL", 0) + 1
+            continue
+        if ins.op not in ("OP_INPUT", "OP_CONST"):
+            counts[ins.op] = counts.get(ins.op, 0) + 1
+        step.append(f"  const v4d {ins.var} = {_expr(ins, ref)};")
+    step += ["  (void)h;", "}"]
+    n = max(1, len(slot))
+    src = f"#define {name.upper()}_HOISTED {n}\n" + "\n".join(pro) + "\n" + "\n".join(step) + "\n"
+    n_recip = sum(1 for ins in prog if ins.op == "OP_DIV" and ins.args[1] in recip and lev[ins.var] > 0)
+    return LaneKernel(src, len(slot), counts, before, n_recip)
 
 
 def emitter_digest() -> str:
