@@ -262,9 +262,9 @@ def test_levels_find_the_run_and_step_constant_values():
 def _kernel_harness(fn, tmp: Path) -> ctypes.CDLL:
     """``run_<v>(x[4 x 2], c[4 x 2], u[4], out[4 x 7])`` for v = plain (emit_lane_function), exact and
     recip (emit_lane_kernel without and with reciprocals)."""
-    from toolbox.sim.lanes import emit_lane_kernel
+    from toolbox.sim.lanes import WIDE_PRELUDE, emit_lane_kernel
 
-    parts = ["#include <math.h>", LANE_PRELUDE, "#pragma GCC push_options", '#pragma GCC target("avx2")',
+    parts = ["#include <math.h>", LANE_PRELUDE, WIDE_PRELUDE, "#pragma GCC push_options", '#pragma GCC target("avx2")',
              emit_lane_function(fn, "plain", skip_outputs=(1,))]
     for name, rec in (("exact", False), ("recip", True)):
         parts.append(emit_lane_kernel(fn, name, run_inputs=(1,), step_inputs=(2,), skip_outputs=(1,),
@@ -282,19 +282,32 @@ def _kernel_harness(fn, tmp: Path) -> ctypes.CDLL:
   {call}
   for (int i = 0; i < 7; ++i) for (int l = 0; l < 4; ++l) out[l * 7 + i] = r0[i][l];
 }}""")
+    # 8 runs per value (two registers): run_wide(x[8 x 2], c[8 x 2], u[8], out[8 x 7])
+    parts.append(emit_lane_kernel(fn, "wide", run_inputs=(1,), step_inputs=(2,), skip_outputs=(1,),
+                                  width=8).source)
+    parts.append("""void run_wide(const double *x, const double *c, const double *u, double *out) {
+  v8d a0[2], a1[2], a2[1], r0[7], h[WIDE_HOISTED];
+  for (int l = 0; l < 8; ++l) {
+    for (int i = 0; i < 2; ++i) { a0[i][l] = x[l * 2 + i]; a1[i][l] = c[l * 2 + i]; }
+    a2[0][l] = u[l];
+  }
+  const v8d *arg[3] = {a0, a1, a2}; v8d *res[2] = {r0, 0};
+  wide_prologue(arg, h); wide(arg, res, h);
+  for (int i = 0; i < 7; ++i) for (int l = 0; l < 8; ++l) out[l * 7 + i] = r0[i][l];
+}""")
     parts.append("#pragma GCC pop_options")
     (tmp / "k.c").write_text("\n".join(parts))
     so = tmp / "k.so"
     subprocess.run(["gcc", *LANE_CFLAGS, str(tmp / "k.c"), "-o", str(so), "-lmvec", "-lm"], check=True)
     lib = ctypes.CDLL(str(so))
-    for name in ("plain", "exact", "recip"):
+    for name in ("plain", "exact", "recip", "wide"):
         getattr(lib, f"run_{name}").argtypes = [ctypes.c_void_p] * 4
     return lib
 
 
 @needs_gcc
 @needs_avx2
-def test_hoisted_kernel_is_bit_identical_and_reciprocals_within_two_ulp(tmp_path):
+def test_hoisted_kernel_is_bit_identical_reciprocals_within_two_ulp_and_width_8_the_same(tmp_path):
     fn = _toy()
     lib = _kernel_harness(fn, tmp_path)
     rng = np.random.default_rng(3)
@@ -321,5 +334,10 @@ def test_hoisted_kernel_is_bit_identical_and_reciprocals_within_two_ulp(tmp_path
         terms = np.abs(x[:, 0] / c[:, 0]) + np.abs(outs["exact"][:, 0] - x[:, 0] / c[:, 0])
         assert np.all(np.abs(outs["recip"][:, 0] - outs["exact"][:, 0]) <= 4 * np.spacing(terms))
         assert np.array_equal(outs["recip"][:, 4:6], outs["exact"][:, 4:6])
+        # 8 runs per value: the 4-run results of both halves, bit for bit
+        wide = np.empty((8, 7))
+        xx, cc, uu = (np.ascontiguousarray(np.concatenate([v, v[::-1]])) for v in (x, c, u))
+        lib.run_wide(xx.ctypes.data, cc.ctypes.data, uu.ctypes.data, wide.ctypes.data)
+        assert np.array_equal(wide, np.concatenate([outs["recip"], outs["recip"][::-1]]))
     assert worst <= 2.0
     assert worst > 0  # the reciprocal route does move last bits (the test sees the difference)

@@ -302,10 +302,15 @@ METRICS_DRIVER_SOURCE = r"""
 #define STEP_WORK NHBOT_CAT(STEP, _work)
 #define STEP_SP_IN NHBOT_CAT(STEP, _sparsity_in)
 #define STEP_SP_OUT NHBOT_CAT(STEP, _sparsity_out)
+#ifdef NH_LANE_STEP_WIDTH
+#define NL NH_LANE_STEP_WIDTH
+#else
 #define NL 4
+#endif
 
-typedef double v4 __attribute__((vector_size(32)));
-typedef long long v4i __attribute__((vector_size(32)));
+/* NL runs per value (4: one AVX2 register, 8: two) */
+typedef double v4 __attribute__((vector_size(8 * NL)));
+typedef long long v4i __attribute__((vector_size(8 * NL)));
 
 typedef struct {
   long n_rows, n_runs, nx, nc, nu, ny, k_half;
@@ -332,10 +337,7 @@ static inline v4 nh_kahan(v4 s, v4 *c, v4 v) {
   return t;
 }
 static inline v4 nh_pick(v4i m, v4 a, v4 b) { return (v4)((m & (v4i)a) | (~m & (v4i)b)); }
-static inline v4 nh_abs(v4 a) {
-  return (v4)((v4i)a & (v4i){0x7fffffffffffffffLL, 0x7fffffffffffffffLL, 0x7fffffffffffffffLL,
-                             0x7fffffffffffffffLL});
-}
+static inline v4 nh_abs(v4 a) { return (v4)((v4i)a & ((v4i){0} + 0x7fffffffffffffffLL)); }
 
 /* one step of the 4 lanes, with the scalar CasADi step, lane by lane */
 static int nh_scalar_lanes(const nh_job *j, const v4 *x, const v4 *c, const v4 *u, v4 *xn, v4 *y,
@@ -369,7 +371,7 @@ static void *nh_work(void *p) {
   casadi_int *iw = malloc((sz_iw + 1) * sizeof(*iw));
   casadi_real *w = malloc((sz_w + 1) * sizeof(*w));
   double *buf = malloc((2 * nx + 2 * nc + nu + ny + 1) * sizeof(double));
-  v4 *mem = aligned_alloc(32, 32 * (2 * nx + nc + nu + ny + 1));
+  v4 *mem = aligned_alloc(8 * NL, 8 * NL * (2 * nx + nc + nu + ny + 1));
   if (!arg || !res || !iw || !w || !buf || !mem) { j->status = 2; goto done; }
   v4 *x = mem, *xn = x + nx, *c = xn + nx, *u = c + nc, *y = u + nu;
 #ifndef NH_NO_LANES
@@ -395,15 +397,15 @@ static void *nh_work(void *p) {
       nh_lane_step_prologue(a, hoist);
     }
 #endif
-    v4 zero = {0, 0, 0, 0};
+    v4 zero = {0};
     v4 iae = zero, iae_c = zero, ss = zero, ss_c = zero, ss2 = zero, ss2_c = zero, var = zero, var_c = zero;
     v4 emax = zero - __builtin_inf(), e_prev = zero, e_fin = zero, tp0 = zero, tp1 = zero;
-    v4i dead = {0, 0, 0, 0};
+    v4i dead = {0};
     v4 divk = zero - 1;
     for (long k = 0; k < j->n_rows; ++k) {
       const double *Uk = j->U + k * nu;
       double kd = (double)k;
-      for (long i = 0; i < nu; ++i) u[i] = (v4){Uk[i], Uk[i], Uk[i], Uk[i]};
+      for (long i = 0; i < nu; ++i) u[i] = zero + Uk[i];
       u[u_pay] = nh_pick(kd >= kp, zero + 1, zero);
       u[u_fric] = nh_pick(kd >= kf, zero + 1, zero);
 #ifndef NH_NO_LANES
@@ -416,7 +418,7 @@ static void *nh_work(void *p) {
       if (nh_scalar_lanes(j, x, c, u, xn, y, arg, res, iw, w, buf)) { j->status = 1; goto done; }
       v4 *t = x; x = xn; xn = t;
       /* divergence (rule of toolbox.sim.result) */
-      v4i bad = {0, 0, 0, 0};
+      v4i bad = {0};
       for (long i = 0; i < ny; ++i) {
         if (i == y_tau || i == y_tau + 1) continue;
         bad |= ~(nh_abs(y[i]) <= big);
@@ -451,7 +453,9 @@ static void *nh_work(void *p) {
       } else {
         e_fin = e;
       }
-      if (dead[0] && dead[1] && dead[2] && dead[3]) break;
+      int all_dead = 1;
+      for (int l = 0; l < NL; ++l) all_dead &= dead[l] != 0;
+      if (all_dead) break;
     }
     for (int l = 0; l < NL; ++l) {
       if (r0 + l >= j->n_runs) break;
@@ -516,7 +520,7 @@ def compile_metrics_library(step: ca.Function, so_path: Path, *, compiler: str =
     :func:`~toolbox.sim.lanes.emit_lane_kernel` (default
     :data:`~toolbox.sim.lanes.CAMPAIGN_KERNEL`; the bench builds variants).  Atomic like
     :func:`compile_loop_library`."""
-    from toolbox.sim.lanes import CAMPAIGN_KERNEL, LANE_CFLAGS, LANE_PRELUDE, emit_lane_kernel
+    from toolbox.sim.lanes import CAMPAIGN_KERNEL, LANE_CFLAGS, LANE_PRELUDE, WIDE_PRELUDE, emit_lane_kernel
 
     so_path = Path(so_path)
     so_path.parent.mkdir(parents=True, exist_ok=True)
@@ -525,7 +529,7 @@ def compile_metrics_library(step: ca.Function, so_path: Path, *, compiler: str =
         gen = ca.CodeGenerator("nhbot_step.c", {"with_header": True})
         gen.add(step)
         gen.generate(tmp + os.sep)
-        header = ["#include <math.h>", LANE_PRELUDE]
+        header = ["#include <math.h>", LANE_PRELUDE, WIDE_PRELUDE]
         if lanes:
             header += ["#ifndef NH_NO_LANES", "#pragma GCC push_options", '#pragma GCC target("avx2")',
                        emit_lane_kernel(step, "nh_lane_step", **(kernel or CAMPAIGN_KERNEL)).source,

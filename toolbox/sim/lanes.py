@@ -49,12 +49,13 @@ relative.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["CAMPAIGN_KERNEL", "LANES", "LANE_CFLAGS", "LANE_PRELUDE", "Instr", "LaneError", "LaneKernel", "emit_lane_function",
+__all__ = ["CAMPAIGN_KERNEL", "LANES", "LANE_CFLAGS", "LANE_PRELUDE", "Instr", "LaneError", "LaneKernel", "WIDE_PRELUDE", "emit_lane_function",
            "emit_lane_kernel", "emitter_digest", "levels", "program"]
 
 LANES = 4
@@ -63,7 +64,7 @@ LANE_CFLAGS: tuple[str, ...] = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
 #: how the campaign driver (:data:`toolbox.sim.cloop.METRICS_DRIVER_SOURCE`) emits the closed-loop
 #: step ``(x, c, u) -> (x_next, c_next, y)`` (:func:`emit_lane_kernel`): ``c`` (parameters, gains)
 #: is constant over a run, ``u`` (the stream row) over a step, ``c_next`` is not written
-CAMPAIGN_KERNEL = {"run_inputs": (1,), "step_inputs": (2,), "skip_outputs": (1,), "reciprocals": True}
+CAMPAIGN_KERNEL = {"run_inputs": (1,), "step_inputs": (2,), "skip_outputs": (1,), "reciprocals": True, "width": 4}
 
 
 class LaneError(ValueError):
@@ -95,6 +96,42 @@ static inline v4d nh_fmin(v4d a, v4d b) { return nh_sel(b != b, a, nh_sel(a < b,
 static inline v4d nh_fmax(v4d a, v4d b) { return nh_sel(b != b, a, nh_sel(a > b, a, b)); }
 #define NH_LANEWISE1(f, a) ((v4d){f((a)[0]), f((a)[1]), f((a)[2]), f((a)[3])})
 #define NH_LANEWISE2(f, a, b) ((v4d){f((a)[0], (b)[0]), f((a)[1], (b)[1]), f((a)[2], (b)[2]), f((a)[3], (b)[3])})
+#pragma GCC pop_options
+#endif
+"""
+
+#: two AVX2 registers per value (``width=8`` of :func:`emit_lane_kernel`): gcc splits every op of
+#: the 64-byte vectors into two independent 256-bit ops (the same op on each half: the same
+#: results per run), so two groups of 4 runs overlap in the core's pipelines; the libmvec calls
+#: are made on each half.  Needs :data:`LANE_PRELUDE` before it.
+WIDE_PRELUDE = r"""
+typedef double v8d __attribute__((vector_size(64)));
+typedef long long v8l __attribute__((vector_size(64)));
+#define NH_SPLAT8(a) ((v8d){(a), (a), (a), (a), (a), (a), (a), (a)})
+#ifndef NH_NO_LANES
+#pragma GCC push_options
+#pragma GCC target("avx2")
+#define NH8_LO(a) __builtin_shufflevector((a), (a), 0, 1, 2, 3)
+#define NH8_HI(a) __builtin_shufflevector((a), (a), 4, 5, 6, 7)
+#define NH8_CAT(l, h) __builtin_shufflevector((l), (h), 0, 1, 2, 3, 4, 5, 6, 7)
+#define NH8_V1(f) static inline v8d nh8_##f(v8d a) { \
+    const v4d l = _ZGVdN4v_##f(NH8_LO(a)), h = _ZGVdN4v_##f(NH8_HI(a)); return NH8_CAT(l, h); }
+#define NH8_V2(f) static inline v8d nh8_##f(v8d a, v8d b) { \
+    const v4d l = _ZGVdN4vv_##f(NH8_LO(a), NH8_LO(b)), h = _ZGVdN4vv_##f(NH8_HI(a), NH8_HI(b)); return NH8_CAT(l, h); }
+NH8_V1(sin) NH8_V1(cos) NH8_V1(tan) NH8_V1(tanh) NH8_V1(exp) NH8_V1(log) NH8_V1(atan) NH8_V1(asin) NH8_V1(acos)
+NH8_V1(sinh) NH8_V1(cosh) NH8_V1(log1p) NH8_V1(expm1) NH8_V1(erf) NH8_V2(pow) NH8_V2(atan2)
+static inline v8d nh8_sel(v8l m, v8d a, v8d b) { return (v8d)((m & (v8l)a) | (~m & (v8l)b)); }
+static inline v8d nh8_b2d(v8l m) { return (v8d)(m & (v8l)NH_SPLAT8(1.0)); }
+static inline v8d nh8_fabs(v8d a) { return (v8d)((v8l)a & ((v8l){0} + 0x7fffffffffffffffLL)); }
+static inline v8d nh8_sqrt(v8d a) {
+  const v4d l = __builtin_ia32_sqrtpd256(NH8_LO(a)), h = __builtin_ia32_sqrtpd256(NH8_HI(a)); return NH8_CAT(l, h); }
+static inline v8d nh8_sign(v8d a) { return nh8_sel(a < 0, NH_SPLAT8(-1.0), nh8_sel(a > 0, NH_SPLAT8(1.0), a)); }
+static inline v8d nh8_fmin(v8d a, v8d b) { return nh8_sel(b != b, a, nh8_sel(a < b, a, b)); }
+static inline v8d nh8_fmax(v8d a, v8d b) { return nh8_sel(b != b, a, nh8_sel(a > b, a, b)); }
+#define NH8_LANEWISE1(f, a) ((v8d){f((a)[0]), f((a)[1]), f((a)[2]), f((a)[3]), f((a)[4]), f((a)[5]), f((a)[6]), \
+                                   f((a)[7])})
+#define NH8_LANEWISE2(f, a, b) ((v8d){f((a)[0], (b)[0]), f((a)[1], (b)[1]), f((a)[2], (b)[2]), f((a)[3], (b)[3]), \
+                                      f((a)[4], (b)[4]), f((a)[5], (b)[5]), f((a)[6], (b)[6]), f((a)[7], (b)[7])})
 #pragma GCC pop_options
 #endif
 """
@@ -251,8 +288,15 @@ class LaneKernel:
     reciprocals: int
 
 
+def _widen(src: str) -> str:
+    """The 4-run lane code ``src`` over :data:`WIDE_PRELUDE`'s 8-run vectors (the same op per run)."""
+    src = src.replace("v4d", "v8d").replace("NH_SPLAT(", "NH_SPLAT8(").replace("NH_LANEWISE", "NH8_LANEWISE")
+    src = re.sub(r"\b_ZGVdN4vv?_(\w+)\(", r"nh8_\1(", src)
+    return re.sub(r"\bnh_(sel|b2d|fabs|sqrt|sign|fmin|fmax)\(", r"nh8_\1(", src)
+
+
 def emit_lane_kernel(fn: ca.Function, name: str, *, run_inputs: tuple[int, ...], step_inputs: tuple[int, ...] = (),
-                     skip_outputs: tuple[int, ...] = (), reciprocals: bool = True) -> LaneKernel:
+                     skip_outputs: tuple[int, ...] = (), reciprocals: bool = True, width: int = 4) -> LaneKernel:
     """The lane form of ``fn`` with its run-constant work hoisted into a prologue (run once per
     group of 4 runs) by a dependency analysis on the instruction list (:func:`levels`):
 
@@ -264,7 +308,11 @@ def emit_lane_kernel(fn: ca.Function, name: str, *, run_inputs: tuple[int, ...],
       ``a / d`` in the last bits (<= 1.5 ulp apart, two roundings instead of one); the same
       IEEE results otherwise for every finite ``d`` of normal size, zeros, infinities and NaN.
 
-    Outputs in ``skip_outputs`` are not written (``res[i]`` may be NULL)."""
+    Outputs in ``skip_outputs`` are not written (``res[i]`` may be NULL).  ``width``: runs per
+    value, 4 (``v4d``, one AVX2 register) or 8 (``v8d`` of :data:`WIDE_PRELUDE`, two registers:
+    the same operations per run, so the same results; ``#define <NAME>_WIDTH`` says which)."""
+    if width not in (4, 8):
+        raise ValueError(f"width must be 4 or 8, got {width!r}")
     prog = program(fn)
     lev = levels(prog, run_inputs, step_inputs)
     uses: dict[str, int] = {}
@@ -338,7 +386,10 @@ def emit_lane_kernel(fn: ca.Function, name: str, *, run_inputs: tuple[int, ...],
         step.append(f"  const v4d {ins.var} = {_expr(ins, ref)};")
     step += ["  (void)h;", "}"]
     n = max(1, len(slot))
-    src = f"#define {name.upper()}_HOISTED {n}\n" + "\n".join(pro) + "\n" + "\n".join(step) + "\n"
+    src = "\n".join(pro) + "\n" + "\n".join(step) + "\n"
+    if width == 8:
+        src = _widen(src)
+    src = f"#define {name.upper()}_HOISTED {n}\n#define {name.upper()}_WIDTH {width}\n" + src
     n_recip = sum(1 for ins in prog if ins.op == "OP_DIV" and ins.args[1] in recip and lev[ins.var] > 0)
     return LaneKernel(src, len(slot), counts, before, n_recip)
 
