@@ -12,6 +12,8 @@ from pathlib import Path
 
 from toolbox.studies.bench import ROUTES
 
+from toolbox.report.bench_floor import floor_lines, floor_markdown
+
 __all__ = ["OWNED_FILES", "COST_FILE", "bench_outputs", "render_markdown", "render_table", "write_outputs",
            "cost_rows", "cost_table", "cost_markdown", "write_cost"]
 
@@ -276,6 +278,7 @@ def campaign_table(doc: dict) -> list[str]:
     for key, t in c.get("targets", {}).items():
         shown, relation, target = _target_parts(key, t)
         lines.append(f"{key}: {shown} (target {relation} {target}: {'met' if t['met'] else 'MISSED'})")
+    lines += floor_lines(c.get("floor"))
     return lines
 
 
@@ -327,6 +330,7 @@ def campaign_markdown(doc: dict) -> list[str]:
                        f"{'-' if tm is None else f'{tm / 2**20:.1f} MiB'} | {m['seconds']:.3g} |")
     out += _campaign_memory_markdown(c.get("campaign_memory"))
     out += _dask_markdown(c.get("dask"))
+    out += floor_markdown(c.get("floor"))
     return out
 
 

@@ -23,7 +23,8 @@ and the peak memory of metrics-only campaigns of growing size (:func:`memory_pro
 in a fresh interpreter), and of ``run_campaign`` itself at the largest of them and 10x it
 (:func:`campaign_memory`: 10^5 and 10^6 runs with the bench's defaults; issue 11's target
 is <= 300 MiB at 10^6), and a Dask ``LocalCluster`` of two workers against the local threads on
-the same 10^4-run campaign (:func:`dask_versus_local`; target: within 15 %).  The machine's load
+the same 10^4-run campaign (:func:`dask_versus_local`; target: within 15 %), and the engine against the floor of its own
+step and a hand-vectorised C peer (:mod:`toolbox.studies.floor_bench`, under ``floor``).  The machine's load
 (``os.getloadavg``) before and after.
 """
 from __future__ import annotations
@@ -191,6 +192,12 @@ def campaign_routes(settings, scn, *, repeats: int = 5, memory_runs: tuple[int, 
         targets["numba_over_lanes"] = {"target": CAMPAIGN_TARGETS["numba_over_lanes"],
                                        "measured": ratios["numba_over_lanes"],
                                        "met": ratios["numba_over_lanes"] >= CAMPAIGN_TARGETS["numba_over_lanes"]}
+    from toolbox.studies.floor_bench import floor_routes
+
+    try:
+        floor = floor_routes(settings, scn, repeats=repeats, progress=say)
+    except Exception as exc:  # noqa: BLE001 - optional like the others: the bench reports why it is missing
+        floor = {"error": f"{type(exc).__name__}: {exc}"}
     campaign_mem = campaign_memory(memory_runs, memory_T, say) if memory_runs else None
     dask_cmp = dask_versus_local(dask_runs, say=say) if dask_runs else None
     if dask_cmp is not None and "ratio_median" in dask_cmp:
@@ -213,7 +220,7 @@ def campaign_routes(settings, scn, *, repeats: int = 5, memory_runs: tuple[int, 
             "runs_per_minute": {"lanes_call": 60.0 / (lanes_step * rows),
                                 "simulate_metrics": 60.0 / (routes["simulate_metrics"]["seconds_per_step"] * rows)},
             "targets": targets, "agreement": agreement, "memory": memory, "campaign_memory": campaign_mem,
-            "dask": dask_cmp,
+            "dask": dask_cmp, "floor": floor,
             "step_function": prep.plan.name,
             "loadavg": {"before": load_before, "after": _loadavg()}}
 

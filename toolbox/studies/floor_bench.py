@@ -200,7 +200,9 @@ def floor_routes(settings, scn, *, repeats: int = 5, progress=None) -> dict[str,
             return {"error": f"the lane engine does not run here (lanes = {lib.lanes}): no floor to compare",
                     "counts": counts}
         dt = scn.dt
-        iters = 20_000
+        # the floor kernels run as long as an engine call (its groups of 4 runs x rows): the same
+        # exposure to the machine's load
+        iters = -(-X0.shape[0] // 4) * U.shape[0]
         samples: dict[str, list[float]] = {k: [] for k in ("floor", "floor_exact", *libs)}
         unit: dict[str, list[float]] = {k: [] for k in kinds if k.startswith("nh_only_")}
         outs = {k: v.run(X0, C, U, EV, cols, dt, k_half, 1) for k, v in libs.items()}  # warm-up
@@ -215,7 +217,7 @@ def floor_routes(settings, scn, *, repeats: int = 5, progress=None) -> dict[str,
             samples["floor_exact"].append(_per_iter(floors.nh_floor_exact, iters) / 4)
             for k in unit:
                 n_ops = kinds[k][0] + kinds[k][1] + sum(kinds[k][3].values())
-                unit[k].append(_per_iter(getattr(floors, k), 2000) / n_ops)
+                unit[k].append(_per_iter(getattr(floors, k), max(1000, iters // 50)) / n_ops)
     med = {k: statistics.median(v) for k, v in samples.items()}
     low = {k: min(v) for k, v in samples.items()}
     throughput = {k.removeprefix("nh_only_"): statistics.median(v) for k, v in unit.items()}
