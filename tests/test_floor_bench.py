@@ -57,3 +57,34 @@ def test_floor_section_runs_on_a_tiny_case():
     assert out["ratio"] > 0 and set(out["seconds_per_step"]) >= {"floor", "engine", "engine_exact", "engine_w8"}
     assert any("engine / floor" in line for line in floor_lines(out))
     assert any("Engine floor" in line for line in floor_markdown(out))
+
+
+@needs_gcc
+def test_hand_peer_agrees_with_the_campaign_engine(tmp_path):
+    """The hand-written AVX2 loop against the engine on the bench's configuration (the paper's nn loop
+    with the tanh term), cut to 0.5 s with the friction step inside and one run carrying the payload
+    drop: an independent formulation, so agreement to rounding, not bit for bit."""
+    import numpy as np
+
+    from toolbox.model.scenario import load_scenario
+    from toolbox.sim.steps import metrics_function
+    from toolbox.studies.bench import BenchSettings
+    from toolbox.studies.campaign_bench import _inputs
+    from toolbox.studies.hand_peer import HandPeer
+
+    scn = load_scenario("line").with_overrides({"T": 0.5, "friction.step.time": 0.2})
+    prep, X0, C, U, EV, cols, k_half, _ = _inputs(BenchSettings(batch_runs=6), scn)
+    assert prep.plan.name.startswith("step_nn_tanh_paper_reduced_paper")
+    C = C.copy()
+    C[2, 25:30] = C[2, 20:25] * [1.4, 1.2, 1.0, 1.0, 1.0]  # run 2: heavier after its payload drop at row 300
+    EV = EV.copy()
+    EV[2, 0] = 300
+    lib, _ = metrics_function(prep.plan, prep.controller)
+    want = lib.run(X0, C, U, EV, cols, scn.dt, k_half, 1)
+    peer = HandPeer(tmp_path)
+    got = peer.run(X0, C, U, EV, scn.dt)
+    assert np.all(want[:, 6] < 0) and np.all(got[:, 2] < 0)  # no divergence
+    np.testing.assert_allclose(got[:, 1], want[:, 1], rtol=1e-12)  # IAE
+    np.testing.assert_allclose(got[:, 0], want[:, 0], rtol=0, atol=1e-12)  # final error, m
+    EV[2, 0] = U.shape[0] + 1  # never: the payload drop did move run 2 (the comparison sees it)
+    assert abs(peer.run(X0, C, U, EV, scn.dt)[2, 1] - got[2, 1]) > 1e-9

@@ -26,6 +26,8 @@ Measured in the same process, alternating, one thread, on the bench's runs (the 
 ``engine_w8``      the engine's step on 8 runs per value (two AVX2 registers, ``width=8``: the
                    same results, two independent groups for the core to overlap; measured
                    slower here, kept as the evidence)
+``peer``           the hand-vectorised AVX2 C of the same loop (:mod:`toolbox.studies.hand_peer`,
+                   IAE and final error only), when the bench's loop is the one it is written for
 ``ratio``          engine / floor, of the minima over the repeats (the least disturbed on a
                    shared machine; ``ratio_median`` beside it); issue 22's target: <= 1.2
 """
@@ -196,6 +198,11 @@ def floor_routes(settings, scn, *, repeats: int = 5, progress=None) -> dict[str,
             compile_metrics_library(step, so, step_cflags=tuple(f for f in STEP_CFLAGS if f != "-shared"),
                                     kernel=kernel)
             libs[name] = MetricsLibrary(so, lib.sizes)
+        peer = None
+        if prep.plan.name.startswith("step_nn_tanh_paper_reduced_paper"):  # the loop the peer is written for
+            from toolbox.studies.hand_peer import HandPeer
+
+            peer = HandPeer(tmp)
         if any(v.lanes < 4 for v in libs.values()):
             return {"error": f"the lane engine does not run here (lanes = {lib.lanes}): no floor to compare",
                     "counts": counts}
@@ -203,9 +210,11 @@ def floor_routes(settings, scn, *, repeats: int = 5, progress=None) -> dict[str,
         # the floor kernels run as long as an engine call (its groups of 4 runs x rows): the same
         # exposure to the machine's load
         iters = -(-X0.shape[0] // 4) * U.shape[0]
-        samples: dict[str, list[float]] = {k: [] for k in ("floor", "floor_exact", *libs)}
+        samples: dict[str, list[float]] = {k: [] for k in ("floor", "floor_exact", *libs,
+                                                            *(("peer",) if peer is not None else ()))}
         unit: dict[str, list[float]] = {k: [] for k in kinds if k.startswith("nh_only_")}
         outs = {k: v.run(X0, C, U, EV, cols, dt, k_half, 1) for k, v in libs.items()}  # warm-up
+        peer_out = peer.run(X0, C, U, EV, dt) if peer is not None else None
         floors.nh_floor(1000)
         say(f"floor: {repeats} alternating rounds of the engines and the floor kernels (1 thread)")
         for _ in range(repeats):  # alternating: the machine's load moves all alike
@@ -213,6 +222,10 @@ def floor_routes(settings, scn, *, repeats: int = 5, progress=None) -> dict[str,
                 t0 = time.perf_counter()
                 v.run(X0, C, U, EV, cols, dt, k_half, 1)
                 samples[k].append((time.perf_counter() - t0) / per)
+            if peer is not None:
+                t0 = time.perf_counter()
+                peer.run(X0, C, U, EV, dt)
+                samples["peer"].append((time.perf_counter() - t0) / per)
             samples["floor"].append(_per_iter(floors.nh_floor, iters) / 4)
             samples["floor_exact"].append(_per_iter(floors.nh_floor_exact, iters) / 4)
             for k in unit:
@@ -226,6 +239,16 @@ def floor_routes(settings, scn, *, repeats: int = 5, progress=None) -> dict[str,
     # minima: the least disturbed of the repeats (the machine is shared); medians beside them
     ratio = low["engine"] / low["floor"]
     iae = outs["engine_exact"][:, 1]
+    agreement = {"engine_vs_exact_iae_max_rel": float(np.max(np.abs(outs["engine"][:, 1] - iae) / np.abs(iae))),
+                 "engine_vs_exact_final_max_abs": float(np.max(np.abs(outs["engine"][:, 0]
+                                                                     - outs["engine_exact"][:, 0]))),
+                 "engine_equals_w8": bool(np.array_equal(outs["engine"], outs["engine_w8"]))}
+    if peer_out is not None:
+        ok = outs["engine"][:, 6] < 0  # runs that did not diverge
+        ref = outs["engine"][ok]
+        agreement.update(peer_iae_max_rel=float(np.max(np.abs(peer_out[ok, 1] - ref[:, 1]) / np.abs(ref[:, 1]))),
+                         peer_final_max_abs=float(np.max(np.abs(peer_out[ok, 0] - ref[:, 0]))),
+                         peer_same_divergence=bool(np.array_equal(peer_out[:, 2] < 0, ok)))
     return {
         "runs": int(X0.shape[0]), "rows_per_run": int(U.shape[0]), "threads": 1, "repeats": repeats,
         "step_function": prep.plan.name, "robust": settings.robust,
@@ -240,10 +263,8 @@ def floor_routes(settings, scn, *, repeats: int = 5, progress=None) -> dict[str,
         "ratio_exact": low["engine_exact"] / low["floor_exact"],
         "speedup_over_exact": low["engine_exact"] / low["engine"], "lanes": lib.lanes,
         "target": {"target": FLOOR_TARGET, "measured": ratio, "met": ratio <= FLOOR_TARGET},
-        "agreement": {"engine_vs_exact_iae_max_rel": float(np.max(np.abs(outs["engine"][:, 1] - iae) / np.abs(iae))),
-                      "engine_vs_exact_final_max_abs": float(np.max(np.abs(outs["engine"][:, 0]
-                                                                          - outs["engine_exact"][:, 0]))),
-                      "engine_equals_w8": bool(np.array_equal(outs["engine"], outs["engine_w8"]))},
+        "agreement": agreement, "peer": "toolbox.studies.hand_peer" if peer_out is not None else
+        f"not run: the hand peer is written for the paper model's nn loop with the tanh term, not {prep.plan.name}",
         "engine_key": meta.get("key"),
         "loadavg": {"before": load_before, "after": _loadavg()},
     }
