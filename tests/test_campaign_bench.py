@@ -36,6 +36,10 @@ def test_section_without_numba_says_so_and_renders(monkeypatch):
     assert "numba not installed" in table and "campaign engine" in table
     md = "\n".join(RB.campaign_markdown(_doc(c)))
     assert "## Campaign engines" in md and "numba not installed" in md
+    # the floor section (issue 22) rides along: the engine against its floor, and the hand peer
+    f = c["floor"]
+    assert "error" not in f and f["ratio"] > 0 and f["agreement"]["peer_iae_max_rel"] <= 1e-12
+    assert "engine / floor" in table and "hand-vectorised" in table and "## Engine floor" in md
     assert RB.campaign_table({}) == [] and RB.campaign_markdown({"campaign": {}}) == []
     assert "boom" in "\n".join(RB.campaign_markdown(_doc({"error": "RuntimeError: boom"})))
 

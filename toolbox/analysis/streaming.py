@@ -25,7 +25,9 @@ Engines (``metrics_engine``)
 ----------------------------
 ``'lanes'`` (default with a C compiler)  the campaign engine: the closed-loop step emitted
     lane-wise (:mod:`toolbox.sim.lanes`, 4 runs per AVX2 register, glibc libmvec for
-    sin/cos/tanh) in the C driver :data:`toolbox.sim.cloop.METRICS_DRIVER_SOURCE`, which
+    sin/cos/tanh; its run-constant work in a per-run prologue and divisions by run- or
+    step-constants as multiplications by a reciprocal: last bits move, issue 22) in the C
+    driver :data:`toolbox.sim.cloop.METRICS_DRIVER_SOURCE`, which
     accumulates the metrics per run while it integrates and stores no trajectory; memory
     grows with the runs (a few hundred bytes of constants and results each), not with the
     steps.  Where the CPU lacks AVX2 (checked at run time) or the lane form cannot be

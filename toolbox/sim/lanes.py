@@ -41,7 +41,8 @@ otherwise runs the CasADi-generated scalar step lane by lane.
 
 Agreement measured: every exact op equals CasADi's generated scalar C bit for bit,
 signed zeros and NaN included, and the libmvec ops are within 4 ulp of libm
-(tests/test_lanes.py); the campaign metrics of the lane engine equal ``compute_metrics``
+(tests/test_lanes.py); the prologue changes no bit and a reciprocal moves a quotient by <= 2
+ulp (tests/test_lanes.py, on a toy step with run- and step-constant divisors); the campaign metrics of the lane engine equal ``compute_metrics``
 on the scalar engine's trajectory to <= 1e-12 relative (the final error, a ~1e-4 m
 difference of O(1) positions, to <= 1e-13 absolute: tests/test_streaming.py); the IAE of
 the bench's 64 runs of the 20 s line scenario differs from the scalar driver's by <= 3e-15
