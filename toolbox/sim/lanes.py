@@ -289,6 +289,29 @@ class LaneKernel:
     reciprocals: int
 
 
+_VALUE = re.compile(r"\b((?:r_)?t\d+)\b")
+_MEMORY = re.compile(r"\b((?:arg\[\d+\]|h)\[\d+\])")
+
+
+def _two_groups(step: list[str]) -> str:
+    """The 4-run step ``step`` (header, statements, footer) over 8 runs as two interleaved
+    4-run groups: every statement twice, on the low and the high half (``t_a``, ``t_b``) of
+    the ``v8d`` inputs, one after the other, so the core has two independent chains to
+    overlap; the halves meet again in the outputs.  The same operations per run."""
+    out = [_widen(step[0])]
+    for line in step[1:-2]:
+        if line.startswith("  res["):
+            target, value = line[2:-1].split(" = ")
+            if _VALUE.fullmatch(value):
+                out.append(f"  {target} = NH8_CAT({value}_a, {value}_b);")
+            else:
+                out.append(f"  {target} = {value};")
+            continue
+        for half, pick in (("a", "NH8_LO"), ("b", "NH8_HI")):
+            out.append(_MEMORY.sub(rf"{pick}(\1)", _VALUE.sub(rf"\1_{half}", line)))
+    return "\n".join(out + step[-2:])
+
+
 def _widen(src: str) -> str:
     """The 4-run lane code ``src`` over :data:`WIDE_PRELUDE`'s 8-run vectors (the same op per run)."""
     src = src.replace("v4d", "v8d").replace("NH_SPLAT(", "NH_SPLAT8(").replace("NH_LANEWISE", "NH8_LANEWISE")
@@ -387,9 +410,10 @@ def emit_lane_kernel(fn: ca.Function, name: str, *, run_inputs: tuple[int, ...],
         step.append(f"  const v4d {ins.var} = {_expr(ins, ref)};")
     step += ["  (void)h;", "}"]
     n = max(1, len(slot))
-    src = "\n".join(pro) + "\n" + "\n".join(step) + "\n"
     if width == 8:
-        src = _widen(src)
+        src = _widen("\n".join(pro)) + "\n" + _two_groups(step) + "\n"
+    else:
+        src = "\n".join(pro) + "\n" + "\n".join(step) + "\n"
     src = f"#define {name.upper()}_HOISTED {n}\n#define {name.upper()}_WIDTH {width}\n" + src
     n_recip = sum(1 for ins in prog if ins.op == "OP_DIV" and ins.args[1] in recip and lev[ins.var] > 0)
     return LaneKernel(src, len(slot), counts, before, n_recip)

@@ -23,9 +23,11 @@ Measured in the same process, alternating, one thread, on the bench's runs (the 
                    run-step, threads = 1
 ``engine_exact``   the same driver with the run-constant work hoisted but every division kept
                    (``reciprocals=False``: bit-identical to the engine before the hoisting)
-``engine_w8``      the engine's step on 8 runs per value (two AVX2 registers, ``width=8``: the
-                   same results, two independent groups for the core to overlap; measured
-                   slower here, kept as the evidence)
+``engine_w8``      the engine's step on 8 runs per value (``width=8``: two groups of 4 runs
+                   interleaved statement by statement, the same results): two independent
+                   chains for the core to overlap.  Measured slower here (more values live
+                   across each libmvec call, which clobbers every vector register, and the
+                   driver's 64-byte vectors lower badly under AVX2): kept as the evidence
 ``peer``           the hand-vectorised AVX2 C of the same loop (:mod:`toolbox.studies.hand_peer`,
                    IAE and final error only), when the bench's loop is the one it is written for
 ``ratio``          engine / floor, of the minima over the repeats (the least disturbed on a
