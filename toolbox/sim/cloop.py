@@ -267,7 +267,8 @@ class LoopLibrary:
 # --------------------------------------------------------------------------- streaming metrics
 
 #: The campaign driver: 4 runs per AVX2 register (the lane step ``nh_lane_step`` emitted by
-#: :mod:`toolbox.sim.lanes`), metrics accumulated per run while it integrates, no trajectory.
+#: :func:`toolbox.sim.lanes.emit_lane_kernel`, its run-constant work done once per group of 4 runs
+#: by ``nh_lane_step_prologue``), metrics accumulated per run while it integrates, no trajectory.
 #: Without AVX2 at run time (or compiled with ``-DNH_NO_LANES``) each lane runs the
 #: CasADi-generated scalar step ``STEP`` (bit-identical to :data:`DRIVER_SOURCE`'s runs).
 #: Contract (``nhbot_metrics``)::
@@ -301,10 +302,15 @@ METRICS_DRIVER_SOURCE = r"""
 #define STEP_WORK NHBOT_CAT(STEP, _work)
 #define STEP_SP_IN NHBOT_CAT(STEP, _sparsity_in)
 #define STEP_SP_OUT NHBOT_CAT(STEP, _sparsity_out)
+#ifdef NH_LANE_STEP_WIDTH
+#define NL NH_LANE_STEP_WIDTH
+#else
 #define NL 4
+#endif
 
-typedef double v4 __attribute__((vector_size(32)));
-typedef long long v4i __attribute__((vector_size(32)));
+/* NL runs per value (4: one AVX2 register, 8: two) */
+typedef double v4 __attribute__((vector_size(8 * NL)));
+typedef long long v4i __attribute__((vector_size(8 * NL)));
 
 typedef struct {
   long n_rows, n_runs, nx, nc, nu, ny, k_half;
@@ -331,10 +337,7 @@ static inline v4 nh_kahan(v4 s, v4 *c, v4 v) {
   return t;
 }
 static inline v4 nh_pick(v4i m, v4 a, v4 b) { return (v4)((m & (v4i)a) | (~m & (v4i)b)); }
-static inline v4 nh_abs(v4 a) {
-  return (v4)((v4i)a & (v4i){0x7fffffffffffffffLL, 0x7fffffffffffffffLL, 0x7fffffffffffffffLL,
-                             0x7fffffffffffffffLL});
-}
+static inline v4 nh_abs(v4 a) { return (v4)((v4i)a & ((v4i){0} + 0x7fffffffffffffffLL)); }
 
 /* one step of the 4 lanes, with the scalar CasADi step, lane by lane */
 static int nh_scalar_lanes(const nh_job *j, const v4 *x, const v4 *c, const v4 *u, v4 *xn, v4 *y,
@@ -368,9 +371,12 @@ static void *nh_work(void *p) {
   casadi_int *iw = malloc((sz_iw + 1) * sizeof(*iw));
   casadi_real *w = malloc((sz_w + 1) * sizeof(*w));
   double *buf = malloc((2 * nx + 2 * nc + nu + ny + 1) * sizeof(double));
-  v4 *mem = aligned_alloc(32, 32 * (2 * nx + nc + nu + ny + 1));
+  v4 *mem = aligned_alloc(8 * NL, 8 * NL * (2 * nx + nc + nu + ny + 1));
   if (!arg || !res || !iw || !w || !buf || !mem) { j->status = 2; goto done; }
   v4 *x = mem, *xn = x + nx, *c = xn + nx, *u = c + nc, *y = u + nu;
+#ifndef NH_NO_LANES
+  v4 hoist[NH_LANE_STEP_HOISTED];  /* the run-constant values of the lane step (its prologue) */
+#endif
   const double big = DBL_MAX, lim = 1e6, scale = 0x1p-600;
   for (;;) {
     long g = __atomic_fetch_add(j->next_group, 1, __ATOMIC_RELAXED);
@@ -385,28 +391,34 @@ static void *nh_work(void *p) {
       for (long i = 0; i < nc; ++i) c[i][l] = j->C[r * nc + i];
       kp[l] = (double)j->EV[3 * r]; kf[l] = (double)j->EV[3 * r + 1]; kev[l] = (double)j->EV[3 * r + 2];
     }
-    v4 zero = {0, 0, 0, 0};
+#ifndef NH_NO_LANES
+    if (j->lanes == NL) {
+      const v4 *a[3] = {x, c, u};
+      nh_lane_step_prologue(a, hoist);
+    }
+#endif
+    v4 zero = {0};
     v4 iae = zero, iae_c = zero, ss = zero, ss_c = zero, ss2 = zero, ss2_c = zero, var = zero, var_c = zero;
     v4 emax = zero - __builtin_inf(), e_prev = zero, e_fin = zero, tp0 = zero, tp1 = zero;
-    v4i dead = {0, 0, 0, 0};
+    v4i dead = {0};
     v4 divk = zero - 1;
     for (long k = 0; k < j->n_rows; ++k) {
       const double *Uk = j->U + k * nu;
       double kd = (double)k;
-      for (long i = 0; i < nu; ++i) u[i] = (v4){Uk[i], Uk[i], Uk[i], Uk[i]};
+      for (long i = 0; i < nu; ++i) u[i] = zero + Uk[i];
       u[u_pay] = nh_pick(kd >= kp, zero + 1, zero);
       u[u_fric] = nh_pick(kd >= kf, zero + 1, zero);
 #ifndef NH_NO_LANES
       if (j->lanes == NL) {
         const v4 *a[3] = {x, c, u};
         v4 *o[3] = {xn, NULL, y};
-        nh_lane_step(a, o);
+        nh_lane_step(a, o, hoist);
       } else
 #endif
       if (nh_scalar_lanes(j, x, c, u, xn, y, arg, res, iw, w, buf)) { j->status = 1; goto done; }
       v4 *t = x; x = xn; xn = t;
       /* divergence (rule of toolbox.sim.result) */
-      v4i bad = {0, 0, 0, 0};
+      v4i bad = {0};
       for (long i = 0; i < ny; ++i) {
         if (i == y_tau || i == y_tau + 1) continue;
         bad |= ~(nh_abs(y[i]) <= big);
@@ -441,7 +453,9 @@ static void *nh_work(void *p) {
       } else {
         e_fin = e;
       }
-      if (dead[0] && dead[1] && dead[2] && dead[3]) break;
+      int all_dead = 1;
+      for (int l = 0; l < NL; ++l) all_dead &= dead[l] != 0;
+      if (all_dead) break;
     }
     for (int l = 0; l < NL; ++l) {
       if (r0 + l >= j->n_runs) break;
@@ -495,14 +509,18 @@ _METRICS_COLUMNS = 8
 
 
 def compile_metrics_library(step: ca.Function, so_path: Path, *, compiler: str = "gcc",
-                            step_cflags: tuple[str, ...] = ("-O2", "-fPIC"), lanes: bool = True) -> Path:
+                            step_cflags: tuple[str, ...] = ("-O2", "-fPIC"), lanes: bool = True,
+                            kernel: dict | None = None) -> Path:
     """Compile ``step`` (CasADi's C, with ``step_cflags``: the scalar engine's flags, so the
     scalar fallback is bit-identical to it), its lane form (:mod:`toolbox.sim.lanes`) and
     :data:`METRICS_DRIVER_SOURCE` (with :data:`~toolbox.sim.lanes.LANE_CFLAGS` and
     ``-fno-math-errno``, which lets the driver's ``sqrt`` vectorise; it changes no value)
     into ``so_path`` (linked ``-lmvec -lm``).  ``lanes=False`` builds the scalar-only
-    variant (``-DNH_NO_LANES``, no libmvec).  Atomic like :func:`compile_loop_library`."""
-    from toolbox.sim.lanes import LANE_CFLAGS, LANE_PRELUDE, emit_lane_function
+    variant (``-DNH_NO_LANES``, no libmvec).  ``kernel``: the options of
+    :func:`~toolbox.sim.lanes.emit_lane_kernel` (default
+    :data:`~toolbox.sim.lanes.CAMPAIGN_KERNEL`; the bench builds variants).  Atomic like
+    :func:`compile_loop_library`."""
+    from toolbox.sim.lanes import CAMPAIGN_KERNEL, LANE_CFLAGS, LANE_PRELUDE, WIDE_PRELUDE, emit_lane_kernel
 
     so_path = Path(so_path)
     so_path.parent.mkdir(parents=True, exist_ok=True)
@@ -511,10 +529,11 @@ def compile_metrics_library(step: ca.Function, so_path: Path, *, compiler: str =
         gen = ca.CodeGenerator("nhbot_step.c", {"with_header": True})
         gen.add(step)
         gen.generate(tmp + os.sep)
-        header = ["#include <math.h>", LANE_PRELUDE]
+        header = ["#include <math.h>", LANE_PRELUDE, WIDE_PRELUDE]
         if lanes:
             header += ["#ifndef NH_NO_LANES", "#pragma GCC push_options", '#pragma GCC target("avx2")',
-                       emit_lane_function(step, "nh_lane_step", skip_outputs=(1,)), "#pragma GCC pop_options",
+                       emit_lane_kernel(step, "nh_lane_step", **(kernel or CAMPAIGN_KERNEL)).source,
+                       "#pragma GCC pop_options",
                        "#endif"]
         (Path(tmp) / "nhbot_lanes.h").write_text("\n".join(header) + "\n")
         driver = Path(tmp) / "nhbot_metrics.c"
