@@ -1,5 +1,6 @@
 # The two entry points of the project (see README):
-#   make study   regenerate the derivation and the comparative study into reports/
+#   make study   regenerate the derivation, the linearisation, the Lyapunov verification with its
+#                certificates, the comparative study and the no-slip section (MuJoCo) into reports/
 #   make test    run the test suite (everything)
 # Both create .venv/ and install the pinned dependencies (requirements.lock) on first use; the
 # commands run from the repository root (no install of the project itself is needed; `pip install .`
@@ -14,9 +15,9 @@ PYTHON ?= python3.11
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-# make verify CERTIFY=1 (or make study CERTIFY=1): also the interval certificates of L_dot <= 0 and
-# the ultimate bounds (verify --certify --ultimate, needs python-flint; CERTIFY_BUDGET boxes each)
-CERTIFY ?=
+# make verify / make study also write the interval certificates of L_dot <= 0 and the ultimate bounds
+# (verify --certify --ultimate, python-flint; CERTIFY_BUDGET boxes each; ~3-5 min); CERTIFY= skips them
+CERTIFY ?= 1
 CERTIFY_BUDGET ?= 2000
 VERIFY_ARGS := $(if $(CERTIFY),--certify --ultimate --budget $(CERTIFY_BUDGET))
 
@@ -36,6 +37,7 @@ study: derivation
 	$(PY) -m toolbox linearize --out reports/control --gains-study
 	$(PY) -m toolbox verify --out reports/lyapunov $(VERIFY_ARGS)
 	$(PY) -m toolbox study --out reports/paper-study $(if $(wildcard reports/bench/compute-cost.json),--cost reports/bench/compute-cost.json)
+	$(PY) -m toolbox study --plant mujoco --mu 1,0.3,0.1 --out reports/no-slip
 
 bench: $(STAMP)
 	$(PY) -m toolbox bench --out reports/bench
