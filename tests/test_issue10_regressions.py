@@ -120,8 +120,10 @@ def test_lqr_kinematic_names_the_reference_inputs():
     from toolbox.design.gains import lqr_kinematic_overrides
     from toolbox.model.scenario import load_scenario
 
-    sc = load_scenario("line").with_overrides({"reference.speed": 1e300})
-    with pytest.raises(UsageError, match=r"lqr-kinematic.*reference\.speed = 1e\+300"):
+    # 1e300 m/s is now refused by the scenario itself (not a physical speed); 1e-7 m/s is a legal scenario
+    # outside the LQR design's range (1e-6 <= v_r <= 1e6): the design names the reference's input
+    sc = load_scenario("line").with_overrides({"reference.speed": 1e-7})
+    with pytest.raises(UsageError, match=r"lqr-kinematic.*reference\.speed = 1e-07"):
         lqr_kinematic_overrides(sc)
 
 

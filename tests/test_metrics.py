@@ -291,7 +291,7 @@ def test_compute_metrics_equals_the_metric_functions_on_simulator_results():
            "max_position_error_after_event": max_position_error_after_event, "rms_wheel_torque": rms_wheel_torque,
            "torque_variation_rate": torque_variation_rate, "diverged": diverged, "diverged_at": diverged_at,
            "weights_final": weights_final}
-    for over in ({}, {"gains.k1": 1e5}):  # a complete run, and one that diverges
+    for over in ({}, {"params.m": 1e-4, "params.I": 1e-4}):  # a complete run, and one that diverges (K4/m: RK4 unstable)
         res = simulate(scenario="ellipse", controller="nn", overrides={"T": 2.0, "payload.time": 1.0, **over})
         m = compute_metrics(res)
         assert m == {k: f(res) for k, f in fns.items()}
@@ -303,7 +303,7 @@ def test_compute_metrics_batch_equals_one_by_one():
     from toolbox.sim.simulate import simulate_batch
 
     results = simulate_batch(scenario="ellipse", controller="nn", overrides={"T": 1.5, "payload.time": 1.0},
-                             variations=[{}, {"params.m": 12.0}, {"gains.k1": 1e5}], threads=2)
+                             variations=[{}, {"params.m": 12.0}, {"params.m": 1e-4, "params.I": 1e-4}], threads=2)
     one_by_one = [compute_metrics(r) for r in results]
     assert compute_metrics_batch(results, threads=2) == one_by_one
     assert compute_metrics_batch(results, threads=1) == one_by_one

@@ -81,7 +81,7 @@ SIM_CASES = {
     "line": {"T": 2.0, "friction.step.time": 1.0},          # the friction step as an event
     "circle": {"T": 2.0},                                   # no event
     "ellipse": {"T": 2.0, "payload.time": 1.0},             # the payload drop as an event
-    "ellipse-diverges": {"T": 2.0, "payload.time": 1.0, "gains.k1": 1e5},
+    "ellipse-diverges": {"T": 2.0, "payload.time": 1.0, "params.m": 1e-4, "params.I": 1e-4},
 }
 
 

@@ -219,7 +219,8 @@ def test_committed_scenarios_raise_no_warning(source):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("spec", sorted(p.name for p in (ROOT / "campaigns").glob("*.toml")))
+@pytest.mark.parametrize("spec", sorted(p.name for p in (ROOT / "campaigns").glob("*.toml")
+                                         if not p.name.startswith("tune-")))  # tune-*.toml: tuning specs
 def test_committed_campaigns_and_their_samples_raise_no_warning(spec):
     from toolbox.studies.campaign import draws, load_spec, variations
 

@@ -24,14 +24,14 @@ CASES = {
     "line-nn-friction-step": ("line", "nn", {"T": 4.0, "friction.step.time": 2.0}, [
         {}, {"params.m": 12.5, "params.I": 4.0}, {"friction.step.time": 1.5}, {"friction.step.time": 3.2,
                                                                               "friction.step.value": 0.5},
-        {"initial.x": 2.4, "initial.theta": 0.3}, {"gains.k1": 1e5},  # the last one diverges at once
+        {"initial.x": 2.4, "initial.theta": 0.3}, {"params.m": 1e-4, "params.I": 1e-4},  # the last one diverges at once (K4/m)
     ]),
     "ellipse-nn-payload-drop": ("ellipse", "nn", {"T": 3.0, "payload.time": 1.0}, [
         {}, {"payload.time": 2.0}, {"payload.time": 0.5, "payload.m": 6.0, "payload.I": 3.0},
         {"params.m": 8.0}, {"initial.y": 0.2},
     ]),
     "ellipse-computed-torque": ("ellipse", "computed-torque", {"T": 2.5, "payload.time": 1.2}, [
-        {}, {"params.I": 6.5}, {"payload.time": 2.0}, {"gains.k1": 1e5},
+        {}, {"params.I": 6.5}, {"payload.time": 2.0}, {"params.m": 1e-4, "params.I": 1e-4},
     ]),
     "circle-kinematic": ("circle", "kinematic", {"T": 3.0}, [{}, {"initial.x": 0.3}, {"gains.k2": 5.0}]),
     "ellipse-nn-hold": ("ellipse", "nn", {"T": 1.5, "payload.time": 0.5}, [

@@ -158,6 +158,13 @@ def step_findings(*, dt: float, gains, params, reference) -> tuple[list[str], li
     d = params.d if params is not None else 0.0  # no paper parameters (a user model's scenario): d = 0
     if not (_positive(dt, v_r, gains.k1, gains.k2, gains.k3) and math.isfinite(d)):
         return [], []
+    from toolbox.core.checks import PHYSICAL_MAX  # noqa: PLC0415
+
+    if v_r > PHYSICAL_MAX:  # not a speed of a wheeled robot: said by its key, not as a time constant of 0 s
+        key = {"line": "reference.speed", "circle": "reference.speed",
+               "waypoints": "reference.travel_speed"}.get(getattr(reference, "kind", ""), "the reference's speed")
+        return [f"{key}: the reference's largest speed v_r = {v_r:g} m/s is beyond {PHYSICAL_MAX:g} m/s: not a "
+                "physical speed of a wheeled robot (SI units)"], []
     kw = dict(k1=gains.k1, k2=gains.k2, k3=gains.k3, d=d, v_r=v_r)
     lam, _ = kinematic_rate(**kw, describe=False)
     return _verdict(dt, lam, lambda: kinematic_rate(**kw)[1])
