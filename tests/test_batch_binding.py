@@ -110,6 +110,10 @@ def test_settings_to_dict_equals_dataclasses_asdict_route():
             ref["controller_settings"] = to_jsonable(dict(s.controller_settings))
         else:
             ref.pop("controller_settings")
+        if getattr(s, "learning", None):  # the learning-law remedies: recorded only when used (toolbox.sim.antiwindup)
+            ref["learning"] = to_jsonable(dict(s.learning))
+        else:
+            ref.pop("learning", None)
         assert d == ref
         assert d["controller_params"] is not s.controller_params and d["overrides"] is not s.overrides
         assert settings["controller"] == ctrl

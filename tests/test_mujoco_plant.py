@@ -261,12 +261,14 @@ def test_user_model_totals_pioneer():
     (PIONEER, "line", {"T": 1.0, "friction.step.time": 0.5}),
     (TOOL_POINT, "examples/robots/tool_point_route.toml", {"T": 1.0})])
 def test_user_models_closed_loop_high_mu(model, scenario, over):
-    # measured 0.4 mm (pioneer: Torque inputs on the wheels' spin angles, its I_s) and 0.5 mm
-    # (tool point: Force inputs, the default wheel inertia 1 % of the mass) from the no-slip plant
+    # measured 3.2 mm (pioneer with its own nominal R, r since a built-in scenario's [params] no longer
+    # leak into a user model, issue 19.2; 0.4 mm with the paper's: Torque inputs on the wheels' spin
+    # angles, its I_s) and 0.5 mm (tool point: Force inputs, the default wheel inertia 1 % of the mass)
+    # from the no-slip plant
     kw = dict(scenario=scenario, controller="nn", plant_model=model, controller_model=model, control_period=0.01,
               overrides=over)
     mj, ns = toolbox.simulate(plant="mujoco", **kw), toolbox.simulate(**kw)
-    assert mj.success and np.abs(mj.q[:, :2] - ns.q[:, :2]).max() < 2e-3
+    assert mj.success and np.abs(mj.q[:, :2] - ns.q[:, :2]).max() < (5e-3 if model == PIONEER else 2e-3)
 
 
 @pytest.mark.slow  # a subprocess that loads the toolbox and runs the command (~7-12 s)
