@@ -16,6 +16,7 @@ from toolbox.analysis.metrics import (
     iae_position,
     is_complete,
     max_position_error_after_event,
+    peak_wheel_speed,
     rms_wheel_torque,
     torque_variation_rate,
     weights_final,
@@ -289,8 +290,8 @@ def test_compute_metrics_equals_the_metric_functions_on_simulator_results():
 
     fns = {"final_position_error": final_position_error, "iae_position": iae_position,
            "max_position_error_after_event": max_position_error_after_event, "rms_wheel_torque": rms_wheel_torque,
-           "torque_variation_rate": torque_variation_rate, "diverged": diverged, "diverged_at": diverged_at,
-           "weights_final": weights_final}
+           "torque_variation_rate": torque_variation_rate, "peak_wheel_speed": peak_wheel_speed,
+           "diverged": diverged, "diverged_at": diverged_at, "weights_final": weights_final}
     for over in ({}, {"gains.k1": 1e5}):  # a complete run, and one that diverges
         res = simulate(scenario="ellipse", controller="nn", overrides={"T": 2.0, "payload.time": 1.0, **over})
         m = compute_metrics(res)

@@ -34,6 +34,7 @@ from toolbox.analysis.metrics import (
     final_position_error,
     iae_position,
     max_position_error_after_event,
+    peak_wheel_speed,
     rms_wheel_torque,
     torque_variation_rate,
     weights_final,
@@ -42,11 +43,11 @@ from toolbox.sim.result import SimulationResult
 
 RTOL = 1e-13
 FLOATS = ("final_position_error", "iae_position", "max_position_error_after_event", "rms_wheel_torque",
-          "torque_variation_rate")
+          "torque_variation_rate", "peak_wheel_speed")
 SINGLE = {"final_position_error": final_position_error, "iae_position": iae_position,
           "max_position_error_after_event": max_position_error_after_event, "rms_wheel_torque": rms_wheel_torque,
-          "torque_variation_rate": torque_variation_rate, "diverged": diverged, "diverged_at": diverged_at,
-          "weights_final": weights_final}
+          "torque_variation_rate": torque_variation_rate, "peak_wheel_speed": peak_wheel_speed,
+          "diverged": diverged, "diverged_at": diverged_at, "weights_final": weights_final}
 
 
 def _kernel():

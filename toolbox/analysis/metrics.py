@@ -11,6 +11,13 @@ Each function returns a plain Python value (float, bool, list or None) so that
                                     second half of the run, divided by the time those steps cover
                                     (None when the second half has fewer than two steps: there is
                                     no variation to measure; :func:`undefined_metrics` says so)
+``peak_wheel_speed``                ``max_k max(|v_k + R omega_k|, |v_k - R omega_k|) / r`` [rad/s], the
+                                    largest spin rate of either wheel of the no-slip robot (``R`` the
+                                    half-track, ``r`` the wheel radius of the plant's parameters,
+                                    ``settings["plant_params"]``); None when the plant has no ``R``
+                                    and ``r`` (a user model without them).  A MuJoCo run has the
+                                    *measured* wheel speed under this name instead
+                                    (:mod:`toolbox.analysis.contact_metrics`)
 ``diverged`` / ``diverged_at``      whether / when the run blew up
 ``weights_final``                   the network weights at the end (``[]`` without weights)
 
@@ -64,6 +71,7 @@ __all__ = [
     "iae_position",
     "is_complete",
     "max_position_error_after_event",
+    "peak_wheel_speed",
     "rms_wheel_torque",
     "torque_variation_rate",
     "undefined_metrics",
@@ -76,6 +84,7 @@ METRIC_NAMES = (
     "max_position_error_after_event",
     "rms_wheel_torque",
     "torque_variation_rate",
+    "peak_wheel_speed",
     "diverged",
     "diverged_at",
     "weights_final",
@@ -326,6 +335,44 @@ def _variation_rate(result: SimulationResult) -> float | None:
         return _finite(variation / float(t[-1] - t[steps[0]]))
 
 
+def _wheel_geometry(result: SimulationResult) -> tuple[float, float] | None:
+    """``(R, r)`` of the plant that produced ``result`` (``settings["plant_params"]``), or None when
+    they are not both finite numbers with ``r > 0`` (a user model without wheel parameters)."""
+    params = result.settings.get("plant_params")
+    if not isinstance(params, dict):
+        return None
+    R, r = params.get("R"), params.get("r")
+    if isinstance(R, bool) or isinstance(r, bool) or not isinstance(R, (int, float)) \
+            or not isinstance(r, (int, float)):
+        return None
+    R, r = float(R), float(r)
+    if not (math.isfinite(R) and math.isfinite(r) and r > 0):
+        return None
+    return R, r
+
+
+def peak_wheel_speed(result: SimulationResult) -> float | None:
+    """``max over the samples of max(|v + R omega|, |v - R omega|) / r`` [rad/s]: the largest spin
+    rate of either wheel of the no-slip robot, from ``result.nu = [v, omega]`` and the plant's
+    half-track ``R`` and wheel radius ``r`` (None for an incomplete run, or a plant without ``R``
+    and ``r``; :func:`undefined_metrics` says which)."""
+    if not is_complete(result):
+        return None
+    return _peak_wheel_speed(result)
+
+
+def _peak_wheel_speed(result: SimulationResult) -> float | None:
+    geometry = _wheel_geometry(result)
+    if geometry is None or result.nu.shape[0] == 0:
+        return None
+    R, r = geometry
+    v, w = result.nu[:, 0], result.nu[:, 1]
+    with np.errstate(over="ignore", invalid="ignore"):
+        # max(|v + R w|, |v - R w|) = |v| + |R w|: one pass without the two sums' cancellation
+        peak = float(np.max(np.abs(v) + abs(R) * np.abs(w))) / r
+    return _finite(peak)
+
+
 def weights_final(result: SimulationResult) -> list[float] | None:
     """The weights at the last sample (``[]`` for a controller without weights)."""
     if not is_complete(result):
@@ -378,11 +425,12 @@ def compute_metrics(result: SimulationResult, *, backend: str = "auto") -> dict:
     from toolbox.analysis.contact_metrics import contact_metrics, has_contact_signals
 
     if has_contact_signals(result):
-        return {**_compute_metrics(result, backend), **contact_metrics(result)}
+        # the measured wheel speed of the contact physics replaces the no-slip one (not computed)
+        return {**_compute_metrics(result, backend, wheel_speed=False), **contact_metrics(result)}
     return _compute_metrics(result, backend)
 
 
-def _compute_metrics(result: SimulationResult, backend: str) -> dict:
+def _compute_metrics(result: SimulationResult, backend: str, wheel_speed: bool = True) -> dict:
     kernel = _kernel(backend)
     if kernel is not None and result.success and result.diverged_at is None:
         # the simulator's results: the block's finiteness and the metrics in one pass
@@ -390,15 +438,16 @@ def _compute_metrics(result: SimulationResult, backend: str) -> dict:
         if block is not None:
             values = _tracking(result, kernel, block)
             if values is not None:
-                return {**values, "diverged": False, "diverged_at": None,
+                return {**values, "peak_wheel_speed": _peak_wheel_speed(result) if wheel_speed else None,
+                        "diverged": False, "diverged_at": None,
                         "weights_final": [float(w) for w in result.W[-1]]}
     at = _diverged_at(result, kernel)
     if not (bool(result.success) and at is None):
         return {"final_position_error": None, "iae_position": None, "max_position_error_after_event": None,
-                "rms_wheel_torque": None, "torque_variation_rate": None, "diverged": at is not None,
-                "diverged_at": at, "weights_final": None}
-    return {**_tracking(result, kernel), "diverged": False, "diverged_at": None,
-            "weights_final": [float(w) for w in result.W[-1]]}
+                "rms_wheel_torque": None, "torque_variation_rate": None, "peak_wheel_speed": None,
+                "diverged": at is not None, "diverged_at": at, "weights_final": None}
+    return {**_tracking(result, kernel), "peak_wheel_speed": _peak_wheel_speed(result) if wheel_speed else None,
+            "diverged": False, "diverged_at": None, "weights_final": [float(w) for w in result.W[-1]]}
 
 
 def compute_metrics_batch(results: "Sequence[SimulationResult]", *, threads: int = 2,
@@ -452,5 +501,12 @@ def undefined_metrics(result: SimulationResult, metrics: dict | None = None) -> 
         "torque_variation_rate": (f"needs at least two steps in the second half of the run (consecutive "
                                   f"torques to compare); the run has {n} step{'s' if n != 1 else ''}"
                                   if _counted_steps(result) < 2 else "beyond the float range"),
+        "peak_wheel_speed": ("the plant model has no wheel parameters R (half-track) and r (wheel radius) "
+                             "in settings['plant_params'] (a user model without them)"
+                             if _wheel_geometry(result) is None else "beyond the float range"),
     }
+    from toolbox.analysis.contact_metrics import has_contact_signals  # noqa: PLC0415
+
+    if has_contact_signals(result):  # its peak_wheel_speed is the measured one (contact_metrics)
+        del reasons["peak_wheel_speed"]
     return {k: why for k, why in reasons.items() if metrics.get(k) is None}

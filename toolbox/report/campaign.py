@@ -23,7 +23,11 @@ Statistics (all computed here from the table, the numbers in the text are format
 Complete, diverged, implausible: a run is *diverged* when the simulator says so or its IAE is
 not finite; *implausible* when it did not diverge but its RMS wheel torque exceeds the
 scenario's ``torque_limit`` or, without one, :data:`PLAUSIBLE_TORQUE` (the RMS is at most the
-peak, so no motor of the robot delivered it; the campaign table has no wheel speeds).  Only the
+peak, so no motor of the robot delivered it), or its peak wheel speed exceeds the scenario's
+``[contact] motor_speed_limit`` or, without one, :data:`PLAUSIBLE_WHEEL_SPEED` (the rule of
+:mod:`toolbox.analysis.plausible`).  The streaming engine does not measure the wheel speed (the
+campaign table has no ``peak_wheel_speed`` column), so the wheel-speed rule applies only to a table
+that has the column; the report says so.  Only the
 *complete* runs (neither) enter the statistics, the ECDFs and the box plots; the implausible
 ones are counted in their own column and named in the headlines.
 
@@ -45,13 +49,15 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from toolbox.analysis import plausible
 from toolbox.core.names import file_stem
 from toolbox.report.study import (Bullets, Code, Heading, Image, Para, Table, format_value, render_html,
                                   render_markdown, source_hash, versions)
 
 __all__ = ["CAMPAIGN_FILES", "CAMPAIGN_DIRS", "campaign_outputs", "write_campaign", "scenario_toml", "summary",
            "paired_differences", "drivers", "findings", "BOOTSTRAP", "ECDF_POINTS", "TABLE_CHUNK", "ecdf_steps",
-           "write_table", "PLAUSIBLE_TORQUE", "torque_bound", "paired_verdict"]
+           "write_table", "PLAUSIBLE_TORQUE", "PLAUSIBLE_WHEEL_SPEED", "torque_bound", "speed_bound", "bounds",
+           "paired_verdict"]
 
 CAMPAIGN_FILES = ("campaign.parquet", "campaign.csv", "report.md", "report.html", "campaign.json",
                   "provenance.json")
@@ -75,12 +81,8 @@ def campaign_outputs(out, *, flag: str = "--out"):
 
 # =========================================================================== statistics
 
-#: the RMS wheel torque (N m) above which a run counts as implausible when its scenario has no
-#: ``torque_limit``
-# choice: 100 N m: 50x the largest torque the paper's robot uses on its scenarios (~2 N m,
-# computed-torque's initial transient) and far beyond any wheel motor of a 10-30 kg robot; the
-# issue's runs at 1,200 N m are 600x
-PLAUSIBLE_TORQUE = 100.0
+#: the bounds of :mod:`toolbox.analysis.plausible` (100 N m RMS torque, 1000 rad/s wheel speed)
+PLAUSIBLE_TORQUE, PLAUSIBLE_WHEEL_SPEED = plausible.PLAUSIBLE_TORQUE, plausible.PLAUSIBLE_WHEEL_SPEED
 
 #: the columns :func:`_complete` reads
 _STAT_COLUMNS = ("diverged", "iae_position", "rms_wheel_torque")
@@ -89,23 +91,44 @@ _STAT_COLUMNS = ("diverged", "iae_position", "rms_wheel_torque")
 def torque_bound(plan) -> float:
     """The RMS torque bound of a scenario plan: its ``torque_limit``, else :data:`PLAUSIBLE_TORQUE`."""
     limit = (plan.data or {}).get("torque_limit") if plan is not None else None
-    try:
-        v = float(limit)
-    except (TypeError, ValueError):
-        return PLAUSIBLE_TORQUE
-    return v if math.isfinite(v) and v > 0 else PLAUSIBLE_TORQUE
+    return plausible.bound(limit, PLAUSIBLE_TORQUE)
+
+
+def speed_bound(plan) -> float:
+    """The wheel-speed bound of a scenario plan: its ``[contact] motor_speed_limit`` (> 0), else
+    :data:`PLAUSIBLE_WHEEL_SPEED`."""
+    contact = (plan.data or {}).get("contact") if plan is not None else None
+    limit = contact.get("motor_speed_limit") if isinstance(contact, Mapping) else None
+    return plausible.bound(limit, PLAUSIBLE_WHEEL_SPEED)
+
+
+def bounds(plan) -> tuple[float, float]:
+    """(:func:`torque_bound`, :func:`speed_bound`) of a scenario plan."""
+    return torque_bound(plan), speed_bound(plan)
 
 
 def _diverged(rows: Mapping[str, np.ndarray]) -> np.ndarray:
     return rows["diverged"].astype(bool) | ~np.isfinite(rows["iae_position"])
 
 
-def _implausible(rows: Mapping[str, np.ndarray], bound: float) -> np.ndarray:
+def _beyond(rows: Mapping[str, np.ndarray], bound: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """(RMS torque above ``bound[0]``, peak wheel speed above ``bound[1]``) of the runs that did not
+    diverge; the wheel-speed mask is all False without a ``peak_wheel_speed`` column (not measured)."""
+    ok = ~_diverged(rows)
     tq = np.asarray(rows["rms_wheel_torque"], dtype=float)
-    return ~_diverged(rows) & np.isfinite(tq) & (tq > bound)
+    torque = ok & np.isfinite(tq) & (tq > bound[0])
+    if "peak_wheel_speed" not in rows:
+        return torque, np.zeros_like(torque)
+    ws = np.asarray(rows["peak_wheel_speed"], dtype=float)
+    return torque, ok & np.isfinite(ws) & (ws > bound[1])
 
 
-def _complete(rows: Mapping[str, np.ndarray], bound: float = math.inf) -> np.ndarray:
+def _implausible(rows: Mapping[str, np.ndarray], bound: tuple[float, float]) -> np.ndarray:
+    torque, speed = _beyond(rows, bound)
+    return torque | speed
+
+
+def _complete(rows: Mapping[str, np.ndarray], bound: tuple[float, float] = (math.inf, math.inf)) -> np.ndarray:
     return ~_diverged(rows) & ~_implausible(rows, bound)
 
 
@@ -123,13 +146,17 @@ def summary(result) -> list[dict]:
     for plan in result.spec.scenarios:
         for c in result.spec.controllers:
             rows = result.select(plan.label, c, tuple(dict.fromkeys(_STAT_COLUMNS + tuple(FLOAT_METRICS))))
-            bound = torque_bound(plan)
+            bound = bounds(plan)
             ok, div, bad = _complete(rows, bound), _diverged(rows), _implausible(rows, bound)
+            by_torque, by_speed = _beyond(rows, bound)
             row: dict[str, Any] = {"scenario": plan.label, "controller": c, "runs": int(ok.size),
                                    "diverged": int(div.sum()), "divergence_rate": float(div.mean()) if div.size else 0.0,
                                    "implausible": int(bad.sum()),
                                    "implausible_rate": float(bad.mean()) if bad.size else 0.0,
-                                   "torque_bound": bound,
+                                   "implausible_torque": int(by_torque.sum()),
+                                   "implausible_wheel_speed": int(by_speed.sum()),
+                                   "wheel_speed_measured": "peak_wheel_speed" in rows,
+                                   "torque_bound": bound[0], "speed_bound": bound[1],
                                    "max_rms_wheel_torque": float(np.nanmax(rows["rms_wheel_torque"][~div]))
                                    if (~div).any() and np.isfinite(rows["rms_wheel_torque"][~div]).any() else None}
             for m in FLOAT_METRICS:
@@ -169,7 +196,7 @@ def paired_differences(result, *, metrics: Sequence[str] | None = None) -> list[
     out = []
     for plan in spec.scenarios:
         cols = tuple(dict.fromkeys(_STAT_COLUMNS + tuple(metrics)))
-        bound = torque_bound(plan)
+        bound = bounds(plan)
         a = result.select(plan.label, "nn", cols)
         for base in spec.controllers:
             if base == "nn":
@@ -197,7 +224,7 @@ def drivers(result, *, metric: str = "iae_position") -> list[dict]:
         for c in result.spec.controllers:
             rows = result.select(plan.label, c, tuple(dict.fromkeys(
                 _STAT_COLUMNS + (metric, *(f"draw.{v.name}" for v in plan.vary)))))
-            ok = _complete(rows, torque_bound(plan)) & np.isfinite(rows[metric])
+            ok = _complete(rows, bounds(plan)) & np.isfinite(rows[metric])
             found = []
             for v in plan.vary:
                 x = rows[f"draw.{v.name}"][ok]
@@ -232,9 +259,9 @@ def findings(summ: Sequence[Mapping], pairs: Sequence[Mapping], drv: Sequence[Ma
                        f"({_fmt(worst['iae_position']['median'])} m s).")
         bad = [r for r in summ if r["scenario"] == sc and r.get("implausible")]
         if bad:
-            out.append(f"{sc}: implausible runs (RMS wheel torque above {_fmt(bad[0]['torque_bound'])} N m; not "
-                       "diverged, but no motor delivers that): " + ", ".join(
-                           f"`{r['controller']}` ({r['implausible']} of {r['runs']})" for r in bad) + ".")
+            out.append(f"{sc}: implausible runs ({_why(bad[0])}; not diverged, but no motor delivers that): "
+                       + ", ".join(f"`{r['controller']}` ({r['implausible']} of {r['runs']}{_which(r)})"
+                                   for r in bad) + ".")
         div = [r for r in summ if r["scenario"] == sc and r["diverged"]]
         if div:
             out.append(f"{sc}: runs diverged under " + ", ".join(
@@ -289,6 +316,22 @@ def _paired_numbers(p: Mapping) -> str:
             f"{number(p['median'])} m s, `nn` lower on {percent(p['nn_lower'])} of {p['pairs']} pairs")
 
 
+def _why(r: Mapping) -> str:
+    """The bounds of a summary row, as the implausible-run notes state them."""
+    text = f"RMS wheel torque above {_fmt(r.get('torque_bound'))} N m"
+    if r.get("wheel_speed_measured"):
+        text += f" or peak wheel speed above {_fmt(r.get('speed_bound'))} rad/s"
+    return text
+
+
+def _which(r: Mapping) -> str:
+    """``": 3 torque, 1 wheel speed"`` (which bound the implausible runs of a summary row exceed),
+    or "" when only the torque is measured."""
+    if not r.get("wheel_speed_measured"):
+        return ""
+    return f": {r.get('implausible_torque', 0)} torque, {r.get('implausible_wheel_speed', 0)} wheel speed"
+
+
 def _headlines(summ, pairs, anchors: Mapping[str, str]) -> list:
     """Headline statements (toolbox.report.headlines): at most eight, from the numbers.  Per
     scenario the answer first (:func:`_answer`), then the implausible runs, the divergence of
@@ -306,9 +349,10 @@ def _headlines(summ, pairs, anchors: Mapping[str, str]) -> list:
             if rs:
                 top = max((r["max_rms_wheel_torque"] for r in rs if r.get("max_rms_wheel_torque") is not None),
                           default=None)
-                parts.append(f"{sc}: " + ", ".join(f"`{r['controller']}` {r['implausible']} of {r['runs']}" for r in rs)
-                             + f" (RMS wheel torque above {_fmt(rs[0]['torque_bound'])} N m"
-                             + (f", up to {_fmt(top)} N m" if top is not None else "") + ")")
+                parts.append(f"{sc}: " + ", ".join(f"`{r['controller']}` {r['implausible']} of {r['runs']}{_which(r)}"
+                                                   for r in rs)
+                             + f" ({_why(rs[0])}"
+                             + (f"; RMS torque up to {_fmt(top)} N m" if top is not None else "") + ")")
         cands.append(Headline("Implausible runs, counted apart from the divergences and left out of the statistics "
                               "and the plots: " + "; ".join(parts) + ".",
                               {sc: sum(r["implausible"] for r in rs) for sc, rs in by_sc.items()},
@@ -498,7 +542,7 @@ def _ecdf_figure(result, label: str) -> bytes:
         lo, hi = math.inf, -math.inf
         for c in result.spec.controllers:
             rows = result.select(label, c, tuple(dict.fromkeys(_STAT_COLUMNS + (m,))))
-            v = np.sort(rows[m][_complete(rows, torque_bound(_plan(result, label))) & np.isfinite(rows[m])])
+            v = np.sort(rows[m][_complete(rows, bounds(_plan(result, label))) & np.isfinite(rows[m])])
             if v.size:
                 ax.step(*ecdf_steps(v, rows[m].size), where="post", label=c)
                 lo, hi = min(lo, v[0]), max(hi, v[-1])
@@ -521,7 +565,7 @@ def _box_figure(result, label: str) -> bytes:
     fig = _figure(13, 6.5)
     axes = fig.subplots(2, 3).ravel()
     ctrls = list(result.spec.controllers)
-    bound = torque_bound(_plan(result, label))
+    bound = bounds(_plan(result, label))
     n_bad = 0
     for ax, m in zip(axes, FLOAT_METRICS):
         data = []
@@ -537,7 +581,7 @@ def _box_figure(result, label: str) -> bytes:
         ax.grid(alpha=0.3, axis="y")
     axes[-1].axis("off")
     fig.suptitle(f"{label}: distribution of each metric per controller (box: quartiles; whiskers: 1.5 IQR)"
-                 + (f"; {n_bad} implausible run(s) (RMS torque > {format_value(bound)} N m) left out" if n_bad else ""))
+                 + (f"; {n_bad} implausible run(s) (RMS torque > {format_value(bound[0])} N m) left out" if n_bad else ""))
     fig.subplots_adjust(left=0.06, right=0.98, top=0.92, bottom=0.12, hspace=0.4, wspace=0.25)
     return _png(fig)
 
@@ -608,13 +652,21 @@ def build_document(result, summ, pairs, drv, worst: Mapping[str, Sequence[Mappin
     b.append(Heading(2, "Findings"))
     b.append(Bullets(findings(summ, pairs, drv)))
     b.append(Heading(2, HEADINGS["divergence"]))
+    measured = any(r.get("wheel_speed_measured") for r in summ)
     b.append(Para("Diverged: the simulator stopped the run or its IAE is not finite. Implausible: not diverged, but "
-                  f"the RMS wheel torque is above the scenario's `torque_limit` (else {_fmt(PLAUSIBLE_TORQUE)} N m): "
-                  "no motor of the robot delivers it. Neither enters the statistics or the plots."))
-    b.append(Table(["scenario", "controller", "runs", "diverged", "rate", "implausible", "torque bound [N m]"],
+                  f"the RMS wheel torque is above the scenario's `torque_limit` (else {_fmt(PLAUSIBLE_TORQUE)} N m), "
+                  "or the peak wheel speed above its `[contact] motor_speed_limit` (else "
+                  f"{_fmt(PLAUSIBLE_WHEEL_SPEED)} rad/s): no motor of the robot delivers it. Neither enters the "
+                  "statistics or the plots."
+                  + ("" if measured else " The streaming engine does not measure the wheel speed: here only the "
+                     "torque is checked (`python -m toolbox simulate` and the study report check both).")))
+    b.append(Table(["scenario", "controller", "runs", "diverged", "rate", "implausible", "torque bound [N m]"]
+                   + (["by torque", "by wheel speed", "speed bound [rad/s]"] if measured else []),
                    [[r["scenario"], f"`{r['controller']}`", str(r["runs"]), str(r["diverged"]),
                      f"{100 * r['divergence_rate']:.3g} %", str(r.get("implausible", 0)),
-                     _fmt(r.get("torque_bound"))] for r in summ], source="summary"))
+                     _fmt(r.get("torque_bound"))]
+                    + ([str(r.get("implausible_torque", 0)), str(r.get("implausible_wheel_speed", 0)),
+                        _fmt(r.get("speed_bound"))] if measured else []) for r in summ], source="summary"))
     b.append(Heading(2, HEADINGS["summary"]))
     b.append(Para("Median (95th percentile) over the complete runs."))
     b.append(Table(["scenario", "controller", *[LABELS[m] for m in FLOAT_METRICS]],
@@ -659,7 +711,7 @@ def build_document(result, summ, pairs, drv, worst: Mapping[str, Sequence[Mappin
                 i = int(np.flatnonzero(r["sample"] == it["sample"])[0])
                 if _diverged(r)[i]:
                     cells.append("diverged")
-                elif _implausible(r, torque_bound(_plan(result, label)))[i]:
+                elif _implausible(r, bounds(_plan(result, label)))[i]:
                     cells.append(f"{format_value(float(r['iae_position'][i]))} (implausible: RMS torque "
                                  f"{format_value(float(r['rms_wheel_torque'][i]))} N m)")
                 else:

@@ -28,7 +28,9 @@ Reusable API (the study, the verification and the campaign reports use it)::
 
 Study rules (:func:`study_headlines`, input: ``metrics.json``'s ``runs``): first the answer --
 the implementable controller with the lowest IAE per scenario, how many times lower than
-``nn`` and at how many times its RMS wheel torque (:func:`winner`) --, then the learning's
+``nn`` and at how many times its RMS wheel torque (:func:`winner`) --, the implausible runs (RMS
+torque or peak wheel speed beyond the bounds of :mod:`toolbox.analysis.plausible`, which are never
+ranked, so never the winner: :func:`implausible_runs`), then the learning's
 contribution IAE(Gamma = 0) - IAE(baseline); the robust term's contribution
 IAE(no robust term) - IAE(baseline); the rank of ``nn`` among the implementable
 controllers; ``nn`` against the best bound; the chattering ratio (torque variation of the
@@ -45,8 +47,11 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
+from toolbox.analysis import plausible
+
 __all__ = ["MAX_HEADLINES", "Headline", "headline_items", "number", "percent", "render_headlines", "select",
-           "slug", "study_headlines", "verify_headlines", "controller_kind", "ANCHORS"]
+           "slug", "study_headlines", "verify_headlines", "controller_kind", "ANCHORS", "implausible",
+           "implausible_runs", "implausible_text", "row_bounds"]
 
 MAX_HEADLINES = 8
 #: a relative contribution below this counts as "hardly matters"
@@ -169,10 +174,43 @@ def _names(items: Sequence[str]) -> str:
     return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
 
 
+def row_bounds(row: Mapping) -> tuple[float, float]:
+    """(RMS torque bound [N m], wheel-speed bound [rad/s]) of a study row
+    (:mod:`toolbox.analysis.plausible`): the run's ``torque_limit`` (a simulator option or a
+    scenario override) and ``contact.motor_speed_limit`` override when set, else the defaults."""
+    settings = row.get("settings") or {}
+    over = settings.get("overrides") or {}
+    tl = settings.get("torque_limit")
+    tl = over.get("torque_limit") if tl is None else tl
+    return (plausible.bound(tl, plausible.PLAUSIBLE_TORQUE),
+            plausible.bound(over.get("contact.motor_speed_limit"), plausible.PLAUSIBLE_WHEEL_SPEED))
+
+
+def implausible(row: Mapping | None) -> dict[str, tuple[float, float]]:
+    """``{"torque" | "wheel speed": (value, bound)}`` of a completed row beyond its bounds (empty:
+    plausible, or not completed)."""
+    if row is None or row.get("status") != "ok":
+        return {}
+    return plausible.implausible_reasons(row.get("metrics") or {}, *row_bounds(row))
+
+
+def implausible_text(reasons: Mapping[str, tuple[float, float]]) -> str:
+    """``"RMS torque 1,200 N m > 100"`` (and/or the wheel speed) of :func:`implausible`'s reasons."""
+    parts = []
+    if "torque" in reasons:
+        v, b = reasons["torque"]
+        parts.append(f"RMS torque {number(v)} N m > {number(b)}")
+    if "wheel speed" in reasons:
+        v, b = reasons["wheel speed"]
+        parts.append(f"peak wheel speed {number(v)} rad/s > {number(b)}")
+    return ", ".join(parts)
+
+
 def ranking(rows: Sequence[Mapping], scenario: str) -> tuple[list[Mapping], list[Mapping]]:
     """(implementable controllers' main runs that completed, sorted by IAE; bounds' main runs that
-    completed, sorted by IAE) on ``scenario``."""
-    main = [r for r in rows if r["scenario"] == scenario and "main" in _tables(r) and _iae(r) is not None]
+    completed, sorted by IAE) on ``scenario``.  Implausible runs (:func:`implausible`) are not ranked."""
+    main = [r for r in rows if r["scenario"] == scenario and "main" in _tables(r) and _iae(r) is not None
+            and not implausible(r)]
     ctrl = sorted((r for r in main if controller_kind(r) != "bound"), key=_val)
     bounds = sorted((r for r in main if controller_kind(r) == "bound"), key=_val)
     return ctrl, bounds
@@ -204,7 +242,8 @@ def winner(rows: Sequence[Mapping]) -> Headline | None:
     vals, parts, torque = {}, [], {}
     for sc in _scenarios(rows):
         ctrl, _ = ranking(rows, sc)
-        nn = _iae(idx.get((sc, "nn", "baseline")))
+        nn_row = idx.get((sc, "nn", "baseline"))
+        nn = None if implausible(nn_row) else _iae(nn_row)
         if not ctrl or nn is None:
             continue
         best = ctrl[0]
@@ -229,6 +268,24 @@ def winner(rows: Sequence[Mapping]) -> Headline | None:
         return None
     return Headline("Lowest IAE among the implementable controllers (bounds excluded): " + "; ".join(parts) + ".",
                     vals, ANCHORS["ranking"], "ranking", "winner", {"torque_ratio": torque})
+
+
+def implausible_runs(rows: Sequence[Mapping]) -> Headline | None:
+    """The completed runs beyond a plausibility bound (:func:`implausible`): named with the numbers
+    and bounds, per scenario (``value``: their count per scenario).  They are not ranked."""
+    vals: dict[str, int] = {}
+    parts = []
+    for sc in _scenarios(rows):
+        bad = [(r, implausible(r)) for r in rows if r["scenario"] == sc]
+        bad = [(r, why) for r, why in bad if why]
+        if not bad:
+            continue
+        vals[sc] = len(bad)
+        parts += [f"`{r.get('id', r['controller'])}` on {sc} ({implausible_text(why)})" for r, why in bad]
+    if not vals:
+        return None
+    return Headline("Implausible runs (not diverged, but beyond what a wheel motor delivers; not ranked): "
+                    + "; ".join(parts) + ".", vals, ANCHORS["ranking"], "ranking", "implausible")
 
 
 def learning_contribution(rows: Sequence[Mapping]) -> Headline | None:
@@ -359,7 +416,7 @@ def printed_law(rows: Sequence[Mapping]) -> Headline | None:
 
 #: the study's rules, in the order of the headline section
 STUDY_RULES: tuple[Callable[[Sequence[Mapping]], Headline | None], ...] = (
-    winner, nn_rank, nn_against_bounds, learning_contribution, robust_contribution, chattering_ratio,
+    winner, implausible_runs, nn_rank, nn_against_bounds, learning_contribution, robust_contribution, chattering_ratio,
     weight_convergence, printed_law,
 )
 

@@ -47,7 +47,16 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from toolbox.core import jsonio
-from toolbox.report.headlines import HEADINGS, controller_kind, headline_items, ranking, slug, study_headlines
+from toolbox.report.headlines import (
+    HEADINGS,
+    controller_kind,
+    headline_items,
+    implausible,
+    implausible_text,
+    ranking,
+    slug,
+    study_headlines,
+)
 
 __all__ = [
     "METRIC_COLUMNS",
@@ -655,6 +664,9 @@ def _status_text(row) -> str:
         return f"diverged at t = {format_value(at)} s" if at is not None else "diverged"
     if row["status"] == "failed":
         return "failed" + (f" ({row['message']})" if row.get("message") else "")
+    why = implausible(row)
+    if why:
+        return f"implausible ({implausible_text(why)})"
     return "ok"
 
 
@@ -688,6 +700,10 @@ def findings(rows: Sequence[Mapping], scenarios: Mapping[str, Mapping] | None = 
         if bounds:
             out.append(f"On `{sc}`, the bounds (not ranked): " + ", ".join(
                 f"`{r['controller']}` {format_value(_metric(r, 'iae_position'))} m s" for r in bounds) + ".")
+        odd = [r for r in main if implausible(r)]
+        if odd:
+            out.append(f"On `{sc}`, implausible runs (completed, but beyond what a wheel motor delivers; not "
+                       "ranked): " + "; ".join(f"`{r['controller']}` {_status_text(r)}" for r in odd) + ".")
         bad = [r for r in main if r["status"] != "ok"]
         if bad:
             out.append(f"On `{sc}`, {len(bad)} of {len(main)} controllers did not complete: "
@@ -867,7 +883,7 @@ def _metric_cells(rows: Sequence[Mapping], keys: Sequence[str], *, mark_best: bo
     best = {}
     if mark_best:
         for k in keys:
-            vals = [_metric(r, k) for r in rows if not (k in _TORQUE_METRICS and _no_torque(r))]
+            vals = [_metric(r, k) for r in rows if not (k in _TORQUE_METRICS and _no_torque(r)) and not implausible(r)]
             vals = [v for v in vals if v is not None]
             if len(vals) >= 2:
                 best[k] = min(vals) if k in LOWER_IS_BETTER else max(vals)
@@ -882,7 +898,7 @@ def _metric_cells(rows: Sequence[Mapping], keys: Sequence[str], *, mark_best: bo
                 cells.append(DASH)
             else:
                 s = format_value(v)
-                cells.append(f"**{s}**" if k in best and v == best[k] else s)
+                cells.append(f"**{s}**" if k in best and v == best[k] and not implausible(r) else s)
         out.append(cells)
     return out
 

@@ -538,8 +538,8 @@ def _record(spec: RunSpec, result: SimulationResult | None, error: BaseException
 
 def _empty_metrics() -> dict:
     return {"final_position_error": None, "iae_position": None, "max_position_error_after_event": None,
-            "rms_wheel_torque": None, "torque_variation_rate": None, "diverged": False, "diverged_at": None,
-            "weights_final": None}
+            "rms_wheel_torque": None, "torque_variation_rate": None, "peak_wheel_speed": None, "diverged": False,
+            "diverged_at": None, "weights_final": None}
 
 
 def _batch_groups(plan: Sequence[RunSpec]) -> list[list[RunSpec]]:
