@@ -204,3 +204,16 @@ def test_campaign_without_the_column_says_the_wheel_speed_is_not_measured():
     md = _report(res)
     assert "The streaming engine does not measure the wheel speed" in md
     assert f"else {RC._fmt(RC.PLAUSIBLE_WHEEL_SPEED)} rad/s" in md
+
+
+def test_study_row_carries_the_effective_limits():
+    from toolbox.studies.study import RunRecord, RunSpec
+
+    spec = RunSpec("line", "nn")
+    rec = RunRecord(spec, "ok", "ok", {}, 0.0, simulator_settings={"torque_limit": 3.0,
+                                                                   "contact": {"motor_speed_limit": 40.0}})
+    row = rec.as_row()
+    assert row["limits"] == {"torque_limit": 3.0, "motor_speed_limit": 40.0}
+    assert H.row_bounds({**row, "settings": {"overrides": {}}}) == (3.0, 40.0)
+    assert H.row_bounds({"limits": {"torque_limit": None, "motor_speed_limit": 0.0}}) == (
+        plausible.PLAUSIBLE_TORQUE, plausible.PLAUSIBLE_WHEEL_SPEED)

@@ -659,7 +659,7 @@ def build_document(result, summ, pairs, drv, worst: Mapping[str, Sequence[Mappin
                   f"{_fmt(PLAUSIBLE_WHEEL_SPEED)} rad/s): no motor of the robot delivers it. Neither enters the "
                   "statistics or the plots."
                   + ("" if measured else " The streaming engine does not measure the wheel speed: here only the "
-                     "torque is checked (`python -m toolbox simulate` and the study report check both).")))
+                     "torque is checked (the study report checks both).")))
     b.append(Table(["scenario", "controller", "runs", "diverged", "rate", "implausible", "torque bound [N m]"]
                    + (["by torque", "by wheel speed", "speed bound [rad/s]"] if measured else []),
                    [[r["scenario"], f"`{r['controller']}`", str(r["runs"]), str(r["diverged"]),

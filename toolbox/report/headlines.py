@@ -176,14 +176,17 @@ def _names(items: Sequence[str]) -> str:
 
 def row_bounds(row: Mapping) -> tuple[float, float]:
     """(RMS torque bound [N m], wheel-speed bound [rad/s]) of a study row
-    (:mod:`toolbox.analysis.plausible`): the run's ``torque_limit`` (a simulator option or a
-    scenario override) and ``contact.motor_speed_limit`` override when set, else the defaults."""
+    (:mod:`toolbox.analysis.plausible`): the run's effective ``torque_limit`` and
+    ``motor_speed_limit`` (the row's ``limits``; for an older row without them, the simulator
+    option or the scenario override) when set, else the defaults."""
+    limits = row.get("limits") or {}
     settings = row.get("settings") or {}
     over = settings.get("overrides") or {}
-    tl = settings.get("torque_limit")
+    tl, ms = limits.get("torque_limit"), limits.get("motor_speed_limit")
+    tl = settings.get("torque_limit") if tl is None else tl
     tl = over.get("torque_limit") if tl is None else tl
-    return (plausible.bound(tl, plausible.PLAUSIBLE_TORQUE),
-            plausible.bound(over.get("contact.motor_speed_limit"), plausible.PLAUSIBLE_WHEEL_SPEED))
+    ms = over.get("contact.motor_speed_limit") if ms is None else ms
+    return (plausible.bound(tl, plausible.PLAUSIBLE_TORQUE), plausible.bound(ms, plausible.PLAUSIBLE_WHEEL_SPEED))
 
 
 def implausible(row: Mapping | None) -> dict[str, tuple[float, float]]:

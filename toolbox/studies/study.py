@@ -440,7 +440,15 @@ class RunRecord:
             "tables": [list(t) for t in s.tables], "status": self.status, "message": self.message,
             "settings": s.settings(), "metrics": self.metrics, "learning": self.learning,
             "lyapunov": self.lyapunov, "wall_time": round(self.wall_time, 4),
+            "limits": self.limits(),
         }
+
+    def limits(self) -> dict:
+        """The run's effective ``torque_limit`` [N m] and ``motor_speed_limit`` [rad/s] (None: none), the
+        bounds of the implausible-run rule (:mod:`toolbox.analysis.plausible`)."""
+        sim = self.simulator_settings or {}
+        contact = sim.get("contact") if isinstance(sim.get("contact"), dict) else {}
+        return {"torque_limit": sim.get("torque_limit"), "motor_speed_limit": contact.get("motor_speed_limit")}
 
 
 @dataclass
