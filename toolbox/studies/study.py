@@ -440,7 +440,15 @@ class RunRecord:
             "tables": [list(t) for t in s.tables], "status": self.status, "message": self.message,
             "settings": s.settings(), "metrics": self.metrics, "learning": self.learning,
             "lyapunov": self.lyapunov, "wall_time": round(self.wall_time, 4),
+            "limits": self.limits(),
         }
+
+    def limits(self) -> dict:
+        """The run's effective ``torque_limit`` [N m] and ``motor_speed_limit`` [rad/s] (None: none), the
+        bounds of the implausible-run rule (:mod:`toolbox.analysis.plausible`)."""
+        sim = self.simulator_settings or {}
+        contact = sim.get("contact") if isinstance(sim.get("contact"), dict) else {}
+        return {"torque_limit": sim.get("torque_limit"), "motor_speed_limit": contact.get("motor_speed_limit")}
 
 
 @dataclass
@@ -538,8 +546,8 @@ def _record(spec: RunSpec, result: SimulationResult | None, error: BaseException
 
 def _empty_metrics() -> dict:
     return {"final_position_error": None, "iae_position": None, "max_position_error_after_event": None,
-            "rms_wheel_torque": None, "torque_variation_rate": None, "diverged": False, "diverged_at": None,
-            "weights_final": None}
+            "rms_wheel_torque": None, "torque_variation_rate": None, "peak_wheel_speed": None, "diverged": False,
+            "diverged_at": None, "weights_final": None}
 
 
 def _batch_groups(plan: Sequence[RunSpec]) -> list[list[RunSpec]]:
