@@ -565,7 +565,7 @@ def _inputs_beside(root):
 
     repo = Path(__file__).resolve().parent.parent / "reports"
     for rel in ("derivation/errata.json", "derivation/errata.md", "control/linearization.json",
-                "control/linearization.md", "control/gains.md", "lyapunov/verify.md"):
+                "control/linearization.md", "control/gains.md", "lyapunov/verify.md", "lyapunov/verify.json"):
         (root / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(repo / rel, root / rel)
 

@@ -127,6 +127,9 @@ def projection_check(p: int = 3, samples: int = 20_000, seed: int = 0, tol_rel: 
     detected = int(np.sum(cross_out > tol_rel * scale_out))
     ok = (sym["cross_term_identity"] and sym["boundary_invariant"] and violations == 0 and step_dev <= 1e-12
           and tangent <= 1e-12 and detected > 0 and int(active.sum()) > 0)
+    # rounding-level numbers (~1e-15: their digits are NumPy's SIMD path's and the BLAS kernel's, not the
+    # check's) are reported as 0.0 below ROUNDING_LEVEL, so that verify.json is the same on every CPU
+    worst, step_dev, tangent = (_rounding(x) for x in (worst, step_dev, tangent))
     return {"name": "projection", "ok": bool(ok), "statement": PROJECTION_STATEMENT, "symbolic": sym,
             "samples": samples, "active_samples": int(active.sum()), "violations": violations,
             "worst_relative_cross_term": worst, "tol_rel": tol_rel,
@@ -135,6 +138,14 @@ def projection_check(p: int = 3, samples: int = 20_000, seed: int = 0, tol_rel: 
                                  "positive_cross_terms": detected,
                                  "note": "the assumption |phi - W_c| <= W_max broken: positive cross terms "
                                          "must be found (the check can fail)"}}
+
+
+#: a relative deviation or tangency at most this is rounding, reported as 0.0 (see projection_check)
+ROUNDING_LEVEL = 1e-12
+
+
+def _rounding(x: float) -> float:
+    return 0.0 if abs(x) <= ROUNDING_LEVEL else x
 
 
 def freeze_check(model: str = "paper") -> dict:

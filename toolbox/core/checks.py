@@ -266,5 +266,6 @@ def missing_path(label: str, raw: Any, what: str = "file") -> str:
     and, for a relative path, the directory it was taken from (:func:`cwd_note`)."""
     import os
 
-    text = show(os.fspath(raw)) if isinstance(raw, (str, os.PathLike)) else show(raw)
+    # a path is named in full (never abbreviated like other values: the user must find it)
+    text = repr(os.fspath(raw)) if isinstance(raw, (str, os.PathLike)) else show(raw)
     return f"{label} {text}: no such {what}{cwd_note(raw)}"

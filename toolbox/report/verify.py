@@ -216,7 +216,7 @@ def remedies_section(rem: dict) -> list[str]:
                       f"{c['symbolic']['boundary_invariant']}; {c['samples']} random points on/outside the ball "
                       f"({c['active_samples']} active): {c['violations']} with a positive cross term "
                       f"(tol_rel {c['tol_rel']:g}); the step's operator = numpy's to "
-                      f"{_fmt(c['step_vs_numpy_max_rel_dev'])}; with phi outside the ball (assumption broken) "
+                      f"{_fmt(c['step_vs_numpy_max_rel_dev']) if c['step_vs_numpy_max_rel_dev'] else 'rounding (<= 1e-12)'}; with phi outside the ball (assumption broken) "
                       f"{po['positive_cross_terms']} positive cross terms found")
         else:
             detail = (f"model `{c['model']}`: L_dot affine in sigma_W {c['L_dot_affine_in_sigma_W']}, left-over "
