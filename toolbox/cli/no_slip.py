@@ -34,7 +34,6 @@ def parse_mus(text: str | None, problems: list[str]) -> list[float]:
 
 
 def run(args, checks, scenarios, controllers, model) -> int:
-    from toolbox.core import jsonio
     from toolbox.core.outputs import OutputSet
     from toolbox.report.no_slip import OUTPUT_FILES, render_markdown
     from toolbox.studies.no_slip import no_slip_study
@@ -62,7 +61,7 @@ def run(args, checks, scenarios, controllers, model) -> int:
                         model=model or "paper-wheels", T=QUICK_T if args.quick else None, progress=progress)
     with outputs.staging() as stage:
         stage.write_text("no-slip.md", render_markdown(doc))
-        stage.write_text("no-slip.json", jsonio.dumps(doc, indent=1))
+        stage.write_json("no-slip.json", doc)  # the one JSON convention, with its trailing newline
     for s, h in doc["headlines"].items():
         print(f"{s}: {h}")
     print(f"wrote {args.out}/no-slip.md, no-slip.json")
