@@ -162,6 +162,14 @@ def equivalent_json(a, b) -> bool:
     return equivalence.equivalent("x.json", _j(a), _j(b))
 
 
+def test_a_layout_change_is_never_equivalent():
+    doc = {"x": 0.5, "y": [1.0, 2.0]}
+    one = json.dumps(doc, indent=1).encode()
+    assert not equivalence.equivalent("x.json", one, one + b"\n")           # a trailing newline
+    assert not equivalence.equivalent("x.json", one, json.dumps(doc, indent=2).encode())
+    assert not equivalence.equivalent("m.csv", b"a,b\n1.0,2\n", b"a,b\r\n1.0,2\r\n")
+
+
 def test_numbers_close_definition():
     assert equivalence.numbers_close(1.0, 1.0 + 5e-9)
     assert not equivalence.numbers_close(1.0, 1.0 + 2e-8)

@@ -11,14 +11,15 @@ regenerating the committed reports on another machine leaves ``git status`` clea
 
 The rules (``equivalent(name, old, new)``; identical bytes are always equivalent):
 
-* **JSON** (``.json``): the same structure (same keys in the same order, same list lengths), the
+* **JSON** (``.json``): the same text outside the numbers (layout, a trailing newline), the same
+  structure (same keys in the same order, same list lengths), the
   same strings, booleans, nulls and integers, and every float within :data:`RTOL` relative
   (``|a - b| <= RTOL * max(|a|, |b|)``).  In a *numeric array* (a list whose items are all numbers or
   numeric arrays: a vector, a matrix, a list of poles) the scale is the array's largest magnitude,
   ``|a - b| <= RTOL * max(|a|, |b|, max |array|)``: an entry that is zero up to rounding next to
   entries of order one (a gain matrix's 1e-16 off-diagonal) is compared at the matrix's scale, as
   ``numpy.allclose`` with ``atol`` from the norm would.  An integer is never equal to a float.
-* **CSV** (``.csv``): the same rows and cells; a cell that parses as a number in both files is
+* **CSV** (``.csv``): the same text outside the numbers, the same rows and cells; a cell that parses as a number in both files is
   compared as in JSON, any other cell exactly.
 * **Rendered text** (``.md``, ``.html``, ``.svg``, ``.txt``): the same text outside numbers; the
   numbers as written (``-0.1234``, ``5.2e-07``, ``1,200``) are equal, or within :data:`RTOL`, or
@@ -93,9 +94,11 @@ def equivalent(name: str | PurePath, old: bytes, new: bytes) -> bool:
     suffix = PurePath(name).suffix.lower()
     try:
         if suffix == ".json":
-            return _json_equal(json.loads(old.decode("utf-8")), json.loads(new.decode("utf-8")))
+            a, b = old.decode("utf-8"), new.decode("utf-8")
+            return _same_skeleton(a, b) and _json_equal(json.loads(a), json.loads(b))
         if suffix == ".csv":
-            return _csv_equal(old.decode("utf-8"), new.decode("utf-8"))
+            a, b = old.decode("utf-8"), new.decode("utf-8")
+            return _same_skeleton(a, b) and _csv_equal(a, b)
         if suffix in _TEXT_SUFFIXES:
             return _text_equal(old.decode("utf-8"), new.decode("utf-8"))
         if suffix == ".png":
@@ -108,6 +111,12 @@ def equivalent(name: str | PurePath, old: bytes, new: bytes) -> bool:
 
 
 # ----------------------------------------------------------------------------- JSON and CSV
+def _same_skeleton(a: str, b: str) -> bool:
+    """The same text outside the numbers: a change of layout (indentation, a trailing newline, key
+    order, quoting) is a change of the file, only the numbers' last digits may differ."""
+    return _NUMBER.split(a) == _NUMBER.split(b)
+
+
 def json_equivalent(a: Any, b: Any) -> bool:
     """The JSON rule on parsed documents (plain ``dict``/``list``/numbers, as :func:`json.loads` gives):
     what a test compares a fresh computation with a committed file by."""
