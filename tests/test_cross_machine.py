@@ -59,6 +59,8 @@ def _other_dispatch_env() -> dict[str, str] | None:
     disable the best feature group found (X86_V4 on an AVX-512 machine, X86_V3 on an AVX2 one)."""
     from numpy._core._multiarray_umath import __cpu_features__ as features  # type: ignore[attr-defined]
 
+    if os.environ.get("NPY_DISABLE_CPU_FEATURES"):  # this run is the forced path: the other one is the default
+        return {k: v for k, v in os.environ.items() if k != "NPY_DISABLE_CPU_FEATURES"}
     for group in ("X86_V4", "X86_V3"):
         if features.get(group):
             return {**os.environ, "NPY_DISABLE_CPU_FEATURES": group}
@@ -291,7 +293,8 @@ _PERTURB_SITE = "import numpy as np\n" + _PERTURB
 
 
 @pytest.mark.slow
-def test_verify_and_linearize_outputs_stay_untouched_on_the_other_dispatch_path(tmp_path, run_cli_subprocess):
+def test_verify_and_linearize_outputs_stay_untouched_on_the_other_dispatch_path(tmp_path, run_cli_subprocess,
+                                                                             monkeypatch):
     """What `make check-reproducible` does for the whole study, on two commands: run them, then run
     them again into the same --out with NumPy's other SIMD path forced and, on top, every NumPy
     transcendental ufunc moved one ULP (an AVX-512 SVML kernel's kind of difference); no committed
@@ -301,10 +304,12 @@ def test_verify_and_linearize_outputs_stay_untouched_on_the_other_dispatch_path(
     site = tmp_path / "site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(_PERTURB_SITE)
-    env_other = {"NPY_DISABLE_CPU_FEATURES": env_other["NPY_DISABLE_CPU_FEATURES"],
-                 "PYTHONPATH": os.pathsep.join([str(ROOT), str(site)])}
+    forced = env_other.get("NPY_DISABLE_CPU_FEATURES")
+    env_other = {"PYTHONPATH": os.pathsep.join([str(ROOT), str(site)]),
+                 **({"NPY_DISABLE_CPU_FEATURES": forced} if forced else {})}
+    base_env = {k: v for k, v in os.environ.items() if not (k == "NPY_DISABLE_CPU_FEATURES" and not forced)}
     probe = subprocess.run([sys.executable, "-c", "import numpy as np; print(type(np.sin).__name__)"],
-                           env={**os.environ, **env_other}, capture_output=True, text=True, cwd=tmp_path)
+                           env={**base_env, **env_other}, capture_output=True, text=True, cwd=tmp_path)
     assert probe.stdout.strip() == "_Moved", probe.stderr  # the perturbation is in effect in the runs
     commands = [["verify", "--scenario", "ellipse", "--controller", "nn", "--samples", "2000", "--starts", "1"],
                 ["linearize"]]
@@ -315,6 +320,8 @@ def test_verify_and_linearize_outputs_stay_untouched_on_the_other_dispatch_path(
     before = {p: p.read_bytes() for o in outs for p in sorted(o.rglob("*")) if p.is_file()
               and p.name != "provenance.json"}
     assert any(p.suffix == ".png" for p in before) and any(p.suffix == ".json" for p in before)
+    if not forced:  # this test runs on the forced path itself: the second runs take the default one
+        monkeypatch.delenv("NPY_DISABLE_CPU_FEATURES", raising=False)
     for argv, out in zip(commands, outs):
         r = run_cli_subprocess([*argv, "--out", out], env=env_other, timeout=900)
         assert r.code == 0, r.stderr
